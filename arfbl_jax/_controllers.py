@@ -1,0 +1,239 @@
+"""Feedback-linearisation controllers: FBL (eq. 7), RFBL (eqs. 11, 12, 14) and ARFBL
+(eqs. 14, 12 with the update law of eq. 15 or eq. 18), with hard or smoothed switching.
+"""
+
+from typing import Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._dynamics import AbstractModel, dot
+
+
+def _concrete(x) -> np.ndarray | None:
+    """The value of ``x`` if it is known now (not a tracer), else None."""
+    try:
+        return np.asarray(x)
+    except jax.errors.TracerArrayConversionError:
+        return None
+
+
+def check_range(name: str, value, ok, allowed: str) -> None:
+    """Raise ``ValueError`` naming ``name`` if a concrete ``value`` fails ``ok``.
+
+    Traced values (inside jit or vmap) cannot be checked here and pass through.
+    """
+    v = _concrete(value)
+    if v is not None and not (np.all(np.isfinite(v)) and np.all(ok(v))):
+        raise ValueError(f"{name} must be {allowed}, got {v.tolist()}")
+
+
+def safe_norm(x: Float[Array, " n"]) -> Float[Array, ""]:
+    # sqrt has an infinite derivative at 0 (z = 0 at t = 0 when e0 = 0): the
+    # double-where keeps gradients finite there.
+    sq = dot(x, x)
+    pos = sq > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
+class Switching(eqx.Module):
+    """How the switches of the control law are evaluated.
+
+    ``law="hard"`` is the paper's discontinuous law.  ``law="smooth"`` replaces each
+    switch by a smooth, event-free version of width ``temperature`` times the scale
+    of the quantity compared: indicators ``[x >= 0]`` become ``sigmoid(x / width)`` and
+    ``max(a, b)`` becomes ``b + width softplus((a - b) / width)``.  The widths are
+    ``temperature * eps`` for ``||z||`` and ``temperature * vdot_scale`` for ``V_dot``.
+    As ``temperature -> 0`` the smoothed law converges to the hard one.
+    """
+
+    law: Literal["hard", "smooth"] = eqx.field(default="hard", static=True)
+    temperature: Float[Array, ""] = eqx.field(default=0.1, converter=jnp.asarray)
+    vdot_scale: Float[Array, ""] = eqx.field(default=1.0, converter=jnp.asarray)
+
+    def __check_init__(self):
+        if self.law not in ("hard", "smooth"):
+            raise ValueError(f"switching law must be 'hard' or 'smooth', got {self.law!r}")
+        check_range("temperature", self.temperature, lambda v: v > 0, "> 0")
+        check_range("vdot_scale", self.vdot_scale, lambda v: v > 0, "> 0")
+
+    def indicator(self, x, scale) -> Float[Array, ""]:
+        """``[x >= 0]``, or its sigmoid smoothing of width ``temperature * scale``."""
+        if self.law == "hard":
+            return jnp.where(x >= 0, 1.0, 0.0)
+        return jax.nn.sigmoid(x / (self.temperature * scale))
+
+    def maximum(self, a, b, scale) -> Float[Array, ""]:
+        """``max(a, b)``, or its softplus smoothing (always ``>= b``)."""
+        if self.law == "hard":
+            return jnp.maximum(a, b)
+        width = self.temperature * scale
+        return b + width * jax.nn.softplus((a - b) / width)
+
+
+class Gains(eqx.Module):
+    """Diagonal PD gains ``K_P = diag(kp)``, ``K_D = diag(kd)`` and the Lyapunov weight
+    ``P = p I``."""
+
+    kp: Float[Array, " joint"] = eqx.field(converter=jnp.asarray)
+    kd: Float[Array, " joint"] = eqx.field(converter=jnp.asarray)
+    p: Float[Array, ""] = eqx.field(default=1000.0, converter=jnp.asarray)
+
+    def __check_init__(self):
+        if self.kp.ndim != 1 or self.kd.shape != self.kp.shape:
+            raise ValueError(
+                f"kp and kd must be vectors of one length, got {self.kp.shape} "
+                f"and {self.kd.shape}"
+            )
+        check_range("kp", self.kp, lambda v: v > 0, "> 0")
+        check_range("kd", self.kd, lambda v: v > 0, "> 0")
+        check_range("p", self.p, lambda v: v > 0, "> 0")
+
+    @classmethod
+    def default(cls, n_joints: int = 2, kp=100.0, kd=None, p=1000.0) -> "Gains":
+        """The paper's gains: ``kp = 100``, ``kd = 2 sqrt(kp)``; ``p = 1000`` (ours)."""
+        kp = jnp.full((n_joints,), kp, dtype=float)
+        kd = 2 * jnp.sqrt(kp) if kd is None else jnp.full((n_joints,), kd, dtype=float)
+        return cls(kp, kd, p)
+
+    @property
+    def n_joints(self) -> int:
+        return self.kp.shape[0]
+
+    def H(self) -> Float[Array, "2*joint 2*joint"]:
+        n = self.n_joints
+        return jnp.block(
+            [[jnp.zeros((n, n)), jnp.eye(n)], [-jnp.diag(self.kp), -jnp.diag(self.kd)]]
+        )
+
+    def Q(self) -> Float[Array, "2*joint 2*joint"]:
+        """Solution of ``H^T Q + Q H = -p I`` (Kronecker form: differentiable, and
+        the 16x16 system is cheap; it is solved once per simulation)."""
+        H = self.H()
+        m = H.shape[0]
+        eye = jnp.eye(m)
+        # Row-major vec: vec(A X B) = (A kron B^T) vec(X).
+        lhs = jnp.kron(H.T, eye) + jnp.kron(eye, H.T)
+        Q = jnp.linalg.solve(lhs, -self.p * eye.reshape(-1)).reshape(m, m)
+        return 0.5 * (Q + Q.T)
+
+    def K_norm(self) -> Float[Array, ""]:
+        """Spectral norm of ``K = [K_P K_D]`` (eq. 11)."""
+        return jnp.max(jnp.sqrt(self.kp**2 + self.kd**2))
+
+
+class AbstractController(eqx.Module):
+    """``tau = M_hat(q) (qdd^d + K_P e + K_D edot + w) + n_hat(q, qdot)`` (eq. 14).
+
+    Subclasses say how large the robust term is (``rho``), how it is shaped (``w``)
+    and how the adaptive state evolves (``rho_dot``).
+    """
+
+    model: eqx.AbstractVar[AbstractModel]
+    gains: eqx.AbstractVar[Gains]
+
+    def rho(self, rho_state, xi_norm) -> Float[Array, ""]:
+        """The size of the robust term used now."""
+        return jnp.zeros_like(rho_state)
+
+    def w(self, rho, z, z_norm) -> Float[Array, " joint"]:
+        """The robust term added to the auxiliary control (eq. 13)."""
+        return jnp.zeros_like(z)
+
+    def rho_dot(self, V_dot, z_norm) -> Float[Array, ""]:
+        """Time derivative of the adaptive state."""
+        return jnp.zeros_like(V_dot)
+
+
+class FBL(AbstractController):
+    """Plain feedback linearisation with the model's ``M_hat``, ``n_hat`` (eq. 7)."""
+
+    model: AbstractModel
+    gains: Gains
+
+
+def _boundary_layer(switching: Switching, eps, rho, z, z_norm):
+    # Eq. 12: rho z / ||z|| outside the layer, rho z / eps inside; both are
+    # rho z / max(||z||, eps), which has one smooth version.
+    return rho * z / switching.maximum(z_norm, eps, eps)
+
+
+class RobustBounds(eqx.Module):
+    """The a-priori bounds of eqs. 8-10 and assumption (ass. 4) used by RFBL."""
+
+    alpha: Float[Array, ""] = eqx.field(converter=jnp.asarray)
+    M_max: Float[Array, ""] = eqx.field(converter=jnp.asarray)
+    Phi: Float[Array, ""] = eqx.field(converter=jnp.asarray)
+    Q_M: Float[Array, ""] = eqx.field(converter=jnp.asarray)
+
+    def __check_init__(self):
+        a = _concrete(self.alpha)
+        if a is not None and not a < 1:
+            raise ValueError(
+                f"RFBL needs alpha = max_q ||I - M^-1 M_hat|| < 1 (eq. 8), got "
+                f"alpha = {float(a):.4g}: the model is too far from the plant for "
+                "robust feedback linearisation from known bounds"
+            )
+
+
+class RFBL(AbstractController):
+    """Robust feedback linearisation from known bounds: eq. 14 with ``w`` of eq. 12 and
+    ``rho`` of eq. 11 evaluated online with the current ``||xi||``, times
+    ``1 + margin``."""
+
+    model: AbstractModel
+    gains: Gains
+    bounds: RobustBounds
+    eps: Float[Array, ""] = eqx.field(default=0.5, converter=jnp.asarray)
+    margin: Float[Array, ""] = eqx.field(default=1e-3, converter=jnp.asarray)
+    switching: Switching = Switching()
+
+    def __check_init__(self):
+        check_range("eps", self.eps, lambda v: v > 0, "> 0")
+        check_range("margin", self.margin, lambda v: v >= 0, ">= 0")
+
+    def rho(self, rho_state, xi_norm):
+        b = self.bounds
+        return (1 + self.margin) * (
+            b.alpha * b.Q_M + b.alpha * self.gains.K_norm() * xi_norm + b.M_max * b.Phi
+        ) / (1 - b.alpha)
+
+    def w(self, rho, z, z_norm):
+        return _boundary_layer(self.switching, self.eps, rho, z, z_norm)
+
+
+class ARFBL(AbstractController):
+    """Adaptive robust feedback linearisation: eq. 14 with ``w`` of eq. 12 and
+
+        rho_dot = k_rho  if  V_dot >= -eps1  and  ||z|| >= eps,  else 0
+
+    which is eq. 18, and eq. 15 when ``eps1 = 0``.
+    """
+
+    model: AbstractModel
+    gains: Gains
+    k_rho: Float[Array, ""] = eqx.field(default=1000.0, converter=jnp.asarray)
+    eps: Float[Array, ""] = eqx.field(default=0.5, converter=jnp.asarray)
+    eps1: Float[Array, ""] = eqx.field(default=0.0, converter=jnp.asarray)
+    switching: Switching = Switching()
+
+    def __check_init__(self):
+        check_range("k_rho", self.k_rho, lambda v: v > 0, "> 0")
+        check_range("eps", self.eps, lambda v: v > 0, "> 0")
+        check_range("eps1", self.eps1, lambda v: v >= 0, ">= 0")
+
+    def rho(self, rho_state, xi_norm):
+        return rho_state
+
+    def w(self, rho, z, z_norm):
+        return _boundary_layer(self.switching, self.eps, rho, z, z_norm)
+
+    def rho_dot(self, V_dot, z_norm):
+        s = self.switching
+        grow = s.indicator(V_dot + self.eps1, s.vdot_scale) * s.indicator(
+            z_norm - self.eps, self.eps
+        )
+        return self.k_rho * grow

@@ -1,0 +1,183 @@
+"""Rigid-body dynamics of the RR planar arm, and the model interface.
+
+A *model* is anything that gives the inverse-dynamics components ``M(q)`` and
+``n(q, qdot) = C(q, qdot) qdot + g(q)`` (paper eq. 1).  The simulated plant and the
+controller's belief are both models: the analytic :class:`RRArm` here, or the
+Gaussian-process model of :mod:`arfbl_jax._gp`.
+"""
+
+import abc
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, PRNGKeyArray
+
+
+def matvec(A: Float[Array, "n n"], x: Float[Array, " n"]) -> Float[Array, " n"]:
+    # Unrolled products and sums, neither a dot nor a reduction: under vmap a batch of
+    # tiny dots lowers to a slow batched matmul on CPU, and each reduction ends an XLA
+    # fusion; elementwise arithmetic fuses into one loop over the batch.
+    return _sum(A[:, j] * x[j] for j in range(x.shape[0]))
+
+
+def _sum(terms):
+    terms = iter(terms)
+    total = next(terms)
+    for t in terms:
+        total = total + t
+    return total
+
+
+def dot(x: Float[Array, " n"], y: Float[Array, " n"]) -> Float[Array, ""]:
+    """``x . y`` unrolled (see :func:`matvec`)."""
+    return _sum(x[j] * y[j] for j in range(x.shape[0]))
+
+
+def solve(A: Float[Array, "n n"], b: Float[Array, " n"]) -> Float[Array, " n"]:
+    """``A^{-1} b``; closed form (Cramer's rule) for the 2x2 case that matters here."""
+    if A.shape == (2, 2):
+        det = A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
+        return jnp.stack(
+            [A[1, 1] * b[0] - A[0, 1] * b[1], A[0, 0] * b[1] - A[1, 0] * b[0]]
+        ) / det
+    return jnp.linalg.solve(A, b)
+
+
+class AbstractModel(eqx.Module):
+    """Inverse-dynamics model ``tau = M(q) qdd + n(q, qdot)`` (paper eq. 1)."""
+
+    @abc.abstractmethod
+    def M(self, q: Float[Array, " joint"]) -> Float[Array, "joint joint"]:
+        """Inertia matrix."""
+
+    @abc.abstractmethod
+    def n(
+        self, q: Float[Array, " joint"], qdot: Float[Array, " joint"]
+    ) -> Float[Array, " joint"]:
+        """Coriolis, centrifugal and gravity torques ``C(q, qdot) qdot + g(q)``."""
+
+    def g(self, q: Float[Array, " joint"]) -> Float[Array, " joint"]:
+        """Gravity torques."""
+        return self.n(q, jnp.zeros_like(q))
+
+    def inverse_dynamics(self, q, qdot, qdd) -> Float[Array, " joint"]:
+        """``tau = M(q) qdd + n(q, qdot)`` from the model's components (for a learned
+        model this differs from its raw torque prediction)."""
+        return matvec(self.M(q), qdd) + self.n(q, qdot)
+
+    def forward_dynamics(self, q, qdot, tau) -> Float[Array, " joint"]:
+        """``qdd = M(q)^{-1} (tau - n(q, qdot))``."""
+        return solve(self.M(q), tau - self.n(q, qdot))
+
+
+_FACTOR_NAMES = ("m1", "m2", "l1", "l2", "lc1", "lc2", "I1", "I2")
+
+
+class RRArm(AbstractModel):
+    """RR planar arm in the vertical plane (paper Table I; experiments.md).
+
+    ``q1`` is measured from the horizontal, ``q2`` relative to link 1, gravity acts
+    along ``-y``; ``I_i`` is about the centre of mass.  Every parameter is an array
+    leaf, so one code path vmaps over perturbed arms and differentiates with respect
+    to parameters.
+    """
+
+    m1: Float[Array, ""] = eqx.field(default=7.8, converter=jnp.asarray)
+    m2: Float[Array, ""] = eqx.field(default=4.5, converter=jnp.asarray)
+    l1: Float[Array, ""] = eqx.field(default=0.3, converter=jnp.asarray)
+    l2: Float[Array, ""] = eqx.field(default=0.15, converter=jnp.asarray)
+    lc1: Float[Array, ""] = eqx.field(default=0.1554, converter=jnp.asarray)
+    lc2: Float[Array, ""] = eqx.field(default=0.0341, converter=jnp.asarray)
+    I1: Float[Array, ""] = eqx.field(default=0.176, converter=jnp.asarray)
+    I2: Float[Array, ""] = eqx.field(default=0.0411, converter=jnp.asarray)
+    gravity: Float[Array, ""] = eqx.field(default=9.8, converter=jnp.asarray)
+
+    def _terms(self, q, qdot):
+        # Scalar closed forms (M11, M12, M22, n1, n2): the hot path builds no 2x2
+        # arrays, which under vmap would be materialised and transposed by XLA.
+        c2, s2 = jnp.cos(q[1]), jnp.sin(q[1])
+        a = self.m2 * self.l1 * self.lc2
+        m22 = self.I2 + self.m2 * self.lc2**2
+        m12 = m22 + a * c2
+        m11 = self.I1 + self.m1 * self.lc1**2 + m22 + self.m2 * self.l1**2 + 2 * a * c2
+        h = -a * s2
+        g1, g2 = self._gravity(q)
+        n1 = h * (2 * qdot[0] + qdot[1]) * qdot[1] + g1
+        n2 = -h * qdot[0] ** 2 + g2
+        return m11, m12, m22, n1, n2
+
+    def _gravity(self, q):
+        g2 = self.m2 * self.lc2 * self.gravity * jnp.cos(q[0] + q[1])
+        g1 = (self.m1 * self.lc1 + self.m2 * self.l1) * self.gravity * jnp.cos(q[0]) + g2
+        return g1, g2
+
+    def M(self, q):
+        m11, m12, m22, _, _ = self._terms(q, jnp.zeros_like(q))
+        m22 = jnp.broadcast_to(m22, m12.shape)
+        return jnp.stack([jnp.stack([m11, m12]), jnp.stack([m12, m22])])
+
+    def C(self, q, qdot) -> Float[Array, "joint joint"]:
+        """Coriolis matrix with ``Mdot - 2C`` skew-symmetric."""
+        h = -self.m2 * self.l1 * self.lc2 * jnp.sin(q[1])
+        return jnp.stack(
+            [
+                jnp.stack([h * qdot[1], h * (qdot[0] + qdot[1])]),
+                jnp.stack([-h * qdot[0], jnp.zeros_like(h)]),
+            ]
+        )
+
+    def g(self, q):
+        return jnp.stack(self._gravity(q))
+
+    def n(self, q, qdot):
+        return jnp.stack(self._terms(q, qdot)[3:])
+
+    def inverse_dynamics(self, q, qdot, qdd):
+        m11, m12, m22, n1, n2 = self._terms(q, qdot)
+        return jnp.stack([m11 * qdd[0] + m12 * qdd[1] + n1, m12 * qdd[0] + m22 * qdd[1] + n2])
+
+    def forward_dynamics(self, q, qdot, tau):
+        m11, m12, m22, n1, n2 = self._terms(q, qdot)
+        b1, b2 = tau[0] - n1, tau[1] - n2
+        det = m11 * m22 - m12**2
+        return jnp.stack([m22 * b1 - m12 * b2, m11 * b2 - m12 * b1]) / det
+
+    def kinetic_energy(self, q, qdot) -> Float[Array, ""]:
+        return 0.5 * qdot @ matvec(self.M(q), qdot)
+
+    def potential_energy(self, q) -> Float[Array, ""]:
+        y1 = self.lc1 * jnp.sin(q[0])
+        y2 = self.l1 * jnp.sin(q[0]) + self.lc2 * jnp.sin(q[0] + q[1])
+        return self.gravity * (self.m1 * y1 + self.m2 * y2)
+
+    def scaled(self, **factors: Float[Array, ""]) -> "RRArm":
+        """This arm with parameters multiplied by factors, e.g. ``scaled(m1=1.1)``."""
+        unknown = set(factors) - set(_FACTOR_NAMES)
+        if unknown:
+            raise ValueError(
+                f"unknown parameter factor(s) {sorted(unknown)}; "
+                f"allowed: {list(_FACTOR_NAMES)} (gravity is never perturbed)"
+            )
+        values = {k: getattr(self, k) * jnp.asarray(v) for k, v in factors.items()}
+        return eqx.tree_at(
+            lambda a: [getattr(a, k) for k in values], self, list(values.values())
+        )
+
+
+def nominal_model(
+    arm: RRArm, *, mass_factor: float = 1.1, length_factor: float = 0.95
+) -> RRArm:
+    """The default perturbed nominal model of experiment 1 (experiments.md): masses and
+    inertias times 1.1, lengths and centre-of-mass distances times 0.95."""
+    m, ell = mass_factor, length_factor
+    return arm.scaled(m1=m, m2=m, I1=m, I2=m, l1=ell, l2=ell, lc1=ell, lc2=ell)
+
+
+def random_perturbation(key: PRNGKeyArray, arm: RRArm, delta=0.2) -> RRArm:
+    """``arm`` with each of its 8 parameters (masses, inertias, lengths, centre-of-mass
+    distances) multiplied by an independent ``U[1 - delta, 1 + delta]`` factor."""
+    factors = jax.random.uniform(
+        key, (len(_FACTOR_NAMES),), minval=1.0 - delta, maxval=1.0 + delta
+    )
+    return arm.scaled(**dict(zip(_FACTOR_NAMES, factors)))

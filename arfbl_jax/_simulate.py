@@ -1,0 +1,281 @@
+"""The closed loop (plant + controller + reference) and its simulation with diffrax."""
+
+import math
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from ._controllers import AbstractController, safe_norm
+from ._dynamics import AbstractModel, dot, matvec
+from ._references import SinusoidReference
+
+
+class RK4(diffrax.AbstractERK):
+    """The classical 4th-order Runge--Kutta method, for constant steps only (it has
+    no embedded error estimate)."""
+
+    tableau = diffrax.ButcherTableau(
+        c=np.array([0.5, 0.5, 1.0]),
+        b_sol=np.array([1 / 6, 1 / 3, 1 / 3, 1 / 6]),
+        b_error=np.zeros(4),
+        a_lower=(np.array([0.5]), np.array([0.0, 0.5]), np.array([0.0, 0.0, 1.0])),
+    )
+    interpolation_cls = diffrax.ThirdOrderHermitePolynomialInterpolation.from_k
+
+    def order(self, terms):
+        return 4
+
+
+class Observation(eqx.Module):
+    """What is recorded of the closed loop at one instant (or, stacked, over time)."""
+
+    q: Float[Array, "*time joint"]
+    q_des: Float[Array, "*time joint"]
+    e: Float[Array, "*time joint"]
+    edot: Float[Array, "*time joint"]
+    tau: Float[Array, "*time joint"]
+    rho: Float[Array, "*time"]
+    z_norm: Float[Array, "*time"]
+    V_dot: Float[Array, "*time"]
+
+
+State = tuple[Array, Array, Array]  # (q, qdot, rho)
+
+
+def closed_loop(
+    t, y: State, plant: AbstractModel, controller: AbstractController,
+    reference: SinusoidReference, Q: Float[Array, "2*joint 2*joint"],
+) -> tuple[State, Observation]:
+    """Vector field of the closed loop, and what is observed at ``(t, y)``.
+
+    ``V_dot = 2 xi^T Q xidot`` uses the plant's actual acceleration (experiments.md).
+    """
+    q, qdot, rho_state = y
+    q_des, qdot_des, qdd_des = reference(t)
+    e, edot = q_des - q, qdot_des - qdot
+    n = e.shape[0]
+    Q11, Q12, Q21, Q22 = Q[:n, :n], Q[:n, n:], Q[n:, :n], Q[n:, n:]
+    # xi = [e; edot] is kept in its two halves: no concatenation in the hot path.
+    z = matvec(Q21, e) + matvec(Q22, edot)  # z = D^T Q xi
+    z_norm = safe_norm(z)
+    rho = controller.rho(rho_state, jnp.sqrt(dot(e, e) + dot(edot, edot)))
+    w = controller.w(rho, z, z_norm)
+    gains = controller.gains
+    u = qdd_des + gains.kp * e + gains.kd * edot + w
+    tau = controller.model.inverse_dynamics(q, qdot, u)
+    qdd = plant.forward_dynamics(q, qdot, tau)
+    r = qdd_des - qdd  # xidot = [edot; r]
+    V_dot = 2 * (dot(e, matvec(Q11, edot) + matvec(Q12, r)) + dot(edot, matvec(Q21, edot) + matvec(Q22, r)))
+    rho_dot = controller.rho_dot(V_dot, z_norm)
+    obs = Observation(q, q_des, e, edot, tau, rho, z_norm, V_dot)
+    return (qdot, qdd, rho_dot), obs
+
+
+class Metrics(eqx.Module):
+    """Per-trajectory metrics of experiments.md, on the 1 ms sample grid."""
+
+    ss_rms: Float[Array, ""]  # sqrt(mean ||e||^2 over t >= T/2, both ends included)
+    max_e: Float[Array, ""]  # max ||e||
+    peak_tau: Float[Array, " joint"]  # max |tau_i|
+    tv_per_s: Float[Array, ""]  # sum_k sum_i |tau_i(t_k+1) - tau_i(t_k)| / T
+    final_rho: Float[Array, ""]
+
+
+class _Accumulator(eqx.Module):
+    sum_e2_ss: Array
+    max_e: Array
+    peak_tau: Array
+    tv: Array
+    prev_tau: Array
+
+    @classmethod
+    def start(cls, tau0) -> "_Accumulator":
+        zero = jnp.zeros_like(tau0[0])
+        return cls(zero, zero, jnp.zeros_like(tau0), zero, tau0)
+
+    def update(self, e, tau, k, k_ss) -> "_Accumulator":
+        """Take in sample ``k`` (error ``e``, torque ``tau``)."""
+        e2 = dot(e, e)
+        return _Accumulator(
+            self.sum_e2_ss + jnp.where(k >= k_ss, e2, 0.0),
+            jnp.maximum(self.max_e, jnp.sqrt(e2)),
+            jnp.maximum(self.peak_tau, jnp.abs(tau)),
+            self.tv + jnp.where(k > 0, jnp.sum(jnp.abs(tau - self.prev_tau)), 0.0),
+            tau,
+        )
+
+    def finish(self, n_ss, t1, final_rho) -> Metrics:
+        return Metrics(
+            jnp.sqrt(self.sum_e2_ss / n_ss), self.max_e, self.peak_tau, self.tv / t1,
+            final_rho,
+        )
+
+
+class Solution(eqx.Module):
+    """A simulated run: time series on the save grid, metrics on the sample grid.
+
+    ``status`` is 0 for a good run, 1 if the state became non-finite, 2 if the adaptive
+    solver failed (e.g. hit ``max_steps``).
+    """
+
+    ts: Float[Array, " time"]
+    obs: Observation
+    metrics: Metrics
+    status: Int[Array, ""]
+
+
+class Integrator(eqx.Module):
+    """How the closed loop is integrated.
+
+    Fixed step (default): ``solver`` (a diffrax explicit RK; default classical RK4)
+    with step ``dt``.  Adaptive: ``adaptive=True`` uses ``solver`` (default
+    ``Tsit5``) under a PID controller with ``rtol``/``atol``.  Metrics are taken on
+    the grid ``sample_dt`` (1 ms, experiments.md); the time series on ``save_dt``.
+    The hard switching law stalls adaptive solvers (it is a sliding mode): use a fixed
+    step or the smoothed law with them.
+    """
+
+    dt: float = eqx.field(default=1e-3, static=True)
+    sample_dt: float = eqx.field(default=1e-3, static=True)
+    save_dt: float = eqx.field(default=1e-2, static=True)
+    adaptive: bool = eqx.field(default=False, static=True)
+    solver: diffrax.AbstractSolver | None = eqx.field(default=None, static=True)
+    rtol: float = eqx.field(default=1e-8, static=True)
+    atol: float = eqx.field(default=1e-10, static=True)
+    max_steps: int = eqx.field(default=1_000_000, static=True)
+
+    def __check_init__(self):
+        for name in ("dt", "sample_dt", "save_dt", "rtol", "atol"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        _ratio("sample_dt", self.sample_dt, "dt", self.dt)
+        _ratio("save_dt", self.save_dt, "sample_dt", self.sample_dt)
+
+
+def _ratio(name_a, a, name_b, b) -> int:
+    r = a / b
+    if abs(r - round(r)) > 1e-9 * r or round(r) < 1:
+        raise ValueError(f"{name_a} = {a} must be a whole multiple of {name_b} = {b}")
+    return round(r)
+
+
+def simulate(
+    plant: AbstractModel,
+    controller: AbstractController,
+    reference: SinusoidReference,
+    *,
+    e0: Float[Array, "*joint"] | float = 0.0,
+    t1: float = 10.0,
+    integrator: Integrator = Integrator(),
+) -> Solution:
+    """Simulate the closed loop from ``q(0) = q^d(0) + e0``, ``qdot(0) = qdot^d(0)``,
+    ``rho(0) = 0`` over ``[0, t1]``.
+
+    Pure and jittable; ``jax.vmap`` over plants, controllers, references or ``e0``
+    batches it.  ``t1`` and ``integrator`` fix array shapes and are static.
+    """
+    n_samples = _ratio("t1", t1, "sample_dt", integrator.sample_dt)
+    per_save = _ratio("save_dt", integrator.save_dt, "sample_dt", integrator.sample_dt)
+    _ratio("t1", t1, "save_dt", integrator.save_dt)
+    k_ss = math.ceil(n_samples / 2 - 1e-9)  # samples with t >= T/2
+    n_ss = n_samples - k_ss + 1
+
+    q_des0, qdot_des0, _ = reference(jnp.asarray(0.0))
+    y0 = (q_des0 + e0, qdot_des0, jnp.zeros(()))
+    Q = controller.gains.Q()
+    args = (plant, controller, reference, Q)
+
+    def observe(t, y):
+        return closed_loop(t, y, *args)[1]
+
+    if integrator.adaptive:
+        term = diffrax.ODETerm(lambda t, y, a: closed_loop(t, y, *a)[0])
+        obs, acc, y1, status = _adaptive(term, observe, y0, args, n_samples, k_ss, integrator)
+    else:
+        obs, acc, y1, status = _fixed(observe, y0, args, n_samples, per_save, k_ss, integrator)
+    ts = jnp.arange(n_samples // per_save + 1) * integrator.save_dt
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in y1]))
+    status = jnp.where(finite, status, 1)
+    return Solution(ts, obs, acc.finish(n_ss, t1, obs.rho[-1]), status)
+
+
+def _fixed(observe, y0, args, n_samples, per_save, k_ss, integ):
+    solver = integ.solver or RK4()
+    substeps = _ratio("sample_dt", integ.sample_dt, "dt", integ.dt)
+
+    # The metrics need e and tau at every sample (t, y), which the first stage of the
+    # step from (t, y) computes anyway.  To get them without a fifth vector-field
+    # evaluation per RK4 step, they are appended to the state as the derivative of a
+    # quadrature (its running integral, never read): the first stage increment of
+    # the solver, divided by dt, is then (e, tau).  The full observation is only
+    # evaluated on the save grid.
+    def field(t, ys, a):
+        dy, obs = closed_loop(t, ys[0], *a)
+        return dy, (obs.e, obs.tau)
+
+    term = diffrax.ODETerm(field)
+
+    def sample(carry, _):
+        k, y, acc = carry
+        t = k * integ.sample_dt
+        quad0 = (jnp.zeros_like(y[0]), jnp.zeros_like(y[0]))
+        (y, _), _, dense, _, _ = solver.step(
+            term, t, t + integ.dt, (y, quad0), args, None, made_jump=False
+        )
+        e, tau = jax.tree.map(lambda s: s[0] / integ.dt, dense["k"][1])
+        for j in range(1, substeps):
+            ta = t + j * integ.dt
+            (y, _), *_ = solver.step(
+                term, ta, ta + integ.dt, (y, quad0), args, None, made_jump=False
+            )
+        return (k + 1, y, acc.update(e, tau, k, k_ss)), None
+
+    def block(carry, _):
+        k, y, _ = carry
+        obs = observe(k * integ.sample_dt, y)
+        carry, _ = jax.lax.scan(sample, carry, length=per_save)
+        return carry, obs
+
+    obs0 = observe(0.0, y0)
+    (k, y1, acc), saved = jax.lax.scan(
+        block, (jnp.asarray(0), y0, _Accumulator.start(obs0.tau)),
+        length=n_samples // per_save,
+    )
+    last = observe(k * integ.sample_dt, y1)
+    acc = acc.update(last.e, last.tau, k, k_ss)
+    return _stack_last(saved, last), acc, y1, jnp.asarray(0)
+
+
+def _stack_last(saved, last):
+    return jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), saved, last)
+
+
+def _adaptive(term, observe, y0, args, n_samples, k_ss, integ):
+    ts = jnp.arange(n_samples + 1) * integ.sample_dt
+    sol = diffrax.diffeqsolve(
+        term, integ.solver or diffrax.Tsit5(), 0.0, ts[-1], integ.dt, y0, args,
+        saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=diffrax.PIDController(
+            rtol=integ.rtol, atol=integ.atol, dtmin=None
+        ),
+        max_steps=integ.max_steps, throw=False,
+    )
+    obs = jax.vmap(observe)(ts, sol.ys)
+
+    def accumulate(acc, k_obs):
+        k, e, tau = k_obs
+        return acc.update(e, tau, k, k_ss), None
+
+    acc, _ = jax.lax.scan(
+        accumulate, _Accumulator.start(obs.tau[0]),
+        (jnp.arange(n_samples + 1), obs.e, obs.tau),
+    )
+    per_save = _ratio("save_dt", integ.save_dt, "sample_dt", integ.sample_dt)
+    saved = jax.tree.map(lambda x: x[::per_save], obs)
+    y1 = jax.tree.map(lambda x: x[-1], sol.ys)
+    status = jnp.where(sol.result == diffrax.RESULTS.successful, 0, 2)
+    return saved, acc, y1, status

@@ -1,0 +1,152 @@
+"""An independent reference for the paper's hard ARFBL law: NumPy dynamics written
+from experiments.md and SciPy ``solve_ivp`` integrating the closed loop as the switched
+system it is (rho frozen / growing / sliding on V_dot = -eps1), with switching times
+found by events.  Nothing here reuses the package's vector field."""
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+FROZEN, GROWING, SLIDING = "frozen", "growing", "sliding"
+
+
+def _arm_terms(p, q, v):
+    c2, s2 = np.cos(q[1]), np.sin(q[1])
+    M11 = p["I1"] + p["m1"] * p["lc1"] ** 2 + p["I2"] + p["m2"] * (
+        p["l1"] ** 2 + p["lc2"] ** 2 + 2 * p["l1"] * p["lc2"] * c2
+    )
+    M12 = p["I2"] + p["m2"] * (p["lc2"] ** 2 + p["l1"] * p["lc2"] * c2)
+    M22 = p["I2"] + p["m2"] * p["lc2"] ** 2
+    h = -p["m2"] * p["l1"] * p["lc2"] * s2
+    C = np.array([[h * v[1], h * (v[0] + v[1])], [-h * v[0], 0.0]])
+    g2 = p["m2"] * p["lc2"] * p["g"] * np.cos(q[0] + q[1])
+    g1 = (p["m1"] * p["lc1"] + p["m2"] * p["l1"]) * p["g"] * np.cos(q[0]) + g2
+    return np.array([[M11, M12], [M12, M22]]), C @ v + np.array([g1, g2])
+
+
+class HardARFBL:
+    def __init__(self, plant, model, omega, A, kp, kd, Q, k_rho, eps, eps1):
+        self.plant, self.model = plant, model
+        self.omega, self.A = np.asarray(omega), A
+        self.kp, self.kd, self.Q = kp, kd, np.asarray(Q)
+        self.k_rho, self.eps, self.eps1 = k_rho, eps, eps1
+
+    def ref(self, t):
+        w, A = self.omega, self.A
+        s, c = np.sin(w * t), np.cos(w * t)
+        return A * s.sum(1), A * (w * c).sum(1), -A * (w**2 * s).sum(1)
+
+    def loop(self, t, x, rho):
+        """(xdot, ||z||, V_dot) with the robust term of size rho."""
+        q, v = x[:2], x[2:]
+        qd, vd, ad = self.ref(t)
+        e, ed = qd - q, vd - v
+        xi = np.concatenate([e, ed])
+        z = self.Q[2:] @ xi
+        zn = np.linalg.norm(z)
+        w = rho * z / max(zn, self.eps)
+        Mh, nh = _arm_terms(self.model, q, v)
+        tau = Mh @ (ad + self.kp * e + self.kd * ed + w) + nh
+        M, n = _arm_terms(self.plant, q, v)
+        qdd = np.linalg.solve(M, tau - n)
+        vdot = 2 * xi @ self.Q @ np.concatenate([ed, ad - qdd])
+        return np.concatenate([v, qdd]), zn, vdot
+
+    def rho_star(self, t, x):
+        """The rho at which V_dot = -eps1 (V_dot is affine in rho)."""
+        a = self.loop(t, x, 0.0)[2]
+        b = self.loop(t, x, 1.0)[2] - a
+        return (-self.eps1 - a) / b
+
+    def rho_star_rate(self, t, x, h=1e-6):
+        f = self.loop(t, x, self.rho_star(t, x))[0]
+        return (self.rho_star(t + h, x + h * f) - self.rho_star(t - h, x - h * f)) / (2 * h)
+
+    def _mode_at(self, t, x, rho):
+        _, zn, vdot = self.loop(t, x, rho)
+        if zn < self.eps * (1 - 1e-9) or vdot + self.eps1 < -1e-7:
+            return FROZEN
+        if vdot + self.eps1 > 1e-7:  # rho below rho*: it must catch up
+            return GROWING
+        rate = self.rho_star_rate(t, x)  # on the surface V_dot = -eps1
+        if rate <= 0:
+            return FROZEN
+        return SLIDING if rate < self.k_rho else GROWING
+
+    def simulate(self, x0, t1, ts, rtol=1e-10, atol=1e-12, max_segments=100_000):
+        """Piecewise integration; returns (states at ts, rho at ts, number of segments)."""
+        t, x, rho, mode = 0.0, np.asarray(x0, float), 0.0, None
+        out_x, out_rho = np.full((len(ts), 4), np.nan), np.full(len(ts), np.nan)
+        segments = 0
+        while t < t1 - 1e-12:
+            mode = self._mode_at(t, x, rho) if mode is None else mode
+            segments += 1
+            if segments > max_segments:
+                raise RuntimeError("too many switches")
+            rho_of = self._rho_of(mode, rho)
+            events = self._events(mode, rho_of)
+
+            def rhs(t, y, rho_of=rho_of, mode=mode):
+                r = rho_of(t, y[:4], y[4])
+                dx = self.loop(t, y[:4], r)[0]
+                return np.concatenate([dx, [self.k_rho if mode == GROWING else 0.0]])
+
+            mask = ts >= t - 1e-12
+            sol = solve_ivp(
+                rhs, (t, t1), np.concatenate([x, [rho]]), method="DOP853", rtol=rtol,
+                atol=atol, events=events, t_eval=ts[mask], dense_output=False,
+            )
+            sol_t, sol_y = np.asarray(sol.t), np.asarray(sol.y).reshape(5, -1)
+            idx = np.nonzero(mask)[0][: sol_t.size]
+            out_x[idx] = sol_y[:4].T
+            out_rho[idx] = [rho_of(tt, yy[:4], yy[4]) for tt, yy in zip(sol_t, sol_y.T)]
+            if sol.status == 1:  # an event: the segment ends at the event
+                fired = [i for i, te in enumerate(sol.t_events) if te.size]
+                t, y = sol.t_events[fired[0]][0], sol.y_events[fired[0]][0]
+            else:
+                t, y = sol_t[-1], sol_y[:, -1]
+            x, rho = y[:4], rho_of(t, y[:4], y[4])
+            if sol.status == 1:  # decide the next mode just after the event
+                mode = self._next_mode(mode, fired, t, x, rho)
+                # step a hair past the switching surface so the same event does not refire
+                t_next = min(t + 1e-9, t1)
+                dx = self.loop(t, x, rho)[0]
+                x = x + (t_next - t) * dx
+                rho = rho + (t_next - t) * (self.k_rho if mode == GROWING else 0.0)
+                t = t_next
+        return out_x, out_rho, segments
+
+    def _rho_of(self, mode, rho):
+        if mode == SLIDING:
+            return lambda t, x, r: self.rho_star(t, x)
+        return lambda t, x, r: r
+
+    def _events(self, mode, rho_of):
+        def z_event(t, y):
+            return self.loop(t, y[:4], rho_of(t, y[:4], y[4]))[1] - self.eps
+
+        def vdot_event(t, y):
+            return self.loop(t, y[:4], y[4])[2] + self.eps1
+
+        def rate_event(t, y):
+            return self.rho_star_rate(t, y[:4])
+
+        def rate_fast_event(t, y):
+            return self.rho_star_rate(t, y[:4]) - self.k_rho
+
+        for f in (z_event, vdot_event, rate_event, rate_fast_event):
+            f.terminal = True
+        if mode == FROZEN:
+            z_event.direction, vdot_event.direction = 1, 1
+            return [z_event, vdot_event]
+        if mode == GROWING:
+            z_event.direction, vdot_event.direction = -1, -1
+            return [z_event, vdot_event]
+        z_event.direction, rate_event.direction, rate_fast_event.direction = -1, -1, 1
+        return [z_event, rate_event, rate_fast_event]
+
+    def _next_mode(self, mode, fired, t, x, rho):
+        if mode == SLIDING and 2 in fired:
+            return GROWING
+        if mode in (GROWING, SLIDING) and 0 in fired:
+            return FROZEN
+        return self._mode_at(t, x, rho)

@@ -1,0 +1,109 @@
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import assert_tree_allclose
+
+import arfbl_jax as aj
+
+# Temperature 0.1 is resolved by the 1 ms RK4 step; far sharper and the discrete
+# map chatters, its derivative is then meaningless (see docs/notation.md).
+SMOOTH = aj.Switching("smooth", 0.1)
+
+
+def test_fbl_with_exact_model_tracks(plant, reference, gains):
+    sol = jax.jit(aj.simulate)(plant, aj.FBL(plant, gains), reference)
+    assert int(sol.status) == 0
+    assert float(sol.metrics.max_e) < 1e-6
+    assert np.max(np.linalg.norm(sol.obs.e, axis=-1)) < 1e-6
+    assert np.ptp(np.asarray(sol.obs.q_des)) > 0.5  # a real trajectory was tracked
+
+
+def test_metrics_match_definitions(plant, model, reference, gains):
+    """The streamed metrics against the definitions of experiments.md applied to the
+    full 1 ms record."""
+    integ = aj.Integrator(save_dt=1e-3)
+    ctrl = aj.ARFBL(model, gains)
+    sol = jax.jit(lambda c: aj.simulate(plant, c, reference, t1=2.0, integrator=integ))(ctrl)
+    t = np.asarray(sol.ts)
+    assert t.shape == (2001,) and t[-1] == pytest.approx(2.0)
+    e = np.linalg.norm(np.asarray(sol.obs.e), axis=-1)
+    tau = np.asarray(sol.obs.tau)
+    m = sol.metrics
+    assert float(m.ss_rms) == pytest.approx(np.sqrt(np.mean(e[t >= 1.0 - 1e-12] ** 2)), rel=1e-12)
+    assert np.sum(t >= 1.0 - 1e-12) == 1001
+    assert float(m.max_e) == pytest.approx(e.max(), rel=1e-12)
+    np.testing.assert_allclose(m.peak_tau, np.abs(tau).max(0), rtol=1e-12)
+    assert float(m.tv_per_s) == pytest.approx(np.abs(np.diff(tau, axis=0)).sum() / 2.0, rel=1e-10)
+    assert float(m.final_rho) == float(sol.obs.rho[-1]) > 0
+    # The streamed (e, tau) come from the solver's first stage: check them against a
+    # direct evaluation of the closed loop on the saved states.
+    Q = gains.Q()
+    qdot = jax.vmap(reference)(sol.ts)[1] - sol.obs.edot
+    direct = jax.vmap(lambda t, q, v, r: aj.closed_loop(t, (q, v, r), plant, ctrl, reference, Q)[1])(
+        sol.ts, sol.obs.q, qdot, sol.obs.rho
+    )
+    np.testing.assert_allclose(direct.tau, sol.obs.tau, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(direct.V_dot, sol.obs.V_dot, rtol=1e-9, atol=1e-9)
+
+
+def test_vmap_equals_loop(plant, model, gains):
+    refs = jax.vmap(aj.SinusoidReference.random)(jax.random.split(jax.random.key(7), 3))
+    k_rho = jnp.array([500.0, 1000.0, 2000.0])
+    run = lambda r, k: aj.simulate(plant, aj.ARFBL(model, gains, k_rho=k), r, t1=1.0)
+    batched = jax.jit(jax.vmap(run))(refs, k_rho)
+    single = jax.jit(run)
+    for i in range(3):
+        one = single(jax.tree.map(lambda x: x[i], refs), k_rho[i])
+        assert_tree_allclose(jax.tree.map(lambda x: x[i], batched), one, rtol=1e-12, atol=1e-12)
+
+
+def test_no_recompilation_when_values_change(plant, model, reference, gains):
+    @eqx.filter_jit
+    @eqx.debug.assert_max_traces(max_traces=1)
+    def run(ctrl, ref, e0):
+        return aj.simulate(plant, ctrl, ref, e0=e0, t1=0.1).metrics.ss_rms
+
+    for k_rho, eps, eps1, temp, kp, seed, e0 in [
+        (1000.0, 0.5, 0.0, 1e-2, 100.0, 0, 0.0),
+        (300.0, 0.2, 0.1, 3e-3, 50.0, 1, 0.05),
+    ]:
+        ctrl = aj.ARFBL(
+            model, aj.Gains.default(kp=kp), k_rho=k_rho, eps=eps, eps1=eps1,
+            switching=aj.Switching("smooth", temp),
+        )
+        run(ctrl, aj.SinusoidReference.random(jax.random.key(seed)), jnp.asarray(e0))
+
+
+def test_gradient_matches_finite_differences(plant, model, reference, gains):
+    def cost(params):
+        k_rho, eps = params
+        ctrl = aj.ARFBL(model, gains, k_rho=k_rho, eps=eps, switching=SMOOTH)
+        sol = aj.simulate(plant, ctrl, reference, e0=0.05, t1=2.0)
+        return jnp.mean(jnp.sum(sol.obs.e**2, -1))
+
+    x = jnp.array([1000.0, 0.5])
+    grad = jax.jit(jax.grad(cost))(x)
+    f = jax.jit(cost)
+    for i, h in enumerate([1.0, 5e-4]):
+        dx = jnp.zeros(2).at[i].set(h)
+        fd = (f(x + dx) - f(x - dx)) / (2 * h)
+        assert abs(float(fd)) > 0
+        assert float(grad[i]) == pytest.approx(float(fd), rel=1e-3)
+
+
+def test_adaptive_agrees_with_fixed_step_on_smooth_law(plant, model, reference, gains):
+    ctrl = aj.ARFBL(model, gains, switching=SMOOTH)
+    fixed = aj.simulate(plant, ctrl, reference, t1=2.0)
+    adaptive = aj.simulate(plant, ctrl, reference, t1=2.0, integrator=aj.Integrator(adaptive=True))
+    assert int(adaptive.status) == 0
+    np.testing.assert_allclose(adaptive.obs.q, fixed.obs.q, atol=1e-6)
+    np.testing.assert_allclose(adaptive.obs.rho, fixed.obs.rho, rtol=1e-3, atol=1e-3)
+
+
+def test_integrator_rejects_incommensurate_grids():
+    with pytest.raises(ValueError, match="save_dt"):
+        aj.Integrator(save_dt=1.5e-3)
+    with pytest.raises(ValueError, match="dt"):
+        aj.Integrator(dt=-1e-3)
