@@ -87,7 +87,7 @@ class Metrics(eqx.Module):
 
 class _Accumulator(eqx.Module):
     sum_e2_ss: Array
-    max_e: Array
+    max_e2: Array
     peak_tau: Array
     tv: Array
     prev_tau: Array
@@ -102,7 +102,7 @@ class _Accumulator(eqx.Module):
         e2 = dot(e, e)
         return _Accumulator(
             self.sum_e2_ss + jnp.where(k >= k_ss, e2, 0.0),
-            jnp.maximum(self.max_e, jnp.sqrt(e2)),
+            jnp.maximum(self.max_e2, e2),
             jnp.maximum(self.peak_tau, jnp.abs(tau)),
             self.tv + jnp.where(k > 0, jnp.sum(jnp.abs(tau - self.prev_tau)), 0.0),
             tau,
@@ -110,7 +110,7 @@ class _Accumulator(eqx.Module):
 
     def finish(self, n_ss, t1, final_rho) -> Metrics:
         return Metrics(
-            jnp.sqrt(self.sum_e2_ss / n_ss), self.max_e, self.peak_tau, self.tv / t1,
+            jnp.sqrt(self.sum_e2_ss / n_ss), jnp.sqrt(self.max_e2), self.peak_tau, self.tv / t1,
             final_rho,
         )
 
@@ -131,8 +131,8 @@ class Solution(eqx.Module):
 class Integrator(eqx.Module):
     """How the closed loop is integrated.
 
-    Fixed step (default): ``solver`` (a diffrax explicit RK; default classical RK4)
-    with step ``dt``.  Adaptive: ``adaptive=True`` uses ``solver`` (default
+    Fixed step (default): the explicit Runge--Kutta tableau of ``solver`` (a diffrax
+    ``AbstractERK``; default classical RK4) with step ``dt``.  Adaptive: ``adaptive=True`` uses ``solver`` (default
     ``Tsit5``) under a PID controller with ``rtol``/``atol``.  Metrics are taken on
     the grid ``sample_dt`` (1 ms, experiments.md); the time series on ``save_dt``.
     The hard switching law stalls adaptive solvers (it is a sliding mode): use a fixed
@@ -154,6 +154,11 @@ class Integrator(eqx.Module):
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         _ratio("sample_dt", self.sample_dt, "dt", self.dt)
         _ratio("save_dt", self.save_dt, "sample_dt", self.sample_dt)
+        if not self.adaptive and not isinstance(self.solver, diffrax.AbstractERK | None):
+            raise ValueError(
+                f"solver: a fixed step needs an explicit Runge-Kutta solver "
+                f"(diffrax.AbstractERK), got {type(self.solver).__name__}"
+            )
 
 
 def _ratio(name_a, a, name_b, b) -> int:
@@ -203,47 +208,47 @@ def simulate(
     return Solution(ts, obs, acc.finish(n_ss, t1, obs.rho[-1]), status)
 
 
+def _erk_step(tableau, field, t, y, f0, dt):
+    """One step of the explicit Runge--Kutta method of a diffrax ``ButcherTableau``,
+    stages unrolled, given the first stage ``f0 = field(t, y)``."""
+
+    def combine(weights, ks):
+        return jax.tree.map(
+            lambda y0, *k: y0 + dt * sum(w * kk for w, kk in zip(weights, k) if w != 0), y, *ks
+        )
+
+    ks = [f0]
+    for c, a_row in zip(tableau.c, tableau.a_lower):
+        ks.append(field(t + c * dt, combine(a_row, ks)))
+    return combine(tableau.b_sol, ks)
+
+
 def _fixed(observe, y0, args, n_samples, per_save, k_ss, integ):
-    solver = integ.solver or RK4()
+    tableau = (integ.solver or RK4()).tableau
     substeps = _ratio("sample_dt", integ.sample_dt, "dt", integ.dt)
+    field = lambda t, y: closed_loop(t, y, *args)[0]
 
-    # The metrics need e and tau at every sample (t, y), which the first stage of the
-    # step from (t, y) computes anyway.  To get them without a fifth vector-field
-    # evaluation per RK4 step, they are appended to the state as the derivative of a
-    # quadrature (its running integral, never read): the first stage increment of
-    # the solver, divided by dt, is then (e, tau).  The full observation is only
-    # evaluated on the save grid.
-    def field(t, ys, a):
-        dy, obs = closed_loop(t, ys[0], *a)
-        return dy, (obs.e, obs.tau)
-
-    term = diffrax.ODETerm(field)
-
-    def sample(carry, _):
+    def sample(carry):
+        # The observation at (t, y) is the first stage of the step from (t, y): one
+        # evaluation serves both (a diffrax solver.step would evaluate it again, and
+        # its stage loop materialises a stage buffer that costs 1.4x at B = 4096).
         k, y, acc = carry
         t = k * integ.sample_dt
-        quad0 = (jnp.zeros_like(y[0]), jnp.zeros_like(y[0]))
-        (y, _), _, dense, _, _ = solver.step(
-            term, t, t + integ.dt, (y, quad0), args, None, made_jump=False
-        )
-        e, tau = jax.tree.map(lambda s: s[0] / integ.dt, dense["k"][1])
+        f0, obs = closed_loop(t, y, *args)
+        y = _erk_step(tableau, field, t, y, f0, integ.dt)
         for j in range(1, substeps):
-            ta = t + j * integ.dt
-            (y, _), *_ = solver.step(
-                term, ta, ta + integ.dt, (y, quad0), args, None, made_jump=False
-            )
-        return (k + 1, y, acc.update(e, tau, k, k_ss)), None
+            tj = t + j * integ.dt
+            y = _erk_step(tableau, field, tj, y, field(tj, y), integ.dt)
+        return (k + 1, y, acc.update(obs.e, obs.tau, k, k_ss)), obs
 
     def block(carry, _):
-        k, y, _ = carry
-        obs = observe(k * integ.sample_dt, y)
-        carry, _ = jax.lax.scan(sample, carry, length=per_save)
+        carry, obs = sample(carry)
+        carry, _ = jax.lax.scan(lambda c, _: (sample(c)[0], None), carry, length=per_save - 1)
         return carry, obs
 
-    obs0 = observe(0.0, y0)
+    acc0 = _Accumulator.start(observe(0.0, y0).tau)
     (k, y1, acc), saved = jax.lax.scan(
-        block, (jnp.asarray(0), y0, _Accumulator.start(obs0.tau)),
-        length=n_samples // per_save,
+        block, (jnp.asarray(0), y0, acc0), length=n_samples // per_save
     )
     last = observe(k * integ.sample_dt, y1)
     acc = acc.update(last.e, last.tau, k, k_ss)

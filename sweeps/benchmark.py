@@ -1,0 +1,188 @@
+"""Throughput of the ARFBL experiment-1 closed loop (T = 10 s, dt = 1 ms, float64,
+classical RK4, the paper's hard switching law), against baselines of the same
+equations run in the same process:
+
+- ``jax_scan``: a bare ``jax.lax.scan`` RK4 over a hand-fused structure-of-arrays
+  vector field (no metrics, no outputs);
+- ``numpy_batched``: the same structure-of-arrays RK4 in NumPy over the batch;
+- ``scipy_loop``: SciPy ``solve_ivp`` (RK45, rtol 1e-6, atol 1e-9) per trajectory.
+
+Figures are simulated seconds per wall-clock second; compile time is excluded and
+reported separately.  The last line printed is one JSON object.
+
+    python sweeps/benchmark.py            # B = 1, 256, 4096
+    python sweeps/benchmark.py --quick    # B = 1, 64 (a smoke run)
+"""
+
+import argparse
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.integrate import solve_ivp
+
+import arfbl_jax as aj
+
+T1, DT = 10.0, 1e-3
+K_RHO, EPS, KP, KD = 1000.0, 0.5, 100.0, 20.0
+
+
+def _params(arm):
+    return {k: float(getattr(arm, k)) for k in ("m1", "m2", "l1", "lc1", "lc2", "I1", "I2", "gravity")}
+
+
+def soa_field(xp, t, y, plant, model, omega, A, Q):
+    """ARFBL closed loop (hard law) on a structure of arrays: every entry of ``y`` is a
+    batch vector; ``omega`` has shape (2, K, batch)."""
+    q1, q2, v1, v2, rho = y
+    s, c = xp.sin(omega * t), xp.cos(omega * t)
+    qd, vd, ad = A * s.sum(1), A * (omega * c).sum(1), -A * (omega**2 * s).sum(1)
+    e1, e2, ed1, ed2 = qd[0] - q1, qd[1] - q2, vd[0] - v1, vd[1] - v2
+    xi = (e1, e2, ed1, ed2)
+    z1 = sum(Q[2, j] * xi[j] for j in range(4))
+    z2 = sum(Q[3, j] * xi[j] for j in range(4))
+    zn = xp.sqrt(z1 * z1 + z2 * z2)
+    den = xp.maximum(zn, EPS)
+    u1 = ad[0] + KP * e1 + KD * ed1 + rho * z1 / den
+    u2 = ad[1] + KP * e2 + KD * ed2 + rho * z2 / den
+    c2, s2, c1, c12 = xp.cos(q2), xp.sin(q2), xp.cos(q1), xp.cos(q1 + q2)
+
+    def terms(p):
+        a = p["m2"] * p["l1"] * p["lc2"]
+        m22 = p["I2"] + p["m2"] * p["lc2"] ** 2
+        m12 = m22 + a * c2
+        m11 = p["I1"] + p["m1"] * p["lc1"] ** 2 + m22 + p["m2"] * p["l1"] ** 2 + 2 * a * c2
+        h = -a * s2
+        g2 = p["m2"] * p["lc2"] * p["gravity"] * c12
+        g1 = (p["m1"] * p["lc1"] + p["m2"] * p["l1"]) * p["gravity"] * c1 + g2
+        return m11, m12, m22, h * (2 * v1 + v2) * v2 + g1, -h * v1 * v1 + g2
+
+    a11, a12, a22, an1, an2 = terms(model)
+    tau1, tau2 = a11 * u1 + a12 * u2 + an1, a12 * u1 + a22 * u2 + an2
+    m11, m12, m22, n1, n2 = terms(plant)
+    b1, b2 = tau1 - n1, tau2 - n2
+    det = m11 * m22 - m12 * m12
+    qa1, qa2 = (m22 * b1 - m12 * b2) / det, (m11 * b2 - m12 * b1) / det
+    xid = (ed1, ed2, ad[0] - qa1, ad[1] - qa2)
+    vdot = 2 * sum(xi[i] * Q[i, j] * xid[j] for i in range(4) for j in range(4))
+    drho = K_RHO * xp.where((vdot >= 0) & (zn >= EPS), 1.0, 0.0)
+    return (v1, v2, qa1, qa2, drho)
+
+
+def rk4_step(f, t, y, dt):
+    add = lambda y, k, h: tuple(a + h * b for a, b in zip(y, k))
+    k1 = f(t, y)
+    k2 = f(t + dt / 2, add(y, k1, dt / 2))
+    k3 = f(t + dt / 2, add(y, k2, dt / 2))
+    k4 = f(t + dt, add(y, k3, dt))
+    return tuple(a + dt / 6 * (b + 2 * c + 2 * d + e) for a, b, c, d, e in zip(y, k1, k2, k3, k4))
+
+
+def _initial(omega, A=0.25):
+    """(q, qdot, rho) at t = 0 from omega of shape (2, K, B), with e0 = 0."""
+    B = omega.shape[-1]
+    v = A * omega.sum(1)
+    return (np.zeros(B), np.zeros(B), v[0], v[1], np.zeros(B))
+
+
+def _wall(fn, *args):
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    return out, time.perf_counter() - t0
+
+
+def _timed(fn, *args, repeat=1):
+    """(result, compile time, best run time): the first call compiles and runs."""
+    out, first = _wall(fn, *args)
+    best = min(_wall(fn, *args)[1] for _ in range(repeat))
+    return out, first - best, best
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--quick", action="store_true", help="small batches (smoke run)")
+    parser.add_argument("--repeat", type=int, default=2, help="timed runs per method (best kept)")
+    args = parser.parse_args()
+    batches = [1, 64] if args.quick else [1, 256, 4096]
+    plant, model = aj.RRArm(), aj.nominal_model(aj.RRArm())
+    gains = aj.Gains.default()
+    ctrl = aj.ARFBL(model, gains, k_rho=K_RHO, eps=EPS)
+    Q = np.asarray(gains.Q())
+    P, Ph = _params(plant), _params(model)
+    n_steps = round(T1 / DT)
+    print(f"device: {jax.devices()[0].device_kind}, {jax.device_count()} device(s); T = {T1} s, dt = {DT} s, float64")
+    print(f"{'B':>6} {'method':>14} {'compile [s]':>12} {'run [s]':>9} {'sim-s/s':>10}")
+    results = {}
+
+    sim = jax.jit(jax.vmap(lambda r: aj.simulate(plant, ctrl, r, t1=T1)))
+
+    def scan(omega, y0):
+        f = lambda t, y: soa_field(jnp, t, y, P, Ph, omega, 0.25, Q)
+
+        def step(carry, _):
+            k, y = carry
+            return (k + 1, rk4_step(f, k * DT, y, DT)), None
+
+        return jax.lax.scan(step, (0, y0), length=n_steps)[0][1]
+
+    scan = jax.jit(scan)
+    for B in batches:
+        refs = jax.vmap(aj.SinusoidReference.random)(jax.random.split(jax.random.key(1), B))
+        omega = np.moveaxis(np.asarray(refs.omega), 0, -1)
+        y0 = _initial(omega)
+        row = {}
+        # Interleaved repeats, best of each: this machine's timings vary by ~15%.
+        scan_args = (jnp.asarray(omega), tuple(map(jnp.asarray, y0)))
+        sol, c_sim, t_sim = _timed(sim, refs)
+        y_scan, c_scan, t_scan = _timed(scan, *scan_args)
+        for _ in range(args.repeat - 1):
+            t_sim = min(t_sim, _wall(sim, refs)[1])
+            t_scan = min(t_scan, _wall(scan, *scan_args)[1])
+        row["arfbl_jax"] = (c_sim, t_sim)
+        row["jax_scan"] = (c_scan, t_scan)
+        gap = float(np.max(np.abs(np.asarray(sol.obs.q[:, -1, 0]) - np.asarray(y_scan[0]))))
+        assert gap < 1e-9, f"package and bare scan disagree by {gap}"
+        if B <= 256 or not args.quick:
+            y = y0
+            t0 = time.perf_counter()
+            f = lambda t, y: soa_field(np, t, y, P, Ph, omega, 0.25, Q)
+            steps = n_steps if B >= 256 else n_steps // 10  # B = 1: time a tenth of T
+            for k in range(steps):
+                y = rk4_step(f, k * DT, y, DT)
+            row["numpy_batched"] = (0.0, (time.perf_counter() - t0) * n_steps / steps)
+        for name, (c, t) in row.items():
+            results[(B, name)] = B * T1 / t
+            print(f"{B:>6} {name:>14} {c:>12.2f} {t:>9.2f} {B * T1 / t:>10.1f}")
+
+    # SciPy: per trajectory, 5 trajectories, adaptive RK45 on the same field.
+    refs = jax.vmap(aj.SinusoidReference.random)(jax.random.split(jax.random.key(1), 5))
+    omega_all = np.moveaxis(np.asarray(refs.omega), 0, -1)
+    t0 = time.perf_counter()
+    for i in range(5):
+        om = omega_all[..., i : i + 1]
+        rhs = lambda t, y, om=om: np.concatenate(soa_field(np, t, tuple(y[:, None]), P, Ph, om, 0.25, Q))
+        sol = solve_ivp(rhs, (0, T1), np.concatenate(_initial(om)), method="RK45", rtol=1e-6, atol=1e-9)
+    t_scipy = (time.perf_counter() - t0) / 5
+    results[(1, "scipy_loop")] = T1 / t_scipy
+    print(f"{1:>6} {'scipy_loop':>14} {0.0:>12.2f} {t_scipy:>9.2f} {T1 / t_scipy:>10.1f}   ({sol.t.size} RK45 steps)")
+
+    B = batches[-1]
+    summary = {
+        "B": B,
+        "arfbl_jax": results[(B, "arfbl_jax")],
+        "jax_scan": results[(B, "jax_scan")],
+        "numpy_batched": results.get((B, "numpy_batched")),
+        "scipy_loop": results[(1, "scipy_loop")],
+    }
+    summary["slowdown_vs_scan"] = summary["jax_scan"] / summary["arfbl_jax"]
+    summary["speedup_vs_numpy"] = summary["arfbl_jax"] / summary["numpy_batched"]
+    summary["speedup_vs_scipy"] = summary["arfbl_jax"] / summary["scipy_loop"]
+    for b in batches:
+        summary[f"arfbl_jax_B{b}"] = results[(b, "arfbl_jax")]
+    print(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in summary.items()}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,116 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import xarray as xr
+
+import arfbl_jax as aj
+from arfbl_jax import _config
+from arfbl_jax._cli import main
+
+GOOD = """
+[run]
+controller = "arfbl"
+t1 = 0.5
+e0 = [0.01, -0.02]
+
+[reference]
+omega = [[3.5, 5.0, 7.0], [4.0, 6.0, 8.5]]
+
+[controller]
+k_rho = 800
+eps = 0.4
+
+[integrator]
+save_dt = 0.01
+"""
+
+
+def _write(tmp_path, text, name="run.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def test_simulate_writes_netcdf(tmp_path, plant, gains):
+    out = tmp_path / "run.nc"
+    assert main(["simulate", str(_write(tmp_path, GOOD)), "--out", str(out)]) == 0
+    ds = xr.open_dataset(out)
+    for name in ("q", "q_des", "e", "edot", "tau", "rho", "z_norm", "V_dot"):
+        assert name in ds.data_vars
+    assert ds["q"].dims == ("time", "joint") and ds["rho"].dims == ("time",)
+    assert ds.sizes["time"] == 51 and ds.sizes["joint"] == 2
+    assert ds.attrs["config_controller_k_rho"] == 800.0
+    assert "metric_ss_rms" in ds.attrs and ds.attrs["metric_status"] == 0
+    # The same run through the Python API gives the same numbers.
+    ref = aj.SinusoidReference(np.array([[3.5, 5.0, 7.0], [4.0, 6.0, 8.5]]), 0.25)
+    ctrl = aj.ARFBL(aj.nominal_model(plant), gains, k_rho=800.0, eps=0.4)
+    sol = aj.simulate(plant, ctrl, ref, e0=np.array([0.01, -0.02]), t1=0.5)
+    np.testing.assert_allclose(ds["q"].values, sol.obs.q, rtol=1e-12)
+    assert ds.attrs["metric_ss_rms"] == pytest.approx(float(sol.metrics.ss_rms), rel=1e-12)
+    # The stored configuration is complete and loads back to itself.
+    again = _config.resolve(__import__("tomllib").loads(ds.attrs["config"]))
+    assert again == _config.load(tmp_path / "run.toml")
+
+
+@pytest.mark.parametrize(
+    "text, key",
+    [
+        ("[run]\ncontroler = 'fbl'\n", "run.controler"),
+        ("[gainz]\nkp = 1.0\n", "gainz"),
+        ("[controller]\nk_rho = 'big'\n", "controller.k_rho"),
+        ("[controller]\neps = -0.5\n", "controller.eps"),
+        ("[run]\ncontroller = 'pid'\n", "run.controller"),
+        ("[integrator]\nadaptive = 1\n", "integrator.adaptive"),
+        ("[run]\ne0 = [0.1, 0.2, 0.3]\n", "run.e0"),
+        ("[reference]\nomega = [[1.0, 2.0]]\n", "reference.omega"),
+        ("[integrator]\nsave_dt = 0.0015\n", "save_dt"),
+        ("[model]\ndelta = 1.5\n", "model.delta"),
+    ],
+)
+def test_bad_config_names_key_and_writes_nothing(tmp_path, capsys, text, key):
+    out = tmp_path / "run.nc"
+    assert main(["simulate", str(_write(tmp_path, text)), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert key in err and err.count("\n") == 1
+    assert not out.exists() and list(tmp_path.iterdir()) == [tmp_path / "run.toml"]
+
+
+def test_rfbl_refusal_at_the_command_line(tmp_path, capsys):
+    text = "[run]\ncontroller = 'rfbl'\nt1 = 0.1\n[model]\nkind = 'scaled'\nm1_factor = 3.0\nm2_factor = 3.0\nI1_factor = 3.0\nI2_factor = 3.0\n"
+    out = tmp_path / "run.nc"
+    assert main(["simulate", str(_write(tmp_path, text)), "--out", str(out)]) == 2
+    assert "alpha" in capsys.readouterr().err and not out.exists()
+
+
+def test_command_line_exit_code(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "arfbl_jax._cli", "simulate", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "x.nc")],
+        capture_output=True, text=True,
+    )
+    assert proc.returncode == 2 and "not found" in proc.stderr
+    assert not (tmp_path / "x.nc").exists()
+
+
+@pytest.mark.slow
+def test_reproduce_writes_claims(tmp_path):
+    assert main(["reproduce", "--out", str(tmp_path)]) == 0
+    claims = json.loads((tmp_path / "claims.json").read_text())
+    by = {c["claim"]: c for c in claims}
+    assert {1, 2, 7} <= set(by)
+    ev = by[1]["evidence"]
+    assert by[1]["holds"] == (ev["ss_rms_arfbl"] <= 1.5 * ev["ss_rms_rfbl"])
+    ev = by[7]["evidence"]
+    assert by[7]["holds"] == (ev["max_z_norm_second_half"] < ev["eps"])
+    for png in ("fig2_arfbl_vs_rfbl.png", "fig3_rho.png"):
+        assert (tmp_path / png).read_bytes()[:4] == b"\x89PNG"
+    assert "| 1 |" in (tmp_path / "claims.md").read_text()
+
+
+def test_example_config_documents_the_defaults():
+    from pathlib import Path
+
+    example = Path(__file__).parent.parent / "sweeps" / "example_run.toml"
+    assert _config.load(example) == _config.resolve({})
