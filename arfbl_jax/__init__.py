@@ -23,6 +23,14 @@ from ._dynamics import (
     nominal_model as nominal_model,
     random_perturbation as random_perturbation,
 )
+from ._gp import (
+    GPData as GPData,
+    GPFit as GPFit,
+    GPModel as GPModel,
+    fit_gp as fit_gp,
+    identification_data as identification_data,
+    model_quality as model_quality,
+)
 from ._references import SinusoidReference as SinusoidReference
 from ._simulate import (
     RK4 as RK4,

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -19,6 +20,7 @@ import numpy as np
 from ._bounds import robust_bounds
 from ._controllers import ARFBL, FBL, RFBL, Gains, Switching
 from ._dynamics import RRArm, nominal_model, random_perturbation
+from ._gp import GPData, GPModel, fit_gp, identification_data
 from ._references import SinusoidReference
 from ._simulate import RK4, Integrator
 
@@ -53,13 +55,24 @@ SCHEMA: dict[str, dict[str, _Key]] = {
     },
     "plant": {k: v for k, v in _ARM.items()},
     "model": {
-        "kind": _Key(str, "nominal", lambda v: v in ("exact", "nominal", "scaled", "random"),
-                     "one of exact, nominal, scaled, random"),
+        "kind": _Key(str, "nominal", lambda v: v in ("exact", "nominal", "scaled", "random", "gp"),
+                     "one of exact, nominal, scaled, random, gp"),
         "mass_factor": _Key(float, 1.1, _pos, "> 0"),
         "length_factor": _Key(float, 0.95, _pos, "> 0"),
         "seed": _Key(int, 0, _nonneg, ">= 0"),
         "delta": _Key(float, 0.2, lambda v: 0 <= v < 1, "in [0, 1)"),
         **{f"{k}_factor": _Key(float, 1.0, _pos, "> 0") for k in _ARM_FACTORS},
+    },
+    "gp": {
+        "data_seed": _Key(int, 0, _nonneg, ">= 0"),
+        "data_file": _Key(str, None),
+        "n_samples": _Key(int, 50, lambda v: v >= 5, ">= 5"),
+        "rate": _Key(float, 1.0, _pos, "> 0"),
+        "noise_std": _Key(float, 0.0, _nonneg, ">= 0"),
+        "fit_seed": _Key(int, 0, _nonneg, ">= 0"),
+        "n_restarts": _Key(int, 8, lambda v: v >= 1, ">= 1"),
+        "n_steps": _Key(int, 300, lambda v: v >= 1, ">= 1"),
+        "learning_rate": _Key(float, 0.05, _pos, "> 0"),
     },
     "reference": {
         "seed": _Key(int, 0, _nonneg, ">= 0"),
@@ -242,7 +255,32 @@ def build_model(cfg, plant):
         return nominal_model(plant, mass_factor=m["mass_factor"], length_factor=m["length_factor"])
     if m["kind"] == "scaled":
         return plant.scaled(**{k: m[f"{k}_factor"] for k in _ARM_FACTORS})
+    if m["kind"] == "gp":
+        return build_gp(cfg, plant)[0]
     return random_perturbation(jax.random.key(m["seed"]), plant, m["delta"])
+
+
+def build_gp(cfg, plant):
+    """(GPModel, GPData, GPFit) as ``[gp]`` says: data from ``data_file`` or generated
+    from ``data_seed``; hyperparameters fitted with restarts from ``fit_seed``."""
+    g, r = cfg["gp"], cfg["reference"]
+    if g["data_file"] is not None:
+        try:
+            data = GPData.load(g["data_file"])
+        except ValueError as err:
+            raise ConfigError(f"gp.data_file: {err}") from None
+    else:
+        data = identification_data(
+            jax.random.key(g["data_seed"]), plant, n_samples=g["n_samples"], rate=g["rate"],
+            amplitude=r["amplitude"], n_terms=r["n_terms"], noise_std=g["noise_std"],
+        )
+    fit = _fit_gp_jit(data, jax.random.key(g["fit_seed"]), g["n_restarts"], g["n_steps"], g["learning_rate"])
+    return GPModel.from_fit(data, fit), data, fit
+
+
+@eqx.filter_jit
+def _fit_gp_jit(data, key, n_restarts, n_steps, learning_rate):
+    return fit_gp(data, key=key, n_restarts=n_restarts, n_steps=n_steps, learning_rate=learning_rate)
 
 
 def build_reference(cfg) -> SinusoidReference:

@@ -2,6 +2,7 @@
 figures like the paper's and the claims of experiments.md decided with numbers."""
 
 import copy
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -10,16 +11,16 @@ import jax
 import numpy as np
 
 from . import _config
+from ._gp import model_quality
 from ._io import atomic_write, metrics_dict
 from ._simulate import Integrator, simulate
 
 
-def _run(cfg):
-    setup = _config.build(cfg)
-    # A 1 ms save grid: claims 2 and 7 are decided on the 1 ms samples.
+def _run(setup: _config.Setup):
+    # A 1 ms save grid: the claims are decided on the 1 ms samples.
     integ = Integrator(dt=setup.integrator.dt, save_dt=1e-3, solver=setup.integrator.solver)
-    fn = jax.jit(lambda c, r, e0: simulate(setup.plant, c, r, e0=e0, t1=setup.t1, integrator=integ))
-    sol = fn(setup.controller, setup.reference, setup.e0)
+    fn = jax.jit(lambda p, c, r, e0: simulate(p, c, r, e0=e0, t1=setup.t1, integrator=integ))
+    sol = fn(setup.plant, setup.controller, setup.reference, setup.e0)
     return setup, jax.tree.map(np.asarray, sol)
 
 
@@ -41,8 +42,46 @@ def experiment1(cfg: dict | None = None) -> dict:
         "FBL": {"run": {"controller": "fbl"}},
         "ARFBL_eps1": {"run": {"controller": "arfbl"}, "controller": {"eps1": 0.1}},
     }.items():
-        runs[name] = _run(_with(base, **kw))
+        runs[name] = _run(_config.build(_with(base, **kw)))
     return {"config": base, "runs": runs}
+
+
+def experiment2(cfg: dict | None = None) -> dict:
+    """Experiment 2 (GP model from 50 samples): FBL vs ARFBL (``k_rho = 500``), hard
+    law.  The GP is fitted once and shared by both controllers."""
+    base = _with(cfg or _config.resolve({}), switching={"law": "hard"}, model={"kind": "gp"},
+                 controller={"k_rho": 500.0})
+    setup = _config.build(_with(base, run={"controller": "fbl"}))
+    model = setup.controller.model
+    _, data, fit = _config.build_gp(base, setup.plant)
+    arfbl = _config.build_controller(_with(base, run={"controller": "arfbl"}), setup.plant, model, setup.reference)
+    runs = {"FBL": _run(setup), "ARFBL": _run(dataclasses.replace(setup, controller=arfbl))}
+    quality = model_quality(model, setup.plant, jax.random.key(base["gp"]["data_seed"] + 10_000))
+    return {"config": base, "runs": runs, "fit": fit, "data": data, "quality": quality}
+
+
+def claims_experiment2(exp) -> list[dict]:
+    cfg, runs = exp["config"], exp["runs"]
+    t1, eps = cfg["run"]["t1"], cfg["controller"]["eps"]
+    f, a = runs["FBL"][1], runs["ARFBL"][1]
+    ss_f, ss_a = float(f.metrics.ss_rms), float(a.metrics.ss_rms)
+    late = a.ts >= 0.75 * t1 - 1e-12
+    rho_T = float(a.obs.rho[-1])
+    rho_75 = float(a.obs.rho[np.argmax(late)])
+    z_late = float(np.max(a.obs.z_norm[late]))
+    peak_f, peak_a = [float(x) for x in f.metrics.peak_tau], [float(x) for x in a.metrics.peak_tau]
+    tv_f, tv_a = float(f.metrics.tv_per_s), float(a.metrics.tv_per_s)
+    seeds = {"data_seed": cfg["gp"]["data_seed"], "fit_seed": cfg["gp"]["fit_seed"]}
+    return [
+        {"claim": 3, "holds": ss_f >= 0.05, "evidence": {"ss_rms_fbl_gp": ss_f, "threshold": 0.05, **seeds}},
+        {"claim": 4, "holds": ss_a <= 0.5 * ss_f,
+         "evidence": {"ss_rms_arfbl_gp": ss_a, "ss_rms_fbl_gp": ss_f, "ratio": ss_a / ss_f, "threshold": 0.5, **seeds}},
+        {"claim": 5, "holds": all(x <= y for x, y in zip(peak_a, peak_f)) and tv_a <= tv_f,
+         "evidence": {"peak_tau_arfbl": peak_a, "peak_tau_fbl": peak_f, "tv_per_s_arfbl": tv_a,
+                      "tv_per_s_fbl": tv_f, **seeds}},
+        {"claim": 6, "holds": rho_T > 0 and rho_T - rho_75 <= 0.01 * rho_T and z_late < eps,
+         "evidence": {"rho_T": rho_T, "rho_0.75T": rho_75, "max_z_norm_last_quarter": z_late, "eps": eps, **seeds}},
+    ]
 
 
 def _half(sol, t1):
@@ -113,6 +152,22 @@ def claims_markdown(claims, tables) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _gp_markdown(exp2) -> str:
+    fit, q = exp2["fit"], exp2["quality"]
+    g = exp2["config"]["gp"]
+    lines = ["", "## Experiment 2: the GP model", "",
+             f"Data: {exp2['data'].X.shape[0]} samples (data_seed = {g['data_seed']}, noise_std = {g['noise_std']}); "
+             f"fit: {g['n_restarts']} restarts x {g['n_steps']} adam steps (fit_seed = {g['fit_seed']}).", "",
+             "| joint | lengthscales (q1, q2, qd1, qd2, qdd1, qdd2) | variance | noise std | NMLL (best) | NMLL of the restarts |",
+             "|---|---|---|---|---|---|"]
+    for j in range(fit.nmll.shape[0]):
+        lines.append(f"| {j + 1} | {_fmt([float(x) for x in fit.lengthscale[j]])} | {float(fit.variance[j]):.4g} | "
+                     f"{float(fit.noise_std[j]):.3g} | {float(fit.nmll[j]):.4g} | {_fmt([float(x) for x in fit.restart_nmll[j]])} |")
+    lines += ["", f"Model quality on {q['n_states']} held-out states along 4 fresh references:", ""]
+    lines += [f"- {k}: {_fmt(v)}" for k, v in q.items() if k != "n_states"]
+    return "\n".join(lines) + "\n"
+
+
 def _figure_tracking(runs, names, title, path):
     import matplotlib
 
@@ -171,15 +226,26 @@ def reproduce(out_dir: str | Path = "results", *, progress=print) -> list[dict]:
     b = exp1["runs"]["RFBL"][0].controller.bounds
     progress("  RFBL bounds: " + ", ".join(f"{k} = {float(getattr(b, k)):.4g}" for k in ("alpha", "M_max", "Phi", "Q_M")))
 
+    progress("experiment 2: GP model from 50 samples (FBL, ARFBL with k_rho = 500)")
+    exp2 = experiment2()
+    claims += claims_experiment2(exp2)
+    tables["Experiment 2 runs (GP model)"] = {k: metrics_dict(s) for k, (_, s) in exp2["runs"].items()}
+    fit = exp2["fit"]
+    progress(f"  GP fit: NMLL per joint = {np.asarray(fit.nmll).round(3).tolist()}; "
+             f"held-out torque RMSE = {np.round(exp2['quality']['torque_rmse'], 4).tolist()} N m")
+    extra = _gp_markdown(exp2)
+
     figures = {
         "fig2_arfbl_vs_rfbl.png": lambda p: _figure_tracking(exp1["runs"], ["ARFBL", "RFBL"], "Experiment 1: ARFBL vs RFBL (perturbed model)", p),
         "fig3_rho.png": lambda p: _figure_rho(exp1["runs"], ["ARFBL", "RFBL"], "Experiment 1: rho of ARFBL vs RFBL", p),
+        "fig4_gp_fbl_vs_arfbl.png": lambda p: _figure_tracking(exp2["runs"], ["FBL", "ARFBL"], "Experiment 2: FBL vs ARFBL with the GP model", p),
+        "fig5_gp_rho.png": lambda p: _figure_rho(exp2["runs"], ["ARFBL"], "Experiment 2: rho of ARFBL with the GP model", p),
     }
     for name, draw in figures.items():
         atomic_write(out / name, lambda tmp, draw=draw: draw(tmp + ".png") or Path(tmp + ".png").replace(tmp))
     claims = sorted(claims, key=lambda c: c["claim"])
     atomic_write(out / "claims.json", lambda tmp: Path(tmp).write_text(json.dumps(claims, indent=2) + "\n"))
-    atomic_write(out / "claims.md", lambda tmp: Path(tmp).write_text(claims_markdown(claims, tables)))
+    atomic_write(out / "claims.md", lambda tmp: Path(tmp).write_text(claims_markdown(claims, tables) + extra))
     for c in claims:
         progress(f"  claim {c['claim']}: {'holds' if c['holds'] else 'does NOT hold'}  "
                  + ", ".join(f"{k}={_fmt(v)}" for k, v in c["evidence"].items()))

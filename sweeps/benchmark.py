@@ -157,16 +157,38 @@ def main():
             print(f"{B:>6} {name:>14} {c:>12.2f} {t:>9.2f} {B * T1 / t:>10.1f}")
 
     # SciPy: per trajectory, 5 trajectories, adaptive RK45 on the same field.
-    refs = jax.vmap(aj.SinusoidReference.random)(jax.random.split(jax.random.key(1), 5))
+    n_scipy = 1 if args.quick else 5
+    refs = jax.vmap(aj.SinusoidReference.random)(jax.random.split(jax.random.key(1), n_scipy))
     omega_all = np.moveaxis(np.asarray(refs.omega), 0, -1)
     t0 = time.perf_counter()
-    for i in range(5):
+    for i in range(n_scipy):
         om = omega_all[..., i : i + 1]
         rhs = lambda t, y, om=om: np.concatenate(soa_field(np, t, tuple(y[:, None]), P, Ph, om, 0.25, Q))
         sol = solve_ivp(rhs, (0, T1), np.concatenate(_initial(om)), method="RK45", rtol=1e-6, atol=1e-9)
-    t_scipy = (time.perf_counter() - t0) / 5
+    t_scipy = (time.perf_counter() - t0) / n_scipy
     results[(1, "scipy_loop")] = T1 / t_scipy
     print(f"{1:>6} {'scipy_loop':>14} {0.0:>12.2f} {t_scipy:>9.2f} {T1 / t_scipy:>10.1f}   ({sol.t.size} RK45 steps)")
+
+    # The GP model (experiment 2) in the same closed loop, and the cost of one
+    # right-hand-side evaluation against the analytic model's.
+    data = aj.identification_data(jax.random.key(0), plant)
+    gp = aj.GPModel.from_fit(data, jax.jit(lambda d, k: aj.fit_gp(d, key=k))(data, jax.random.key(0)))
+    ctrl_gp = aj.ARFBL(gp, gains, k_rho=500.0, eps=EPS)
+    B_gp = 64 if args.quick else 1024
+    refs = jax.vmap(aj.SinusoidReference.random)(jax.random.split(jax.random.key(1), B_gp))
+    sim_gp = jax.jit(jax.vmap(lambda r: aj.simulate(plant, ctrl_gp, r, t1=T1)))
+    _, c_gp, t_gp = _timed(sim_gp, refs)
+    results[(B_gp, "arfbl_jax_gp")] = B_gp * T1 / t_gp
+    print(f"{B_gp:>6} {'arfbl_jax_gp':>14} {c_gp:>12.2f} {t_gp:>9.2f} {B_gp * T1 / t_gp:>10.1f}")
+    rhs_ns = {}
+    states = (jnp.zeros((4096, 2)) + 0.1, jnp.ones((4096, 2)), jnp.full(4096, 5.0))
+    ref0 = aj.SinusoidReference.random(jax.random.key(0))
+    for name, c in (("analytic", ctrl), ("gp", ctrl_gp)):
+        f = jax.jit(jax.vmap(lambda y, c=c: aj.closed_loop(0.3, y, plant, c, ref0, gains.Q())[0]))
+        _, _, t = _timed(f, states, repeat=20)
+        rhs_ns[name] = t / 4096 * 1e9
+    print(f"right-hand side, per state (batch 4096): analytic {rhs_ns['analytic']:.0f} ns, "
+          f"GP {rhs_ns['gp']:.0f} ns ({rhs_ns['gp'] / rhs_ns['analytic']:.1f}x)")
 
     B = batches[-1]
     summary = {
@@ -181,6 +203,10 @@ def main():
     summary["speedup_vs_scipy"] = summary["arfbl_jax"] / summary["scipy_loop"]
     for b in batches:
         summary[f"arfbl_jax_B{b}"] = results[(b, "arfbl_jax")]
+    summary["B_gp"] = B_gp
+    summary["arfbl_jax_gp"] = results[(B_gp, "arfbl_jax_gp")]
+    summary["rhs_ns_analytic"] = rhs_ns["analytic"]
+    summary["rhs_ns_gp"] = rhs_ns["gp"]
     print(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in summary.items()}))
 
 

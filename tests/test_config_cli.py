@@ -2,6 +2,7 @@ import json
 import subprocess
 import sys
 
+import jax
 import numpy as np
 import pytest
 import xarray as xr
@@ -114,3 +115,20 @@ def test_example_config_documents_the_defaults():
 
     example = Path(__file__).parent.parent / "sweeps" / "example_run.toml"
     assert _config.load(example) == _config.resolve({})
+
+
+def test_gp_model_from_config(tmp_path, capsys, plant):
+    data = aj.identification_data(jax.random.key(4), plant, n_samples=30)
+    np.savez(tmp_path / "data.npz", X=np.asarray(data.X), y=np.asarray(data.y))
+    text = (
+        "[run]\nt1 = 0.2\n[model]\nkind = 'gp'\n"
+        f"[gp]\ndata_file = '{tmp_path / 'data.npz'}'\nn_restarts = 2\nn_steps = 50\n"
+    )
+    out = tmp_path / "run.nc"
+    assert main(["simulate", str(_write(tmp_path, text)), "--out", str(out)]) == 0
+    ds = xr.open_dataset(out)
+    assert ds.attrs["config_model_kind"] == "gp" and ds.attrs["metric_status"] == 0
+    bad = text.replace("data.npz", "nothing.npz")
+    out2 = tmp_path / "run2.nc"
+    assert main(["simulate", str(_write(tmp_path, bad, "bad.toml")), "--out", str(out2)]) == 2
+    assert "gp.data_file" in capsys.readouterr().err and not out2.exists()

@@ -1,0 +1,261 @@
+"""Black-box inverse-dynamics model: one exact GP per joint torque (GPJax 1.0), and
+the dynamics components derived from its posterior mean (paper section IV, V-B).
+
+    g_hat(q)     = tau_hat(q, 0, 0)
+    M_hat(q) e_j = tau_hat(q, 0, e_j) - g_hat(q)      (a unit step in qdd)
+    n_hat(q, v)  = tau_hat(q, v, 0)
+"""
+
+import math
+from pathlib import Path
+
+import equinox as eqx
+import gpjax as gpx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jaxtyping import Array, Float, PRNGKeyArray
+
+from ._dynamics import AbstractModel, RRArm
+from ._references import SinusoidReference
+
+MIN_SAMPLES = 5
+
+
+class GPData(eqx.Module):
+    """Identification data: inputs ``X = (q, qdot, qdd)`` and torques ``y``."""
+
+    X: Float[Array, "sample 6"] = eqx.field(converter=jnp.asarray)
+    y: Float[Array, "sample joint"] = eqx.field(converter=jnp.asarray)
+
+    def __check_init__(self):
+        X, y = self.X, self.y
+        if X.ndim != 2 or X.shape[-1] != 6:
+            raise ValueError(f"GP data: X must have shape (samples, 6) = (q, qdot, qdd), got {X.shape}")
+        if y.ndim != 2 or y.shape != (X.shape[0], 2):
+            raise ValueError(f"GP data: y must have shape ({X.shape[0]}, 2) (one torque per joint), got {y.shape}")
+        if X.shape[0] < MIN_SAMPLES:
+            raise ValueError(f"GP data: need at least {MIN_SAMPLES} samples, got {X.shape[0]}")
+        try:
+            finite = bool(jnp.all(jnp.isfinite(X)) and jnp.all(jnp.isfinite(y)))
+        except jax.errors.ConcretizationTypeError:
+            return  # traced (vmapped data sets): checked when concrete
+        if not finite:
+            raise ValueError("GP data: X and y must be finite (found NaN or inf)")
+
+    @classmethod
+    def load(cls, path: str | Path) -> "GPData":
+        """From ``.npz`` (arrays ``X``, ``y``) or ``.csv`` (columns
+        q1, q2, qd1, qd2, qdd1, qdd2, tau1, tau2; one header line)."""
+        path = Path(path)
+        if not path.exists():
+            raise ValueError(f"GP data file not found: {path}")
+        if path.suffix == ".npz":
+            with np.load(path) as f:
+                if "X" not in f or "y" not in f:
+                    raise ValueError(f"{path}: expected arrays 'X' and 'y', found {list(f.keys())}")
+                return cls(f["X"].astype(float), f["y"].astype(float))
+        if path.suffix == ".csv":
+            try:
+                table = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+            except ValueError as err:
+                raise ValueError(f"{path}: not a numeric CSV: {err}") from None
+            if table.shape[1] != 8:
+                raise ValueError(f"{path}: expected 8 columns (q1, q2, qd1, qd2, qdd1, qdd2, tau1, tau2), got {table.shape[1]}")
+            return cls(table[:, :6], table[:, 6:])
+        raise ValueError(f"GP data file must be .npz or .csv, got {path.name}")
+
+
+def identification_data(
+    key: PRNGKeyArray,
+    plant: AbstractModel,
+    *,
+    n_samples: int = 50,
+    rate: float = 1.0,
+    amplitude: float = 0.25,
+    n_terms: int = 3,
+    noise_std: float = 0.0,
+) -> GPData:
+    """One reference-type trajectory (its own random frequencies) sampled at
+    ``t_k = k / rate``, ``k = 0..n_samples-1``; torques from the plant's inverse
+    dynamics, plus optional Gaussian noise (experiments.md, experiment 2)."""
+    k_ref, k_noise = jax.random.split(key)
+    ref = SinusoidReference.random(k_ref, n_terms=n_terms, amplitude=amplitude)
+    ts = jnp.arange(n_samples) / rate
+    q, qdot, qdd = jax.vmap(ref)(ts)
+    y = jax.vmap(plant.inverse_dynamics)(q, qdot, qdd)
+    y = y + noise_std * jax.random.normal(k_noise, y.shape)
+    return GPData(jnp.concatenate([q, qdot, qdd], -1), y)
+
+
+class GPFit(eqx.Module):
+    """Fitted hyperparameters per joint GP (best of the restarts)."""
+
+    lengthscale: Float[Array, "joint 6"]
+    variance: Float[Array, " joint"]
+    noise_std: Float[Array, " joint"]
+    nmll: Float[Array, " joint"]  # final negative log marginal likelihood of the best
+    restart_nmll: Float[Array, "joint restart"]
+
+
+def _gp_model(lengthscale, variance, noise_std):
+    kernel = gpx.kernels.RBF(lengthscale=lengthscale, variance=variance)
+    prior = gpx.gps.Prior(mean_function=gpx.mean_functions.Zero(), kernel=kernel)
+    return prior * gpx.likelihoods.Gaussian(obs_stddev=noise_std)
+
+
+def _hyper(model):
+    val = gpx.parameters.val
+    k = model.prior.kernel
+    return val(k.lengthscale), val(k.variance), val(model.likelihood.obs_stddev)
+
+
+def _fit_one(X, y, key, n_restarts, n_steps, learning_rate):
+    """One joint's GP: ``n_restarts`` adam runs on the NMLL from random initial
+    hyperparameters (vmapped), the best kept."""
+    data = gpx.Dataset(X=X, y=y[:, None])
+    x_scale = jnp.maximum(jnp.std(X, 0), 1e-3)
+    y_power = jnp.mean(y**2)
+    k_ell, k_var, k_noise = jax.random.split(key, 3)
+    # Lengthscales log-uniform in [0.3, 10] input stds, variance around mean(y^2),
+    # noise std log-uniform in [1e-3, 0.3] of rms(y): the restarts span both the
+    # "signal" and the "all noise" basins of the likelihood.
+    log_u = lambda k, shape, lo, hi: jnp.exp(jax.random.uniform(k, shape, minval=math.log(lo), maxval=math.log(hi)))
+    ell0 = log_u(k_ell, (n_restarts, 6), 0.3, 10.0) * x_scale
+    var0 = log_u(k_var, (n_restarts,), 0.3, 3.0) * y_power
+    noise0 = log_u(k_noise, (n_restarts,), 1e-3, 0.3) * jnp.sqrt(y_power)
+    optim = optax.adam(learning_rate)
+    loss = lambda model: -gpx.objectives.conjugate_mll(model, data)
+
+    def run(ell, var, noise):
+        model = _gp_model(ell, var, noise)
+        params, static = eqx.partition(model, eqx.is_inexact_array)
+
+        def step(carry, _):
+            params, state = carry
+            value, grads = jax.value_and_grad(lambda p: loss(eqx.combine(p, static)))(params)
+            updates, state = optim.update(grads, state, params)
+            return (optax.apply_updates(params, updates), state), value
+
+        (params, _), _ = jax.lax.scan(step, (params, optim.init(params)), length=n_steps)
+        model = eqx.combine(params, static)
+        final = loss(model)
+        return (*_hyper(model), jnp.where(jnp.isfinite(final), final, jnp.inf))
+
+    ell, var, noise, nmll = jax.vmap(run)(ell0, var0, noise0)
+    best = jnp.argmin(nmll)
+    return ell[best], var[best], noise[best], nmll[best], nmll
+
+
+def fit_gp(
+    data: GPData,
+    *,
+    key: PRNGKeyArray,
+    n_restarts: int = 8,
+    n_steps: int = 300,
+    learning_rate: float = 0.05,
+) -> GPFit:
+    """Maximise each joint GP's log marginal likelihood with optax (adam) from
+    ``n_restarts`` random initial hyperparameters and keep the best.  Pure: vmap it
+    over data sets and keys for sweeps over data."""
+    keys = jax.random.split(key, data.y.shape[1])
+    fit = jax.vmap(_fit_one, in_axes=(None, 1, 0, None, None, None))
+    ell, var, noise, nmll, all_nmll = fit(data.X, data.y, keys, n_restarts, n_steps, learning_rate)
+    return GPFit(ell, var, noise, nmll, all_nmll)
+
+
+class GPModel(AbstractModel):
+    """The GP posterior mean as a model: ``tau_hat`` and the components above.
+
+    Everything that does not depend on the state is computed once, here: the
+    representer weights (scaled by the kernel variance), and the kernel factors of
+    the velocity and acceleration inputs at the fixed points ``qdot = 0`` and
+    ``qdd in {0, e_1, e_2}``.  The RBF kernel factorises over input dimensions, so
+    one evaluation of the ``q`` factor serves ``g_hat``, ``M_hat`` and ``n_hat``.
+    """
+
+    X: Float[Array, "sample 6"]
+    inv_ell: Float[Array, "joint 6"]
+    weights: Float[Array, "joint sample"]  # variance * representer weights
+    k_v0: Float[Array, "joint sample"]  # velocity factor at qdot = 0
+    k_a: Float[Array, "joint 3 sample"]  # acceleration factor at qdd = 0, e_1, e_2
+
+    @classmethod
+    def from_fit(cls, data: GPData, fit: GPFit) -> "GPModel":
+        def weights(y, ell, var, noise):
+            post = _gp_model(ell, var, noise).condition(gpx.Dataset(X=data.X, y=y[:, None]))
+            return var * post.representer_weights[:, 0]
+
+        w = jax.vmap(weights, in_axes=(1, 0, 0, 0))(data.y, fit.lengthscale, fit.variance, fit.noise_std)
+        inv_ell = 1.0 / fit.lengthscale
+        X = data.X
+        k_v0 = _factor(jnp.zeros(2), X[:, 2:4], inv_ell[:, 2:4])
+        a_points = jnp.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+        k_a = jax.vmap(lambda a: _factor(a, X[:, 4:6], inv_ell[:, 4:6]), out_axes=1)(a_points)
+        return cls(X, inv_ell, w, k_v0, k_a)
+
+    def tau_hat(self, q, qdot, qdd) -> Float[Array, " joint"]:
+        """The raw posterior mean of the torques."""
+        x = jnp.concatenate([q, qdot, qdd])
+        return jnp.sum(self.weights * _factor(x, self.X, self.inv_ell), -1)
+
+    def _q_weights(self, q):
+        return self.weights * _factor(q, self.X[:, :2], self.inv_ell[:, :2])
+
+    def M(self, q):
+        wq = self._q_weights(q) * self.k_v0
+        cols = jnp.sum(wq[:, None, :] * (self.k_a[:, 1:] - self.k_a[:, :1]), -1)
+        return cols  # (joint i, column j) = tau_hat_i(q, 0, e_j) - g_hat_i(q)
+
+    def n(self, q, qdot):
+        wq = self._q_weights(q)
+        k_v = _factor(qdot, self.X[:, 2:4], self.inv_ell[:, 2:4])
+        return jnp.sum(wq * k_v * self.k_a[:, 0], -1)
+
+    def g(self, q):
+        return jnp.sum(self._q_weights(q) * self.k_v0 * self.k_a[:, 0], -1)
+
+    def inverse_dynamics(self, q, qdot, u):
+        # M_hat u + n_hat with one evaluation of the q factor.
+        wq = self._q_weights(q)
+        k_v = _factor(qdot, self.X[:, 2:4], self.inv_ell[:, 2:4])
+        a0 = self.k_a[:, 0]
+        step = u[0] * (self.k_a[:, 1] - a0) + u[1] * (self.k_a[:, 2] - a0)
+        return jnp.sum(wq * (self.k_v0 * step + k_v * a0), -1)
+
+
+def _factor(x, X, inv_ell):
+    """``exp(-0.5 sum_d ((x_d - X_nd) / ell_jd)^2)`` for every joint ``j`` and sample
+    ``n``: shape (joint, sample)."""
+    d = (x[None, None, :] - X[None, :, :]) * inv_ell[:, None, :]
+    return jnp.exp(-0.5 * jnp.sum(d**2, -1))
+
+
+def model_quality(model: GPModel, plant: RRArm, key: PRNGKeyArray, *, n_refs=4, t1=10.0, dt=0.01) -> dict:
+    """Errors of the GP model on held-out states along fresh reference trajectories:
+    torque RMSE per joint, relative errors of ``M_hat``, ``n_hat``, ``g_hat``, and the
+    fraction of states where ``M_hat`` is symmetric positive definite."""
+    refs = jax.vmap(SinusoidReference.random)(jax.random.split(key, n_refs))
+    ts = jnp.arange(0.0, t1 + dt / 2, dt)
+    q, qdot, qdd = jax.vmap(lambda r: jax.vmap(r)(ts))(refs)
+    q, qdot, qdd = (x.reshape(-1, 2) for x in (q, qdot, qdd))
+    tau = jax.vmap(plant.inverse_dynamics)(q, qdot, qdd)
+    tau_hat = jax.vmap(model.tau_hat)(q, qdot, qdd)
+    M, M_hat = jax.vmap(plant.M)(q), jax.vmap(model.M)(q)
+    n, n_hat = jax.vmap(plant.n)(q, qdot), jax.vmap(model.n)(q, qdot)
+    g, g_hat = jax.vmap(plant.g)(q), jax.vmap(model.g)(q)
+    rel = lambda a, b: float(jnp.sqrt(jnp.mean(jnp.sum((a - b) ** 2, axis=tuple(range(1, a.ndim))))) / jnp.sqrt(jnp.mean(jnp.sum(b**2, axis=tuple(range(1, b.ndim))))))
+    sym = jnp.abs(M_hat[:, 0, 1] - M_hat[:, 1, 0]) <= 1e-6 * jnp.abs(M_hat).max()
+    eig_min = jnp.linalg.eigvalsh(0.5 * (M_hat + jnp.swapaxes(M_hat, 1, 2)))[:, 0]
+    return {
+        "torque_rmse": [float(x) for x in jnp.sqrt(jnp.mean((tau_hat - tau) ** 2, 0))],
+        "torque_rms": [float(x) for x in jnp.sqrt(jnp.mean(tau**2, 0))],
+        "M_rel_error": rel(M_hat, M),
+        "n_rel_error": rel(n_hat, n),
+        "g_rel_error": rel(g_hat, g),
+        "M_symmetric_fraction": float(jnp.mean(sym)),
+        "M_positive_definite_fraction": float(jnp.mean(eig_min > 0)),
+        "M_hat_min_eigenvalue": float(eig_min.min()),
+        "n_states": int(q.shape[0]),
+    }

@@ -1,0 +1,114 @@
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from sklearn.gaussian_process import GaussianProcessRegressor
+from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+
+import arfbl_jax as aj
+
+
+@pytest.fixture(scope="module")
+def gp(plant):
+    data = aj.identification_data(jax.random.key(0), plant)
+    fit = eqx.filter_jit(aj.fit_gp)(data, key=jax.random.key(1), n_restarts=4, n_steps=200)
+    return data, fit, aj.GPModel.from_fit(data, fit)
+
+
+def test_identification_data_follows_the_reference_and_the_plant(plant):
+    data = aj.identification_data(jax.random.key(3), plant, n_samples=50)
+    assert data.X.shape == (50, 6) and data.y.shape == (50, 2)
+    ref = aj.SinusoidReference.random(jax.random.split(jax.random.key(3))[0])
+    q, qdot, qdd = ref(jnp.asarray(7.0))  # sample k = 7 is at t = 7 s
+    np.testing.assert_allclose(data.X[7], np.concatenate([q, qdot, qdd]), rtol=1e-12)
+    np.testing.assert_allclose(data.y[7], plant.inverse_dynamics(q, qdot, qdd), rtol=1e-12)
+    noisy = aj.identification_data(jax.random.key(3), plant, noise_std=0.1)
+    assert 0.05 < float(jnp.std(noisy.y - data.y)) < 0.2
+
+
+def test_posterior_mean_matches_scikit_learn(gp):
+    """Same maths, independent code: with the fitted hyperparameters fixed, the
+    posterior means of GPJax (through GPModel) and scikit-learn agree."""
+    data, fit, model = gp
+    X, y = np.asarray(data.X), np.asarray(data.y)
+    tests = X[:10] + 0.05 * np.random.default_rng(0).standard_normal((10, 6))
+    ours = np.asarray(jax.vmap(lambda x: model.tau_hat(x[:2], x[2:4], x[4:]))(jnp.asarray(tests)))
+    for j in range(2):
+        kernel = ConstantKernel(float(fit.variance[j]), "fixed") * RBF(np.asarray(fit.lengthscale[j]), "fixed") + WhiteKernel(
+            float(fit.noise_std[j]) ** 2 + 1e-6, "fixed"  # GPJax adds 1e-6 jitter
+        )
+        sk = GaussianProcessRegressor(kernel, optimizer=None, normalize_y=False).fit(X, y[:, j])
+        np.testing.assert_allclose(ours[:, j], sk.predict(tests), rtol=1e-6, atol=1e-6 * np.abs(y[:, j]).max())
+
+
+def test_components_are_the_torque_model_at_fixed_points(gp):
+    _, _, m = gp
+    q, v, u = jnp.array([0.3, -0.2]), jnp.array([0.7, -1.1]), jnp.array([2.0, -3.0])
+    zero = jnp.zeros(2)
+    g = m.tau_hat(q, zero, zero)
+    np.testing.assert_allclose(m.g(q), g, rtol=1e-12)
+    np.testing.assert_allclose(m.n(q, v), m.tau_hat(q, v, zero), rtol=1e-12)
+    for j in range(2):
+        e = zero.at[j].set(1.0)
+        np.testing.assert_allclose(m.M(q)[:, j], m.tau_hat(q, zero, e) - g, rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(m.inverse_dynamics(q, v, u), m.M(q) @ u + m.n(q, v), rtol=1e-12)
+
+
+def test_fit_is_good_and_restarts_matter(gp, plant):
+    data, fit, model = gp
+    assert np.all(np.asarray(fit.nmll) <= np.asarray(fit.restart_nmll).min(1) + 1e-12)
+    q = aj.model_quality(model, plant, jax.random.key(9), n_refs=2)
+    # Held-out torque error is a small fraction of the torque: a real fit, not the
+    # "everything is noise" optimum.
+    assert all(r < 0.1 * s for r, s in zip(q["torque_rmse"], q["torque_rms"]))
+    assert q["M_positive_definite_fraction"] > 0.99
+
+
+def test_fit_vmaps_over_data_sets(plant):
+    keys = jax.random.split(jax.random.key(5), 3)
+    datas = jax.vmap(lambda k: aj.identification_data(k, plant, n_samples=20))(keys)
+    fits = eqx.filter_jit(eqx.filter_vmap(lambda d, k: aj.fit_gp(d, key=k, n_restarts=2, n_steps=50)))(datas, keys)
+    assert fits.nmll.shape == (3, 2)
+    one = eqx.filter_jit(aj.fit_gp)(jax.tree.map(lambda x: x[1], datas), key=keys[1], n_restarts=2, n_steps=50)
+    np.testing.assert_allclose(fits.nmll[1], one.nmll, rtol=1e-8)
+
+
+def test_gp_model_in_the_closed_loop_vmaps_and_differentiates(gp, plant, reference, gains):
+    _, _, m = gp
+    # With this model the fast mode of the smoothed law is resolved by the 1 ms step
+    # from temperature ~0.3 (at 0.1 central differences of different steps disagree
+    # in sign: the discrete loop chatters); see docs/notation.md.
+    ctrl = aj.ARFBL(m, gains, k_rho=500.0, switching=aj.Switching("smooth", 0.3))
+    cost = lambda k: aj.simulate(plant, eqx.tree_at(lambda c: c.k_rho, ctrl, k), reference, t1=0.5, e0=0.05).metrics.ss_rms
+    g = jax.jit(jax.grad(cost))(jnp.asarray(500.0))
+    fd = (jax.jit(cost)(jnp.asarray(501.0)) - jax.jit(cost)(jnp.asarray(499.0))) / 2
+    assert float(g) == pytest.approx(float(fd), rel=1e-3, abs=1e-12)
+
+
+@pytest.mark.parametrize(
+    "X, y, match",
+    [
+        (np.zeros((50, 5)), np.zeros((50, 2)), "shape"),
+        (np.zeros((50, 6)), np.zeros((40, 2)), "shape"),
+        (np.zeros((3, 6)), np.zeros((3, 2)), "at least"),
+        (np.full((50, 6), np.nan), np.zeros((50, 2)), "finite"),
+    ],
+)
+def test_bad_data_rejected(X, y, match):
+    with pytest.raises(ValueError, match=match):
+        aj.GPData(X, y)
+
+
+def test_data_files(tmp_path, plant):
+    data = aj.identification_data(jax.random.key(0), plant, n_samples=10)
+    np.savez(tmp_path / "d.npz", X=np.asarray(data.X), y=np.asarray(data.y))
+    np.testing.assert_array_equal(aj.GPData.load(tmp_path / "d.npz").y, data.y)
+    table = np.concatenate([data.X, data.y], 1)
+    np.savetxt(tmp_path / "d.csv", table, delimiter=",", header="q1,q2,qd1,qd2,qdd1,qdd2,tau1,tau2")
+    np.testing.assert_allclose(aj.GPData.load(tmp_path / "d.csv").X, data.X, rtol=1e-15)
+    np.savetxt(tmp_path / "bad.csv", table[:, :7], delimiter=",", header="x")
+    with pytest.raises(ValueError, match="8 columns"):
+        aj.GPData.load(tmp_path / "bad.csv")
+    with pytest.raises(ValueError, match="not found"):
+        aj.GPData.load(tmp_path / "missing.npz")
