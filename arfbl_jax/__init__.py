@@ -8,38 +8,38 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 from ._bounds import robust_bounds as robust_bounds
-from ._controllers import (
-    ARFBL as ARFBL,
-    FBL as FBL,
-    RFBL as RFBL,
-    AbstractController as AbstractController,
-    Gains as Gains,
-    RobustBounds as RobustBounds,
-    Switching as Switching,
-)
-from ._dynamics import (
-    AbstractModel as AbstractModel,
-    RRArm as RRArm,
-    nominal_model as nominal_model,
-    random_perturbation as random_perturbation,
-)
-from ._gp import (
-    GPData as GPData,
-    GPFit as GPFit,
-    GPModel as GPModel,
-    fit_gp as fit_gp,
-    identification_data as identification_data,
-    model_quality as model_quality,
-)
+from ._controllers import ARFBL as ARFBL
+from ._controllers import FBL as FBL
+from ._controllers import RFBL as RFBL
+from ._controllers import AbstractController as AbstractController
+from ._controllers import Gains as Gains
+from ._controllers import RobustBounds as RobustBounds
+from ._controllers import Switching as Switching
+from ._dynamics import AbstractModel as AbstractModel
+from ._dynamics import RRArm as RRArm
+from ._dynamics import nominal_model as nominal_model
+from ._dynamics import random_perturbation as random_perturbation
+from ._gp import GPData as GPData
+from ._gp import GPFit as GPFit
+from ._gp import GPModel as GPModel
+from ._gp import fit_gp as fit_gp
+from ._gp import identification_data as identification_data
+from ._gp import model_quality as model_quality
 from ._references import SinusoidReference as SinusoidReference
-from ._simulate import (
-    RK4 as RK4,
-    Integrator as Integrator,
-    Metrics as Metrics,
-    Observation as Observation,
-    Solution as Solution,
-    closed_loop as closed_loop,
-    simulate as simulate,
-)
+from ._report import paired_claims as paired_claims
+from ._report import report as report
+from ._simulate import RK4 as RK4
+from ._simulate import Integrator as Integrator
+from ._simulate import Metrics as Metrics
+from ._simulate import Observation as Observation
+from ._simulate import Solution as Solution
+from ._simulate import closed_loop as closed_loop
+from ._simulate import simulate as simulate
+from ._sweep import load_spec as load_spec
+from ._sweep import open_sweep as open_sweep
+from ._sweep import resolve_spec as resolve_spec
+from ._sweep import run_sweep as run_sweep
+from ._tune import load_tune_spec as load_tune_spec
+from ._tune import run_tune as run_tune
 
 __version__ = "0.1.0"

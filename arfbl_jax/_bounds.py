@@ -4,9 +4,8 @@ exactly as experiments.md fixes them: by dense grids refined by local search."""
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from ._controllers import Gains, RobustBounds
+from ._controllers import RobustBounds
 from ._dynamics import AbstractModel, RRArm, solve
 from ._references import SinusoidReference
 
@@ -43,14 +42,19 @@ def robust_bounds(
     t1: float = 10.0,
     velocity_factor: float = 1.5,
     grid: int = 181,
+    coarse: int = 73,
+    vel: int = 21,
 ) -> RobustBounds:
     """``alpha = max_q ||I - M^-1 M_hat||_2``, ``M_max = max_q ||M^-1||_2``,
     ``Phi = max ||n_hat - n||`` over ``q in [-pi, pi]^2`` and
     ``|qdot_i| <= velocity_factor * max_t |qdot^d_i(t)|`` (ours), and
     ``Q_M = max_t ||qddot^d(t)||`` on a 1 ms grid over ``[0, t1]``.
 
+    Grids: ``grid`` points per angle for ``alpha`` and ``M_max``; ``coarse`` per angle
+    and ``vel`` per velocity for ``Phi``; each maximum is then refined by local search.
     For :class:`RRArm` plants and models ``M`` depends on ``q2`` alone and the search
-    over ``q1`` is skipped.  Raises ``ValueError`` if ``alpha >= 1``.
+    over ``q1`` is skipped.  Pure (vmaps over models and references).  Raises
+    ``ValueError`` if ``alpha >= 1`` (when concrete).
     """
     ts = jnp.linspace(0.0, t1, int(round(t1 / 1e-3)) + 1)
     _, qdot_des, qdd_des = jax.vmap(reference)(ts)
@@ -71,9 +75,10 @@ def robust_bounds(
         q, qdot = x[:2], x[2:]
         return jnp.linalg.norm(model.n(q, qdot) - plant.n(q, qdot))
 
-    vel = [jnp.linspace(-v, v, 21) for v in np.asarray(v_max)]
-    coarse = jnp.linspace(-jnp.pi, jnp.pi, 73)
-    xs = jnp.stack(jnp.meshgrid(coarse, coarse, *vel, indexing="ij"), -1).reshape(-1, 4)
+    unit = jnp.linspace(-1.0, 1.0, vel)
+    angles = jnp.linspace(-jnp.pi, jnp.pi, coarse)
+    xs = jnp.stack(jnp.meshgrid(angles, angles, unit, unit, indexing="ij"), -1).reshape(-1, 4)
+    xs = xs * jnp.concatenate([jnp.ones(2), v_max])
     errs = jax.jit(jax.vmap(n_err))(xs)
     lo_x = jnp.concatenate([lo_q, -v_max])
     hi_x = jnp.concatenate([hi_q, v_max])

@@ -42,8 +42,11 @@ _nonneg = lambda v: v >= 0
 _ARM = {f.name: _Key(float, f.default, _pos, "> 0") for f in dataclasses.fields(RRArm)}
 _ARM["gravity"] = _Key(float, 9.8, _nonneg, ">= 0")
 _SOLVERS = {
-    "rk4": RK4, "tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5,
-    "dopri8": diffrax.Dopri8, "heun": diffrax.Heun,
+    "rk4": RK4,
+    "tsit5": diffrax.Tsit5,
+    "dopri5": diffrax.Dopri5,
+    "dopri8": diffrax.Dopri8,
+    "heun": diffrax.Heun,
 }
 _ARM_FACTORS = ("m1", "m2", "l1", "l2", "lc1", "lc2", "I1", "I2")
 
@@ -55,8 +58,12 @@ SCHEMA: dict[str, dict[str, _Key]] = {
     },
     "plant": {k: v for k, v in _ARM.items()},
     "model": {
-        "kind": _Key(str, "nominal", lambda v: v in ("exact", "nominal", "scaled", "random", "gp"),
-                     "one of exact, nominal, scaled, random, gp"),
+        "kind": _Key(
+            str,
+            "nominal",
+            lambda v: v in ("exact", "nominal", "scaled", "random", "gp"),
+            "one of exact, nominal, scaled, random, gp",
+        ),
         "mass_factor": _Key(float, 1.1, _pos, "> 0"),
         "length_factor": _Key(float, 0.95, _pos, "> 0"),
         "seed": _Key(int, 0, _nonneg, ">= 0"),
@@ -184,7 +191,9 @@ def _check_cross(cfg):
         _float_array("run.e0", e0, (2,))
     integ = cfg["integrator"]
     if integ["adaptive"] and integ["solver"] == "rk4":
-        raise ConfigError("integrator.solver: rk4 has no error estimate; use tsit5, dopri5 or dopri8 with adaptive = true")
+        raise ConfigError(
+            "integrator.solver: rk4 has no error estimate; use tsit5, dopri5 or dopri8 with adaptive = true"
+        )
     try:
         build_integrator(cfg)
         _ratio_ok(cfg["run"]["t1"], integ["save_dt"])
@@ -238,8 +247,13 @@ def _toml_value(v):
 def build_integrator(cfg) -> Integrator:
     i = cfg["integrator"]
     return Integrator(
-        dt=i["dt"], save_dt=i["save_dt"], adaptive=i["adaptive"],
-        solver=_SOLVERS[i["solver"]](), rtol=i["rtol"], atol=i["atol"], max_steps=i["max_steps"],
+        dt=i["dt"],
+        save_dt=i["save_dt"],
+        adaptive=i["adaptive"],
+        solver=_SOLVERS[i["solver"]](),
+        rtol=i["rtol"],
+        atol=i["atol"],
+        max_steps=i["max_steps"],
     )
 
 
@@ -271,8 +285,13 @@ def build_gp(cfg, plant):
             raise ConfigError(f"gp.data_file: {err}") from None
     else:
         data = identification_data(
-            jax.random.key(g["data_seed"]), plant, n_samples=g["n_samples"], rate=g["rate"],
-            amplitude=r["amplitude"], n_terms=r["n_terms"], noise_std=g["noise_std"],
+            jax.random.key(g["data_seed"]),
+            plant,
+            n_samples=g["n_samples"],
+            rate=g["rate"],
+            amplitude=r["amplitude"],
+            n_terms=r["n_terms"],
+            noise_std=g["noise_std"],
         )
     fit = _fit_gp_jit(data, jax.random.key(g["fit_seed"]), g["n_restarts"], g["n_steps"], g["learning_rate"])
     return GPModel.from_fit(data, fit), data, fit
@@ -288,8 +307,11 @@ def build_reference(cfg) -> SinusoidReference:
     if r["omega"] is not None:
         return SinusoidReference(jnp.asarray(r["omega"], dtype=float), r["amplitude"])
     return SinusoidReference.random(
-        jax.random.key(r["seed"]), n_terms=r["n_terms"], amplitude=r["amplitude"],
-        omega_min=r["omega_min"], omega_max=r["omega_max"],
+        jax.random.key(r["seed"]),
+        n_terms=r["n_terms"],
+        amplitude=r["amplitude"],
+        omega_min=r["omega_min"],
+        omega_max=r["omega_max"],
     )
 
 
@@ -306,9 +328,7 @@ def build_controller(cfg, plant, model, reference):
         return FBL(model, gains)
     if kind == "rfbl":
         try:
-            bounds = robust_bounds(
-                plant, model, reference, t1=cfg["run"]["t1"], velocity_factor=c["velocity_factor"]
-            )
+            bounds = robust_bounds(plant, model, reference, t1=cfg["run"]["t1"], velocity_factor=c["velocity_factor"])
         except ValueError as err:
             raise ConfigError(f"run.controller = rfbl: {err}") from None
         return RFBL(model, gains, bounds, eps=c["eps"], margin=c["margin"], switching=switching)

@@ -84,10 +84,7 @@ class Gains(eqx.Module):
 
     def __check_init__(self):
         if self.kp.ndim != 1 or self.kd.shape != self.kp.shape:
-            raise ValueError(
-                f"kp and kd must be vectors of one length, got {self.kp.shape} "
-                f"and {self.kd.shape}"
-            )
+            raise ValueError(f"kp and kd must be vectors of one length, got {self.kp.shape} and {self.kd.shape}")
         check_range("kp", self.kp, lambda v: v > 0, "> 0")
         check_range("kd", self.kd, lambda v: v > 0, "> 0")
         check_range("p", self.p, lambda v: v > 0, "> 0")
@@ -105,9 +102,7 @@ class Gains(eqx.Module):
 
     def H(self) -> Float[Array, "2*joint 2*joint"]:
         n = self.n_joints
-        return jnp.block(
-            [[jnp.zeros((n, n)), jnp.eye(n)], [-jnp.diag(self.kp), -jnp.diag(self.kd)]]
-        )
+        return jnp.block([[jnp.zeros((n, n)), jnp.eye(n)], [-jnp.diag(self.kp), -jnp.diag(self.kd)]])
 
     def Q(self) -> Float[Array, "2*joint 2*joint"]:
         """Solution of ``H^T Q + Q H = -p I`` (Kronecker form: differentiable, and
@@ -197,9 +192,11 @@ class RFBL(AbstractController):
 
     def rho(self, rho_state, xi_norm):
         b = self.bounds
-        return (1 + self.margin) * (
-            b.alpha * b.Q_M + b.alpha * self.gains.K_norm() * xi_norm + b.M_max * b.Phi
-        ) / (1 - b.alpha)
+        return (
+            (1 + self.margin)
+            * (b.alpha * b.Q_M + b.alpha * self.gains.K_norm() * xi_norm + b.M_max * b.Phi)
+            / (1 - b.alpha)
+        )
 
     def w(self, rho, z, z_norm):
         return _boundary_layer(self.switching, self.eps, rho, z, z_norm)
@@ -233,7 +230,5 @@ class ARFBL(AbstractController):
 
     def rho_dot(self, V_dot, z_norm):
         s = self.switching
-        grow = s.indicator(V_dot + self.eps1, s.vdot_scale) * s.indicator(
-            z_norm - self.eps, self.eps
-        )
+        grow = s.indicator(V_dot + self.eps1, s.vdot_scale) * s.indicator(z_norm - self.eps, self.eps)
         return self.k_rho * grow

@@ -38,9 +38,7 @@ def solve(A: Float[Array, "n n"], b: Float[Array, " n"]) -> Float[Array, " n"]:
     """``A^{-1} b``; closed form (Cramer's rule) for the 2x2 case that matters here."""
     if A.shape == (2, 2):
         det = A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
-        return jnp.stack(
-            [A[1, 1] * b[0] - A[0, 1] * b[1], A[0, 0] * b[1] - A[1, 0] * b[0]]
-        ) / det
+        return jnp.stack([A[1, 1] * b[0] - A[0, 1] * b[1], A[0, 0] * b[1] - A[1, 0] * b[0]]) / det
     return jnp.linalg.solve(A, b)
 
 
@@ -52,9 +50,7 @@ class AbstractModel(eqx.Module):
         """Inertia matrix."""
 
     @abc.abstractmethod
-    def n(
-        self, q: Float[Array, " joint"], qdot: Float[Array, " joint"]
-    ) -> Float[Array, " joint"]:
+    def n(self, q: Float[Array, " joint"], qdot: Float[Array, " joint"]) -> Float[Array, " joint"]:
         """Coriolis, centrifugal and gravity torques ``C(q, qdot) qdot + g(q)``."""
 
     def g(self, q: Float[Array, " joint"]) -> Float[Array, " joint"]:
@@ -160,14 +156,10 @@ class RRArm(AbstractModel):
                 f"allowed: {list(_FACTOR_NAMES)} (gravity is never perturbed)"
             )
         values = {k: getattr(self, k) * jnp.asarray(v) for k, v in factors.items()}
-        return eqx.tree_at(
-            lambda a: [getattr(a, k) for k in values], self, list(values.values())
-        )
+        return eqx.tree_at(lambda a: [getattr(a, k) for k in values], self, list(values.values()))
 
 
-def nominal_model(
-    arm: RRArm, *, mass_factor: float = 1.1, length_factor: float = 0.95
-) -> RRArm:
+def nominal_model(arm: RRArm, *, mass_factor: float = 1.1, length_factor: float = 0.95) -> RRArm:
     """The default perturbed nominal model of experiment 1 (experiments.md): masses and
     inertias times 1.1, lengths and centre-of-mass distances times 0.95."""
     m, ell = mass_factor, length_factor
@@ -177,7 +169,5 @@ def nominal_model(
 def random_perturbation(key: PRNGKeyArray, arm: RRArm, delta=0.2) -> RRArm:
     """``arm`` with each of its 8 parameters (masses, inertias, lengths, centre-of-mass
     distances) multiplied by an independent ``U[1 - delta, 1 + delta]`` factor."""
-    factors = jax.random.uniform(
-        key, (len(_FACTOR_NAMES),), minval=1.0 - delta, maxval=1.0 + delta
-    )
+    factors = jax.random.uniform(key, (len(_FACTOR_NAMES),), minval=1.0 - delta, maxval=1.0 + delta)
     return arm.scaled(**dict(zip(_FACTOR_NAMES, factors)))

@@ -62,7 +62,9 @@ class GPData(eqx.Module):
             except ValueError as err:
                 raise ValueError(f"{path}: not a numeric CSV: {err}") from None
             if table.shape[1] != 8:
-                raise ValueError(f"{path}: expected 8 columns (q1, q2, qd1, qd2, qdd1, qdd2, tau1, tau2), got {table.shape[1]}")
+                raise ValueError(
+                    f"{path}: expected 8 columns (q1, q2, qd1, qd2, qdd1, qdd2, tau1, tau2), got {table.shape[1]}"
+                )
             return cls(table[:, :6], table[:, 6:])
         raise ValueError(f"GP data file must be .npz or .csv, got {path.name}")
 
@@ -245,7 +247,10 @@ def model_quality(model: GPModel, plant: RRArm, key: PRNGKeyArray, *, n_refs=4, 
     M, M_hat = jax.vmap(plant.M)(q), jax.vmap(model.M)(q)
     n, n_hat = jax.vmap(plant.n)(q, qdot), jax.vmap(model.n)(q, qdot)
     g, g_hat = jax.vmap(plant.g)(q), jax.vmap(model.g)(q)
-    rel = lambda a, b: float(jnp.sqrt(jnp.mean(jnp.sum((a - b) ** 2, axis=tuple(range(1, a.ndim))))) / jnp.sqrt(jnp.mean(jnp.sum(b**2, axis=tuple(range(1, b.ndim))))))
+    rel = lambda a, b: float(
+        jnp.sqrt(jnp.mean(jnp.sum((a - b) ** 2, axis=tuple(range(1, a.ndim)))))
+        / jnp.sqrt(jnp.mean(jnp.sum(b**2, axis=tuple(range(1, b.ndim)))))
+    )
     sym = jnp.abs(M_hat[:, 0, 1] - M_hat[:, 1, 0]) <= 1e-6 * jnp.abs(M_hat).max()
     eig_min = jnp.linalg.eigvalsh(0.5 * (M_hat + jnp.swapaxes(M_hat, 1, 2)))[:, 0]
     return {

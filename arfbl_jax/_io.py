@@ -12,16 +12,30 @@ from ._config import to_toml
 from ._simulate import Solution
 
 _SERIES = ("q", "q_des", "e", "edot", "tau", "rho", "z_norm", "V_dot")
-_UNITS = {"q": "rad", "q_des": "rad", "e": "rad", "edot": "rad/s", "tau": "N m",
-          "rho": "rad/s^2", "z_norm": "1", "V_dot": "1/s"}
+_UNITS = {
+    "q": "rad",
+    "q_des": "rad",
+    "e": "rad",
+    "edot": "rad/s",
+    "tau": "N m",
+    "rho": "rad/s^2",
+    "z_norm": "1",
+    "V_dot": "1/s",
+}
 
 
 def metrics_dict(sol: Solution) -> dict:
     m = sol.metrics
     return {
-        "ss_rms": float(m.ss_rms), "max_e": float(m.max_e),
+        "ss_rms": float(m.ss_rms),
+        "max_e": float(m.max_e),
         "peak_tau": [float(x) for x in np.asarray(m.peak_tau)],
-        "tv_per_s": float(m.tv_per_s), "final_rho": float(m.final_rho),
+        "tv_per_s": float(m.tv_per_s),
+        "final_rho": float(m.final_rho),
+        "mean_rho_ss": float(m.mean_rho_ss),
+        "max_z_ss": float(m.max_z_ss),
+        "mean_e2": float(m.mean_e2),
+        "mean_tau2": float(m.mean_tau2),
         "status": int(sol.status),
     }
 

@@ -19,9 +19,7 @@ class SinusoidReference(eqx.Module):
 
     def __check_init__(self):
         if self.omega.ndim != 2:
-            raise ValueError(
-                f"omega must have shape (joint, K), got shape {self.omega.shape}"
-            )
+            raise ValueError(f"omega must have shape (joint, K), got shape {self.omega.shape}")
 
     @classmethod
     def random(
@@ -35,9 +33,7 @@ class SinusoidReference(eqx.Module):
         omega_max: float = 3 * math.pi,
     ) -> "SinusoidReference":
         """Frequencies drawn independently from ``U[omega_min, omega_max]`` rad/s."""
-        omega = jax.random.uniform(
-            key, (n_joints, n_terms), minval=omega_min, maxval=omega_max
-        )
+        omega = jax.random.uniform(key, (n_joints, n_terms), minval=omega_min, maxval=omega_max)
         return cls(omega, amplitude)
 
     def __call__(self, t: Float[Array, ""]) -> tuple[Array, Array, Array]:

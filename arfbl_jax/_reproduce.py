@@ -49,8 +49,9 @@ def experiment1(cfg: dict | None = None) -> dict:
 def experiment2(cfg: dict | None = None) -> dict:
     """Experiment 2 (GP model from 50 samples): FBL vs ARFBL (``k_rho = 500``), hard
     law.  The GP is fitted once and shared by both controllers."""
-    base = _with(cfg or _config.resolve({}), switching={"law": "hard"}, model={"kind": "gp"},
-                 controller={"k_rho": 500.0})
+    base = _with(
+        cfg or _config.resolve({}), switching={"law": "hard"}, model={"kind": "gp"}, controller={"k_rho": 500.0}
+    )
     setup = _config.build(_with(base, run={"controller": "fbl"}))
     model = setup.controller.model
     _, data, fit = _config.build_gp(base, setup.plant)
@@ -74,13 +75,33 @@ def claims_experiment2(exp) -> list[dict]:
     seeds = {"data_seed": cfg["gp"]["data_seed"], "fit_seed": cfg["gp"]["fit_seed"]}
     return [
         {"claim": 3, "holds": ss_f >= 0.05, "evidence": {"ss_rms_fbl_gp": ss_f, "threshold": 0.05, **seeds}},
-        {"claim": 4, "holds": ss_a <= 0.5 * ss_f,
-         "evidence": {"ss_rms_arfbl_gp": ss_a, "ss_rms_fbl_gp": ss_f, "ratio": ss_a / ss_f, "threshold": 0.5, **seeds}},
-        {"claim": 5, "holds": all(x <= y for x, y in zip(peak_a, peak_f)) and tv_a <= tv_f,
-         "evidence": {"peak_tau_arfbl": peak_a, "peak_tau_fbl": peak_f, "tv_per_s_arfbl": tv_a,
-                      "tv_per_s_fbl": tv_f, **seeds}},
-        {"claim": 6, "holds": rho_T > 0 and rho_T - rho_75 <= 0.01 * rho_T and z_late < eps,
-         "evidence": {"rho_T": rho_T, "rho_0.75T": rho_75, "max_z_norm_last_quarter": z_late, "eps": eps, **seeds}},
+        {
+            "claim": 4,
+            "holds": ss_a <= 0.5 * ss_f,
+            "evidence": {
+                "ss_rms_arfbl_gp": ss_a,
+                "ss_rms_fbl_gp": ss_f,
+                "ratio": ss_a / ss_f,
+                "threshold": 0.5,
+                **seeds,
+            },
+        },
+        {
+            "claim": 5,
+            "holds": all(x <= y for x, y in zip(peak_a, peak_f)) and tv_a <= tv_f,
+            "evidence": {
+                "peak_tau_arfbl": peak_a,
+                "peak_tau_fbl": peak_f,
+                "tv_per_s_arfbl": tv_a,
+                "tv_per_s_fbl": tv_f,
+                **seeds,
+            },
+        },
+        {
+            "claim": 6,
+            "holds": rho_T > 0 and rho_T - rho_75 <= 0.01 * rho_T and z_late < eps,
+            "evidence": {"rho_T": rho_T, "rho_0.75T": rho_75, "max_z_norm_last_quarter": z_late, "eps": eps, **seeds},
+        },
     ]
 
 
@@ -100,17 +121,28 @@ def claims_experiment1(exp) -> list[dict]:
     eps = cfg["controller"]["eps"]
     return [
         {
-            "claim": 1, "holds": ratio <= 1.5,
-            "evidence": {"ss_rms_arfbl": float(a.metrics.ss_rms), "ss_rms_rfbl": float(r.metrics.ss_rms),
-                         "ratio": ratio, "threshold": 1.5},
+            "claim": 1,
+            "holds": ratio <= 1.5,
+            "evidence": {
+                "ss_rms_arfbl": float(a.metrics.ss_rms),
+                "ss_rms_rfbl": float(r.metrics.ss_rms),
+                "ratio": ratio,
+                "threshold": 1.5,
+            },
         },
         {
-            "claim": 2, "holds": abs(rho_a - rho_rfbl) <= 0.25 * rho_rfbl,
-            "evidence": {"rho_arfbl_T": rho_a, "mean_rho_rfbl_second_half": rho_rfbl,
-                         "relative_gap": abs(rho_a - rho_rfbl) / rho_rfbl, "threshold": 0.25},
+            "claim": 2,
+            "holds": abs(rho_a - rho_rfbl) <= 0.25 * rho_rfbl,
+            "evidence": {
+                "rho_arfbl_T": rho_a,
+                "mean_rho_rfbl_second_half": rho_rfbl,
+                "relative_gap": abs(rho_a - rho_rfbl) / rho_rfbl,
+                "threshold": 0.25,
+            },
         },
         {
-            "claim": 7, "holds": z_max < eps,
+            "claim": 7,
+            "holds": z_max < eps,
             "evidence": {"eps1": 0.1, "max_z_norm_second_half": z_max, "eps": eps},
         },
     ]
@@ -136,33 +168,52 @@ def _fmt(v):
 
 
 def claims_markdown(claims, tables) -> str:
-    lines = ["# Claims of the paper, checked", "",
-             "Decided by the tests of experiments.md on the paper's hard switching law.", "",
-             "| claim | statement | holds | evidence |", "|---|---|---|---|"]
+    lines = [
+        "# Claims of the paper, checked",
+        "",
+        "Decided by the tests of experiments.md on the paper's hard switching law.",
+        "",
+        "| claim | statement | holds | evidence |",
+        "|---|---|---|---|",
+    ]
     for c in claims:
         ev = "; ".join(f"{k} = {_fmt(v)}" for k, v in c["evidence"].items())
         text = CLAIM_TEXT[c["claim"]].replace("|", "\\|")
         lines.append(f"| {c['claim']} | {text} | {'yes' if c['holds'] else '**no**'} | {ev} |")
     for title, rows in tables.items():
-        lines += ["", f"## {title}", "", "| run | ss_rms [rad] | max norm(e) [rad] | peak tau [N m] | TV/s [N m/s] | final rho | status |",
-                  "|---|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            f"## {title}",
+            "",
+            "| run | ss_rms [rad] | max norm(e) [rad] | peak tau [N m] | TV/s [N m/s] | final rho | status |",
+            "|---|---|---|---|---|---|---|",
+        ]
         for name, m in rows.items():
-            lines.append(f"| {name} | {m['ss_rms']:.4g} | {m['max_e']:.4g} | {_fmt(m['peak_tau'])} | "
-                         f"{m['tv_per_s']:.4g} | {m['final_rho']:.4g} | {m['status']} |")
+            lines.append(
+                f"| {name} | {m['ss_rms']:.4g} | {m['max_e']:.4g} | {_fmt(m['peak_tau'])} | "
+                f"{m['tv_per_s']:.4g} | {m['final_rho']:.4g} | {m['status']} |"
+            )
     return "\n".join(lines) + "\n"
 
 
 def _gp_markdown(exp2) -> str:
     fit, q = exp2["fit"], exp2["quality"]
     g = exp2["config"]["gp"]
-    lines = ["", "## Experiment 2: the GP model", "",
-             f"Data: {exp2['data'].X.shape[0]} samples (data_seed = {g['data_seed']}, noise_std = {g['noise_std']}); "
-             f"fit: {g['n_restarts']} restarts x {g['n_steps']} adam steps (fit_seed = {g['fit_seed']}).", "",
-             "| joint | lengthscales (q1, q2, qd1, qd2, qdd1, qdd2) | variance | noise std | NMLL (best) | NMLL of the restarts |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        "",
+        "## Experiment 2: the GP model",
+        "",
+        f"Data: {exp2['data'].X.shape[0]} samples (data_seed = {g['data_seed']}, noise_std = {g['noise_std']}); "
+        f"fit: {g['n_restarts']} restarts x {g['n_steps']} adam steps (fit_seed = {g['fit_seed']}).",
+        "",
+        "| joint | lengthscales (q1, q2, qd1, qd2, qdd1, qdd2) | variance | noise std | NMLL (best) | NMLL of the restarts |",
+        "|---|---|---|---|---|---|",
+    ]
     for j in range(fit.nmll.shape[0]):
-        lines.append(f"| {j + 1} | {_fmt([float(x) for x in fit.lengthscale[j]])} | {float(fit.variance[j]):.4g} | "
-                     f"{float(fit.noise_std[j]):.3g} | {float(fit.nmll[j]):.4g} | {_fmt([float(x) for x in fit.restart_nmll[j]])} |")
+        lines.append(
+            f"| {j + 1} | {_fmt([float(x) for x in fit.lengthscale[j]])} | {float(fit.variance[j]):.4g} | "
+            f"{float(fit.noise_std[j]):.3g} | {float(fit.nmll[j]):.4g} | {_fmt([float(x) for x in fit.restart_nmll[j]])} |"
+        )
     lines += ["", f"Model quality on {q['n_states']} held-out states along 4 fresh references:", ""]
     lines += [f"- {k}: {_fmt(v)}" for k, v in q.items() if k != "n_states"]
     return "\n".join(lines) + "\n"
@@ -224,22 +275,32 @@ def reproduce(out_dir: str | Path = "results", *, progress=print) -> list[dict]:
     claims = claims_experiment1(exp1)
     tables = {"Experiment 1 runs": {k: metrics_dict(s) for k, (_, s) in exp1["runs"].items()}}
     b = exp1["runs"]["RFBL"][0].controller.bounds
-    progress("  RFBL bounds: " + ", ".join(f"{k} = {float(getattr(b, k)):.4g}" for k in ("alpha", "M_max", "Phi", "Q_M")))
+    progress(
+        "  RFBL bounds: " + ", ".join(f"{k} = {float(getattr(b, k)):.4g}" for k in ("alpha", "M_max", "Phi", "Q_M"))
+    )
 
     progress("experiment 2: GP model from 50 samples (FBL, ARFBL with k_rho = 500)")
     exp2 = experiment2()
     claims += claims_experiment2(exp2)
     tables["Experiment 2 runs (GP model)"] = {k: metrics_dict(s) for k, (_, s) in exp2["runs"].items()}
     fit = exp2["fit"]
-    progress(f"  GP fit: NMLL per joint = {np.asarray(fit.nmll).round(3).tolist()}; "
-             f"held-out torque RMSE = {np.round(exp2['quality']['torque_rmse'], 4).tolist()} N m")
+    progress(
+        f"  GP fit: NMLL per joint = {np.asarray(fit.nmll).round(3).tolist()}; "
+        f"held-out torque RMSE = {np.round(exp2['quality']['torque_rmse'], 4).tolist()} N m"
+    )
     extra = _gp_markdown(exp2)
 
     figures = {
-        "fig2_arfbl_vs_rfbl.png": lambda p: _figure_tracking(exp1["runs"], ["ARFBL", "RFBL"], "Experiment 1: ARFBL vs RFBL (perturbed model)", p),
+        "fig2_arfbl_vs_rfbl.png": lambda p: _figure_tracking(
+            exp1["runs"], ["ARFBL", "RFBL"], "Experiment 1: ARFBL vs RFBL (perturbed model)", p
+        ),
         "fig3_rho.png": lambda p: _figure_rho(exp1["runs"], ["ARFBL", "RFBL"], "Experiment 1: rho of ARFBL vs RFBL", p),
-        "fig4_gp_fbl_vs_arfbl.png": lambda p: _figure_tracking(exp2["runs"], ["FBL", "ARFBL"], "Experiment 2: FBL vs ARFBL with the GP model", p),
-        "fig5_gp_rho.png": lambda p: _figure_rho(exp2["runs"], ["ARFBL"], "Experiment 2: rho of ARFBL with the GP model", p),
+        "fig4_gp_fbl_vs_arfbl.png": lambda p: _figure_tracking(
+            exp2["runs"], ["FBL", "ARFBL"], "Experiment 2: FBL vs ARFBL with the GP model", p
+        ),
+        "fig5_gp_rho.png": lambda p: _figure_rho(
+            exp2["runs"], ["ARFBL"], "Experiment 2: rho of ARFBL with the GP model", p
+        ),
     }
     for name, draw in figures.items():
         atomic_write(out / name, lambda tmp, draw=draw: draw(tmp + ".png") or Path(tmp + ".png").replace(tmp))
@@ -247,7 +308,9 @@ def reproduce(out_dir: str | Path = "results", *, progress=print) -> list[dict]:
     atomic_write(out / "claims.json", lambda tmp: Path(tmp).write_text(json.dumps(claims, indent=2) + "\n"))
     atomic_write(out / "claims.md", lambda tmp: Path(tmp).write_text(claims_markdown(claims, tables) + extra))
     for c in claims:
-        progress(f"  claim {c['claim']}: {'holds' if c['holds'] else 'does NOT hold'}  "
-                 + ", ".join(f"{k}={_fmt(v)}" for k, v in c["evidence"].items()))
+        progress(
+            f"  claim {c['claim']}: {'holds' if c['holds'] else 'does NOT hold'}  "
+            + ", ".join(f"{k}={_fmt(v)}" for k, v in c["evidence"].items())
+        )
     progress(f"wrote {out}/ in {time.perf_counter() - start:.1f} s")
     return claims

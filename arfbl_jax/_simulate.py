@@ -47,8 +47,12 @@ State = tuple[Array, Array, Array]  # (q, qdot, rho)
 
 
 def closed_loop(
-    t, y: State, plant: AbstractModel, controller: AbstractController,
-    reference: SinusoidReference, Q: Float[Array, "2*joint 2*joint"],
+    t,
+    y: State,
+    plant: AbstractModel,
+    controller: AbstractController,
+    reference: SinusoidReference,
+    Q: Float[Array, "2*joint 2*joint"],
 ) -> tuple[State, Observation]:
     """Vector field of the closed loop, and what is observed at ``(t, y)``.
 
@@ -83,6 +87,10 @@ class Metrics(eqx.Module):
     peak_tau: Float[Array, " joint"]  # max |tau_i|
     tv_per_s: Float[Array, ""]  # sum_k sum_i |tau_i(t_k+1) - tau_i(t_k)| / T
     final_rho: Float[Array, ""]
+    mean_rho_ss: Float[Array, ""]  # mean rho over t >= T/2 (claim 2)
+    max_z_ss: Float[Array, ""]  # max ||z|| over t >= T/2 (claim 7)
+    mean_e2: Float[Array, ""]  # mean ||e||^2 over all samples (tracking cost)
+    mean_tau2: Float[Array, ""]  # mean ||tau||^2 over all samples (control effort)
 
 
 class _Accumulator(eqx.Module):
@@ -91,27 +99,42 @@ class _Accumulator(eqx.Module):
     peak_tau: Array
     tv: Array
     prev_tau: Array
+    sum_rho_ss: Array
+    max_z_ss: Array
+    sum_e2: Array
+    sum_tau2: Array
 
     @classmethod
     def start(cls, tau0) -> "_Accumulator":
         zero = jnp.zeros_like(tau0[0])
-        return cls(zero, zero, jnp.zeros_like(tau0), zero, tau0)
+        return cls(zero, zero, jnp.zeros_like(tau0), zero, tau0, zero, zero, zero, zero)
 
-    def update(self, e, tau, k, k_ss) -> "_Accumulator":
-        """Take in sample ``k`` (error ``e``, torque ``tau``)."""
-        e2 = dot(e, e)
+    def update(self, obs: Observation, k, k_ss) -> "_Accumulator":
+        """Take in sample ``k``."""
+        e2, tau, ss = dot(obs.e, obs.e), obs.tau, k >= k_ss
         return _Accumulator(
-            self.sum_e2_ss + jnp.where(k >= k_ss, e2, 0.0),
+            self.sum_e2_ss + jnp.where(ss, e2, 0.0),
             jnp.maximum(self.max_e2, e2),
             jnp.maximum(self.peak_tau, jnp.abs(tau)),
             self.tv + jnp.where(k > 0, jnp.sum(jnp.abs(tau - self.prev_tau)), 0.0),
             tau,
+            self.sum_rho_ss + jnp.where(ss, obs.rho, 0.0),
+            jnp.maximum(self.max_z_ss, jnp.where(ss, obs.z_norm, 0.0)),
+            self.sum_e2 + e2,
+            self.sum_tau2 + dot(tau, tau),
         )
 
-    def finish(self, n_ss, t1, final_rho) -> Metrics:
+    def finish(self, n_ss, n_all, t1, final_rho) -> Metrics:
         return Metrics(
-            jnp.sqrt(self.sum_e2_ss / n_ss), jnp.sqrt(self.max_e2), self.peak_tau, self.tv / t1,
+            jnp.sqrt(self.sum_e2_ss / n_ss),
+            jnp.sqrt(self.max_e2),
+            self.peak_tau,
+            self.tv / t1,
             final_rho,
+            self.sum_rho_ss / n_ss,
+            self.max_z_ss,
+            self.sum_e2 / n_all,
+            self.sum_tau2 / n_all,
         )
 
 
@@ -205,7 +228,7 @@ def simulate(
     ts = jnp.arange(n_samples // per_save + 1) * integrator.save_dt
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in y1]))
     status = jnp.where(finite, status, 1)
-    return Solution(ts, obs, acc.finish(n_ss, t1, obs.rho[-1]), status)
+    return Solution(ts, obs, acc.finish(n_ss, n_samples + 1, t1, obs.rho[-1]), status)
 
 
 def _erk_step(tableau, field, t, y, f0, dt):
@@ -213,9 +236,7 @@ def _erk_step(tableau, field, t, y, f0, dt):
     stages unrolled, given the first stage ``f0 = field(t, y)``."""
 
     def combine(weights, ks):
-        return jax.tree.map(
-            lambda y0, *k: y0 + dt * sum(w * kk for w, kk in zip(weights, k) if w != 0), y, *ks
-        )
+        return jax.tree.map(lambda y0, *k: y0 + dt * sum(w * kk for w, kk in zip(weights, k) if w != 0), y, *ks)
 
     ks = [f0]
     for c, a_row in zip(tableau.c, tableau.a_lower):
@@ -239,19 +260,20 @@ def _fixed(observe, y0, args, n_samples, per_save, k_ss, integ):
         for j in range(1, substeps):
             tj = t + j * integ.dt
             y = _erk_step(tableau, field, tj, y, field(tj, y), integ.dt)
-        return (k + 1, y, acc.update(obs.e, obs.tau, k, k_ss)), obs
+        return (k + 1, y, acc.update(obs, k, k_ss)), obs
 
+    # Checkpointed: reverse-mode AD keeps one carry per save block and recomputes the
+    # block (memory O(n_save), not O(n_steps)); no effect on the forward pass.
+    @jax.checkpoint
     def block(carry, _):
         carry, obs = sample(carry)
         carry, _ = jax.lax.scan(lambda c, _: (sample(c)[0], None), carry, length=per_save - 1)
         return carry, obs
 
     acc0 = _Accumulator.start(observe(0.0, y0).tau)
-    (k, y1, acc), saved = jax.lax.scan(
-        block, (jnp.asarray(0), y0, acc0), length=n_samples // per_save
-    )
+    (k, y1, acc), saved = jax.lax.scan(block, (jnp.asarray(0), y0, acc0), length=n_samples // per_save)
     last = observe(k * integ.sample_dt, y1)
-    acc = acc.update(last.e, last.tau, k, k_ss)
+    acc = acc.update(last, k, k_ss)
     return _stack_last(saved, last), acc, y1, jnp.asarray(0)
 
 
@@ -262,23 +284,25 @@ def _stack_last(saved, last):
 def _adaptive(term, observe, y0, args, n_samples, k_ss, integ):
     ts = jnp.arange(n_samples + 1) * integ.sample_dt
     sol = diffrax.diffeqsolve(
-        term, integ.solver or diffrax.Tsit5(), 0.0, ts[-1], integ.dt, y0, args,
+        term,
+        integ.solver or diffrax.Tsit5(),
+        0.0,
+        ts[-1],
+        integ.dt,
+        y0,
+        args,
         saveat=diffrax.SaveAt(ts=ts),
-        stepsize_controller=diffrax.PIDController(
-            rtol=integ.rtol, atol=integ.atol, dtmin=None
-        ),
-        max_steps=integ.max_steps, throw=False,
+        stepsize_controller=diffrax.PIDController(rtol=integ.rtol, atol=integ.atol, dtmin=None),
+        max_steps=integ.max_steps,
+        throw=False,
     )
     obs = jax.vmap(observe)(ts, sol.ys)
 
     def accumulate(acc, k_obs):
-        k, e, tau = k_obs
-        return acc.update(e, tau, k, k_ss), None
+        k, o = k_obs
+        return acc.update(o, k, k_ss), None
 
-    acc, _ = jax.lax.scan(
-        accumulate, _Accumulator.start(obs.tau[0]),
-        (jnp.arange(n_samples + 1), obs.e, obs.tau),
-    )
+    acc, _ = jax.lax.scan(accumulate, _Accumulator.start(obs.tau[0]), (jnp.arange(n_samples + 1), obs))
     per_save = _ratio("save_dt", integ.save_dt, "sample_dt", integ.sample_dt)
     saved = jax.tree.map(lambda x: x[::per_save], obs)
     y1 = jax.tree.map(lambda x: x[-1], sol.ys)

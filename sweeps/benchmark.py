@@ -100,11 +100,80 @@ def _timed(fn, *args, repeat=1):
     return out, first - best, best
 
 
+def sweep_worker(store, trajectories, t1, chunk):
+    """Time the sweep engine: the first chunk compiles, the rest is timed."""
+    import shutil
+
+    spec = aj.resolve_spec(
+        {
+            "sweep": {"trajectories": trajectories, "chunk_size": chunk, "controllers": ["arfbl"]},
+            "base": {"run": {"t1": t1}},
+        }
+    )
+    shutil.rmtree(store, ignore_errors=True)
+    aj.run_sweep(spec, store, trajectories=chunk, progress=False)
+    t0 = time.perf_counter()
+    aj.run_sweep(spec, store, progress=False)
+    rate = (trajectories - chunk) * t1 / (time.perf_counter() - t0)
+    shutil.rmtree(store, ignore_errors=True)
+    import resource
+
+    rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps({"devices": jax.device_count(), "sim_s_per_s": rate, "peak_rss_mb": rss_mb}))
+
+
+def grad_worker(mode, B=16):
+    """Time (and peak memory) of one gradient of the tuning batch cost w.r.t.
+    (k_rho, eps), relative to one forward evaluation of the same batch."""
+    import resource
+
+    from arfbl_jax._tune import _draws, make_cost, resolve_tune_spec
+
+    spec = resolve_tune_spec(
+        {"tune": {"train_trajectories": B, "tv_weight": 1e-7}, "grid": {"k_rho": [1000.0], "eps": [0.5]}}
+    )
+    plant, refs, models = _draws(spec, 0, B)
+    cost = make_cost(spec, plant, refs, models, law="smooth")
+    loss = lambda x: cost({"k_rho": jnp.exp(x[0]), "eps": jnp.exp(x[1])})[0]
+    x = jnp.log(jnp.array([1000.0, 0.5]))
+    fns = {"value": jax.jit(loss), "forward": jax.jit(jax.jacfwd(loss)), "reverse": jax.jit(jax.grad(loss))}
+    _, _, t_val = _timed(fns["value"], x, repeat=2)
+    _, c, t = _timed(fns[mode], x, repeat=2) if mode != "value" else (None, 0, t_val)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps({"mode": mode, "ratio": t / t_val, "seconds": t, "value_seconds": t_val, "peak_rss_mb": rss}))
+
+
+def _worker(args, devices=1):
+    import os
+    import subprocess
+    import sys
+    import tempfile
+
+    env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"}
+    with tempfile.TemporaryDirectory() as tmp:
+        out = subprocess.run(
+            [sys.executable, __file__, "--sweep-worker", f"{tmp}/store", *map(str, args)],
+            env=env,
+            check=True,
+            capture_output=True,
+            text=True,
+        ).stdout
+    result = json.loads(out.strip().splitlines()[-1])
+    return result["sim_s_per_s"], result["peak_rss_mb"]
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true", help="small batches (smoke run)")
     parser.add_argument("--repeat", type=int, default=2, help="timed runs per method (best kept)")
+    parser.add_argument("--sweep-worker", nargs=4, metavar=("STORE", "N", "T1", "CHUNK"), help=argparse.SUPPRESS)
+    parser.add_argument("--grad-worker", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.grad_worker:
+        return grad_worker(args.grad_worker)
+    if args.sweep_worker:
+        store, n, t1, chunk = args.sweep_worker
+        return sweep_worker(store, int(n), float(t1), int(chunk))
     batches = [1, 64] if args.quick else [1, 256, 4096]
     plant, model = aj.RRArm(), aj.nominal_model(aj.RRArm())
     gains = aj.Gains.default()
@@ -187,10 +256,44 @@ def main():
         f = jax.jit(jax.vmap(lambda y, c=c: aj.closed_loop(0.3, y, plant, c, ref0, gains.Q())[0]))
         _, _, t = _timed(f, states, repeat=20)
         rhs_ns[name] = t / 4096 * 1e9
-    print(f"right-hand side, per state (batch 4096): analytic {rhs_ns['analytic']:.0f} ns, "
-          f"GP {rhs_ns['gp']:.0f} ns ({rhs_ns['gp'] / rhs_ns['analytic']:.1f}x)")
+    print(
+        f"right-hand side, per state (batch 4096): analytic {rhs_ns['analytic']:.0f} ns, "
+        f"GP {rhs_ns['gp']:.0f} ns ({rhs_ns['gp'] / rhs_ns['analytic']:.1f}x)"
+    )
 
+    # The sweep engine (chunks of B, streamed to a store) against raw simulate at the
+    # same batch size, on one and two (forced host) CPU devices, in subprocesses.
     B = batches[-1]
+    n_sweep = 3 * B
+    sweep_1, _ = _worker((n_sweep, T1, B), devices=1)
+    sweep_2, _ = _worker((n_sweep, T1, B), devices=2)
+    print(
+        f"sweep engine, chunks of {B}: 1 device {sweep_1:.1f} sim-s/s, 2 devices {sweep_2:.1f} sim-s/s "
+        f"({sweep_2 / sweep_1:.2f}x)"
+    )
+    # Peak memory of a 100,000-trajectory metrics-only sweep (T = 1 s to keep the
+    # benchmark short: metrics-only memory does not grow with T).
+    n_big = 2_000 if args.quick else 100_000
+    _, rss_mb = _worker((n_big, 1.0, 4096), devices=1)
+    print(f"{n_big}-trajectory metrics-only sweep: peak RSS {rss_mb:.0f} MB")
+
+    # Gradient of the tuning cost (B = 16, T = 10 s): forward vs reverse mode, each in
+    # its own process for its peak memory.
+    grads = {}
+    for mode in ("value", "forward", "reverse"):
+        import subprocess
+        import sys
+
+        out = subprocess.run(
+            [sys.executable, __file__, "--grad-worker", mode], check=True, capture_output=True, text=True
+        ).stdout
+        grads[mode] = json.loads(out.strip().splitlines()[-1])
+    for mode, g in grads.items():
+        print(
+            f"tuning gradient, {mode:8s}: {g['seconds']:.2f} s ({g['ratio']:.2f}x one forward batch), "
+            f"peak RSS {g['peak_rss_mb']:.0f} MB"
+        )
+
     summary = {
         "B": B,
         "arfbl_jax": results[(B, "arfbl_jax")],
@@ -207,6 +310,17 @@ def main():
     summary["arfbl_jax_gp"] = results[(B_gp, "arfbl_jax_gp")]
     summary["rhs_ns_analytic"] = rhs_ns["analytic"]
     summary["rhs_ns_gp"] = rhs_ns["gp"]
+    summary["sweep_engine"] = sweep_1
+    summary["sweep_engine_vs_simulate"] = sweep_1 / summary["arfbl_jax"]
+    summary["sweep_engine_2dev"] = sweep_2
+    summary["sweep_2dev_speedup"] = sweep_2 / sweep_1
+    summary["sweep_peak_rss_mb"] = rss_mb
+    summary["sweep_rss_trajectories"] = n_big
+    summary["grad_forward_ratio"] = grads["forward"]["ratio"]
+    summary["grad_reverse_ratio"] = grads["reverse"]["ratio"]
+    summary["grad_value_rss_mb"] = grads["value"]["peak_rss_mb"]
+    summary["grad_forward_rss_mb"] = grads["forward"]["peak_rss_mb"]
+    summary["grad_reverse_rss_mb"] = grads["reverse"]["peak_rss_mb"]
     print(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in summary.items()}))
 
 

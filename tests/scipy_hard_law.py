@@ -11,8 +11,11 @@ FROZEN, GROWING, SLIDING = "frozen", "growing", "sliding"
 
 def _arm_terms(p, q, v):
     c2, s2 = np.cos(q[1]), np.sin(q[1])
-    M11 = p["I1"] + p["m1"] * p["lc1"] ** 2 + p["I2"] + p["m2"] * (
-        p["l1"] ** 2 + p["lc2"] ** 2 + 2 * p["l1"] * p["lc2"] * c2
+    M11 = (
+        p["I1"]
+        + p["m1"] * p["lc1"] ** 2
+        + p["I2"]
+        + p["m2"] * (p["l1"] ** 2 + p["lc2"] ** 2 + 2 * p["l1"] * p["lc2"] * c2)
     )
     M12 = p["I2"] + p["m2"] * (p["lc2"] ** 2 + p["l1"] * p["lc2"] * c2)
     M22 = p["I2"] + p["m2"] * p["lc2"] ** 2
@@ -92,8 +95,15 @@ class HardARFBL:
 
             mask = ts >= t - 1e-12
             sol = solve_ivp(
-                rhs, (t, t1), np.concatenate([x, [rho]]), method="DOP853", rtol=rtol,
-                atol=atol, events=events, t_eval=ts[mask], dense_output=False,
+                rhs,
+                (t, t1),
+                np.concatenate([x, [rho]]),
+                method="DOP853",
+                rtol=rtol,
+                atol=atol,
+                events=events,
+                t_eval=ts[mask],
+                dense_output=False,
             )
             sol_t, sol_y = np.asarray(sol.t), np.asarray(sol.y).reshape(5, -1)
             idx = np.nonzero(mask)[0][: sol_t.size]

@@ -88,8 +88,17 @@ def test_rfbl_refusal_at_the_command_line(tmp_path, capsys):
 
 def test_command_line_exit_code(tmp_path):
     proc = subprocess.run(
-        [sys.executable, "-m", "arfbl_jax._cli", "simulate", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "x.nc")],
-        capture_output=True, text=True,
+        [
+            sys.executable,
+            "-m",
+            "arfbl_jax._cli",
+            "simulate",
+            str(tmp_path / "missing.toml"),
+            "--out",
+            str(tmp_path / "x.nc"),
+        ],
+        capture_output=True,
+        text=True,
     )
     assert proc.returncode == 2 and "not found" in proc.stderr
     assert not (tmp_path / "x.nc").exists()

@@ -85,7 +85,12 @@ def test_energy_conserved_without_torque(plant):
     y0 = (jnp.array([1.2, 0.5]), jnp.array([1.0, -2.0]))
     ts = jnp.linspace(0, 10, 201)
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(field), diffrax.Dopri8(), 0.0, 10.0, 1e-3, y0,
+        diffrax.ODETerm(field),
+        diffrax.Dopri8(),
+        0.0,
+        10.0,
+        1e-3,
+        y0,
         saveat=diffrax.SaveAt(ts=ts),
         stepsize_controller=diffrax.PIDController(rtol=1e-13, atol=1e-13),
         max_steps=200_000,

@@ -35,8 +35,11 @@ def test_posterior_mean_matches_scikit_learn(gp):
     tests = X[:10] + 0.05 * np.random.default_rng(0).standard_normal((10, 6))
     ours = np.asarray(jax.vmap(lambda x: model.tau_hat(x[:2], x[2:4], x[4:]))(jnp.asarray(tests)))
     for j in range(2):
-        kernel = ConstantKernel(float(fit.variance[j]), "fixed") * RBF(np.asarray(fit.lengthscale[j]), "fixed") + WhiteKernel(
-            float(fit.noise_std[j]) ** 2 + 1e-6, "fixed"  # GPJax adds 1e-6 jitter
+        kernel = ConstantKernel(float(fit.variance[j]), "fixed") * RBF(
+            np.asarray(fit.lengthscale[j]), "fixed"
+        ) + WhiteKernel(
+            float(fit.noise_std[j]) ** 2 + 1e-6,
+            "fixed",  # GPJax adds 1e-6 jitter
         )
         sk = GaussianProcessRegressor(kernel, optimizer=None, normalize_y=False).fit(X, y[:, j])
         np.testing.assert_allclose(ours[:, j], sk.predict(tests), rtol=1e-6, atol=1e-6 * np.abs(y[:, j]).max())
@@ -80,7 +83,9 @@ def test_gp_model_in_the_closed_loop_vmaps_and_differentiates(gp, plant, referen
     # from temperature ~0.3 (at 0.1 central differences of different steps disagree
     # in sign: the discrete loop chatters); see docs/notation.md.
     ctrl = aj.ARFBL(m, gains, k_rho=500.0, switching=aj.Switching("smooth", 0.3))
-    cost = lambda k: aj.simulate(plant, eqx.tree_at(lambda c: c.k_rho, ctrl, k), reference, t1=0.5, e0=0.05).metrics.ss_rms
+    cost = lambda k: (
+        aj.simulate(plant, eqx.tree_at(lambda c: c.k_rho, ctrl, k), reference, t1=0.5, e0=0.05).metrics.ss_rms
+    )
     g = jax.jit(jax.grad(cost))(jnp.asarray(500.0))
     fd = (jax.jit(cost)(jnp.asarray(501.0)) - jax.jit(cost)(jnp.asarray(499.0))) / 2
     assert float(g) == pytest.approx(float(fd), rel=1e-3, abs=1e-12)

@@ -1,6 +1,5 @@
 """Every notebook runs top to bottom (at small sizes), so none of them rots."""
 
-import os
 from pathlib import Path
 
 import nbformat

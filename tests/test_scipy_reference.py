@@ -1,6 +1,5 @@
 """The package's ARFBL against an independent SciPy simulation of the hard law."""
 
-import jax
 import numpy as np
 import pytest
 from scipy_hard_law import HardARFBL
@@ -21,8 +20,16 @@ def case(plant, reference, gains):
     # sliding phases, which exercises every mode of the hard law.
     model = plant.scaled(m1=0.5, m2=0.5, I1=0.5, I2=0.5)
     ref = HardARFBL(
-        _params(plant), _params(model), reference.omega, float(reference.amplitude),
-        100.0, 20.0, gains.Q(), 1000.0, 0.5, 0.0,
+        _params(plant),
+        _params(model),
+        reference.omega,
+        float(reference.amplitude),
+        100.0,
+        20.0,
+        gains.Q(),
+        1000.0,
+        0.5,
+        0.0,
     )
     ts = np.arange(0, int(T1 / 1e-2) + 1) * 1e-2
     qd0, vd0, _ = ref.ref(0.0)
@@ -46,7 +53,10 @@ def test_smoothed_law_converges_to_scipy_hard_law(plant, reference, gains, case)
     for temperature in (0.3, 0.1, 0.03):
         ctrl = aj.ARFBL(model, gains, switching=aj.Switching("smooth", temperature))
         sol = aj.simulate(
-            plant, ctrl, reference, t1=T1,
+            plant,
+            ctrl,
+            reference,
+            t1=T1,
             integrator=aj.Integrator(adaptive=True, rtol=1e-7, atol=1e-9),
         )
         assert int(sol.status) == 0

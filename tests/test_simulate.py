@@ -37,6 +37,11 @@ def test_metrics_match_definitions(plant, model, reference, gains):
     np.testing.assert_allclose(m.peak_tau, np.abs(tau).max(0), rtol=1e-12)
     assert float(m.tv_per_s) == pytest.approx(np.abs(np.diff(tau, axis=0)).sum() / 2.0, rel=1e-10)
     assert float(m.final_rho) == float(sol.obs.rho[-1]) > 0
+    ss = t >= 1.0 - 1e-12
+    assert float(m.mean_rho_ss) == pytest.approx(np.mean(np.asarray(sol.obs.rho)[ss]), rel=1e-12)
+    assert float(m.max_z_ss) == pytest.approx(np.max(np.asarray(sol.obs.z_norm)[ss]), rel=1e-12)
+    assert float(m.mean_e2) == pytest.approx(np.mean(e**2), rel=1e-12)
+    assert float(m.mean_tau2) == pytest.approx(np.mean(np.sum(tau**2, -1)), rel=1e-12)
     # The streamed (e, tau) come from the solver's first stage: check them against a
     # direct evaluation of the closed loop on the saved states.
     Q = gains.Q()
@@ -70,7 +75,11 @@ def test_no_recompilation_when_values_change(plant, model, reference, gains):
         (300.0, 0.2, 0.1, 3e-3, 50.0, 1, 0.05),
     ]:
         ctrl = aj.ARFBL(
-            model, aj.Gains.default(kp=kp), k_rho=k_rho, eps=eps, eps1=eps1,
+            model,
+            aj.Gains.default(kp=kp),
+            k_rho=k_rho,
+            eps=eps,
+            eps1=eps1,
             switching=aj.Switching("smooth", temp),
         )
         run(ctrl, aj.SinusoidReference.random(jax.random.key(seed)), jnp.asarray(e0))

@@ -1,0 +1,309 @@
+"""Gradient-based tuning of ARFBL's ``k_rho`` and ``eps`` (and optionally ``eps1``,
+``kp``, ``kd``, ``p``) through the smoothed closed loop, evaluated honestly on held-out
+draws with the paper's hard law, against the defaults and the best point of a grid
+sweep over the same parameters.
+
+Training and test draws (reference and perturbed model) come from the sweep machinery:
+draw ``r`` of seed ``s`` is ``fold_in(key(s), r)``; training uses ``seed``, the
+held-out test ``seed + 1``.
+"""
+
+import copy
+import json
+import math
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from . import _config
+from ._controllers import ARFBL, Gains, Switching
+from ._io import atomic_write
+from ._simulate import simulate
+from ._sweep import SweepError, _draw, _layout, resolve_spec
+
+PARAMS = {  # name: (box lower, box upper) — all positive, optimised in log space
+    "k_rho": (1.0, 1e6),
+    "eps": (1e-3, 10.0),
+    "eps1": (1e-4, 10.0),
+    "kp": (1.0, 1e4),
+    "kd": (0.1, 1e3),
+    "p": (1e-1, 1e6),
+}
+_TUNE = {
+    "parameters": (list, ["k_rho", "eps"]),
+    "train_trajectories": (int, 16),
+    "test_trajectories": (int, 256),
+    "seed": (int, 0),
+    "steps": (int, 40),
+    "learning_rate": (float, 0.15),
+    "patience": (int, 8),
+    "temperature": (float, 0.1),
+    "effort_weight": (float, 0.0),
+    "tv_weight": (float, 0.0),
+    "perturbation_delta": (float, 0.2),
+    "mode": (str, "forward"),
+}
+
+
+def load_tune_spec(path) -> dict:
+    try:
+        with open(path, "rb") as f:
+            raw = tomllib.load(f)
+    except FileNotFoundError:
+        raise SweepError(f"tune spec not found: {path}") from None
+    except tomllib.TOMLDecodeError as err:
+        raise SweepError(f"{path}: invalid TOML: {err}") from None
+    return resolve_tune_spec(raw)
+
+
+def resolve_tune_spec(raw: dict) -> dict:
+    for section in raw:
+        if section not in ("tune", "grid", "base"):
+            raise SweepError(f"unknown section [{section}]; allowed: base, grid, tune")
+    tune = {}
+    for key in raw.get("tune", {}):
+        if key not in _TUNE:
+            raise SweepError(f"unknown key tune.{key}; allowed: {', '.join(_TUNE)}")
+    for key, (kind, default) in _TUNE.items():
+        value = raw.get("tune", {}).get(key, default)
+        if kind is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if not isinstance(value, kind) or isinstance(value, bool) and kind is not bool:
+            raise SweepError(f"tune.{key}: expected {kind.__name__}, got {value!r}")
+        tune[key] = value
+    bad = [p for p in tune["parameters"] if p not in PARAMS]
+    if bad or not tune["parameters"]:
+        raise SweepError(f"tune.parameters: choose from {', '.join(PARAMS)}, got {tune['parameters']}")
+    if tune["mode"] not in ("forward", "reverse"):
+        raise SweepError(f"tune.mode: forward or reverse, got {tune['mode']!r}")
+    for key in ("train_trajectories", "test_trajectories", "steps", "patience"):
+        if tune[key] < 1:
+            raise SweepError(f"tune.{key}: must be >= 1")
+    for key in ("learning_rate", "temperature"):
+        if not tune[key] > 0:
+            raise SweepError(f"tune.{key}: must be > 0")
+    grid = raw.get("grid", {})
+    if set(grid) != set(tune["parameters"]):
+        raise SweepError(f"[grid] must give values for exactly the tuned parameters {tune['parameters']}")
+    # The draws reuse the sweep machinery (one ARFBL "sweep" per seed).
+    sweep = resolve_spec(
+        {
+            "sweep": {"controllers": ["arfbl"], "perturbation_delta": tune["perturbation_delta"]},
+            "grid": grid,
+            "base": raw.get("base", {}),
+        }
+    )
+    return {"tune": tune, "grid": sweep["grid"], "base": sweep["base"], "draws": sweep}
+
+
+def _draws(spec, seed, n):
+    s = copy.deepcopy(spec["draws"])
+    s["sweep"]["seed"] = seed
+    s["grid"] = {}  # one grid point: draw r is trajectory r
+    layout = _layout(s)
+    base = s["base"]
+    plant = _config.build_plant(base)
+    model0 = _config.build_model(base, plant)
+    ref0 = _config.build_reference(base)
+    v, ref, model = jax.vmap(lambda i: _draw(s, layout, plant, model0, ref0, i))(jnp.arange(n))
+    return plant, ref, model
+
+
+def _defaults(spec):
+    b = spec["base"]
+    return {
+        "k_rho": b["controller"]["k_rho"],
+        "eps": b["controller"]["eps"],
+        "eps1": max(b["controller"]["eps1"], 1e-3),
+        "kp": b["gains"]["kp"],
+        "kd": b["gains"]["kd"],
+        "p": b["gains"]["p"],
+    }
+
+
+def make_cost(spec, plant, refs, models, *, law):
+    """Batch cost ``mean_batch(mean ||e||^2 + effort_weight mean ||tau||^2 +
+    tv_weight TV/s)`` as a function of the parameter dict."""
+    t = spec["tune"]
+    base = spec["base"]
+    integ = _config.build_integrator(base)
+    defaults = _defaults(spec)
+
+    def one(params, ref, model):
+        p = {**defaults, **params}
+        gains = Gains(jnp.full(2, p["kp"]), jnp.full(2, p["kd"]), p["p"])
+        eps1 = p["eps1"] if "eps1" in params else base["controller"]["eps1"]
+        ctrl = ARFBL(
+            model,
+            gains,
+            k_rho=p["k_rho"],
+            eps=p["eps"],
+            eps1=eps1,
+            switching=Switching(law, t["temperature"], base["switching"]["vdot_scale"]),
+        )
+        sol = simulate(
+            plant, ctrl, ref, e0=jnp.asarray(base["run"]["e0"], float), t1=base["run"]["t1"], integrator=integ
+        )
+        m = sol.metrics
+        cost = m.mean_e2 + t["effort_weight"] * m.mean_tau2 + t["tv_weight"] * m.tv_per_s
+        return cost, sol.status
+
+    def cost(params):
+        c, status = jax.vmap(one, in_axes=(None, 0, 0))(params, refs, models)
+        return jnp.mean(c), status
+
+    return cost
+
+
+def _clip_log(names, x):
+    lo = jnp.log(jnp.array([PARAMS[n][0] for n in names]))
+    hi = jnp.log(jnp.array([PARAMS[n][1] for n in names]))
+    return jnp.clip(x, lo, hi)
+
+
+def tune(spec, *, progress=True) -> dict:
+    """Adam in log space on the smoothed batch cost; returns the loss log and the
+    best parameters seen (early stopping on the training loss)."""
+    t = spec["tune"]
+    names = t["parameters"]
+    plant, refs, models = _draws(spec, t["seed"], t["train_trajectories"])
+    cost = make_cost(spec, plant, refs, models, law="smooth")
+    defaults = _defaults(spec)
+
+    def loss(x):
+        return cost(dict(zip(names, jnp.exp(x))))[0]
+
+    if t["mode"] == "reverse":
+        value_and_grad = jax.jit(jax.value_and_grad(loss))
+    else:  # forward: one tangent per parameter, batched by jacfwd
+        value_and_grad = jax.jit(lambda x: (loss(x), jax.jacfwd(loss)(x)))
+    optim = optax.adam(optax.cosine_decay_schedule(t["learning_rate"], t["steps"], alpha=0.1))
+    x = jnp.log(jnp.array([defaults[n] for n in names]))
+    state = optim.init(x)
+    log, best, best_x, stale = [], math.inf, x, 0
+    start = time.perf_counter()
+    for step in range(t["steps"]):
+        value, grad = value_and_grad(x)
+        value = float(value)
+        log.append({"step": step, "loss": value, **{n: float(v) for n, v in zip(names, jnp.exp(x))}})
+        if value < best:
+            best, best_x, stale = value, x, 0
+        else:
+            stale += 1
+        if progress:
+            print(
+                f"\rstep {step + 1}/{t['steps']}  loss {value:.6g}  best {best:.6g}  "
+                f"{(time.perf_counter() - start) / (step + 1):.1f} s/step",
+                end="",
+                file=sys.stderr,
+                flush=True,
+            )
+        if stale >= t["patience"] or not np.isfinite(value):
+            break
+        updates, state = optim.update(grad, state, x)
+        x = _clip_log(names, optax.apply_updates(x, updates))
+    if progress:
+        print(file=sys.stderr)
+    tuned = {n: float(v) for n, v in zip(names, jnp.exp(best_x))}
+    return {"tuned": tuned, "log": log, "train_trajectories": t["train_trajectories"] * len(log)}
+
+
+def grid_search(spec) -> dict:
+    """Every grid point on the training draws, hard law; the best point."""
+    t = spec["tune"]
+    names = t["parameters"]
+    plant, refs, models = _draws(spec, t["seed"], t["train_trajectories"])
+    cost = jax.jit(make_cost(spec, plant, refs, models, law="hard"))
+    points = [
+        dict(zip(names, combo))
+        for combo in np.array(np.meshgrid(*[spec["grid"][n] for n in names], indexing="ij")).reshape(len(names), -1).T
+    ]
+    costs = [float(cost({k: jnp.asarray(v) for k, v in p.items()})[0]) for p in points]
+    best = int(np.nanargmin(costs))
+    return {
+        "best": {k: float(v) for k, v in points[best].items()},
+        "costs": costs,
+        "points": [{k: float(v) for k, v in p.items()} for p in points],
+        "trajectories": len(points) * t["train_trajectories"],
+    }
+
+
+def evaluate(spec, params_sets: dict) -> dict:
+    """Held-out cost (hard law) of each parameter set on the test draws."""
+    t = spec["tune"]
+    plant, refs, models = _draws(spec, t["seed"] + 1, t["test_trajectories"])
+    cost = jax.jit(make_cost(spec, plant, refs, models, law="hard"))
+    out = {}
+    for name, params in params_sets.items():
+        c, status = cost({k: jnp.asarray(v) for k, v in params.items()})
+        out[name] = {"cost": float(c), "failed": int(np.sum(np.asarray(status) != 0)), **params}
+    return out
+
+
+def run_tune(spec, out_dir, *, progress=True) -> dict:
+    out = Path(out_dir)
+    names = spec["tune"]["parameters"]
+    result = tune(spec, progress=progress)
+    grid = grid_search(spec)
+    defaults = {n: _defaults(spec)[n] for n in names}
+    ev = evaluate(spec, {"default": defaults, "grid_best": grid["best"], "tuned": result["tuned"]})
+    evaluation = {
+        "default_cost": ev["default"]["cost"],
+        "grid_best_cost": ev["grid_best"]["cost"],
+        "tuned_cost": ev["tuned"]["cost"],
+        "grid_trajectories": grid["trajectories"],
+        "tune_trajectories": result["train_trajectories"],
+        "test_trajectories": spec["tune"]["test_trajectories"],
+        "tuned_vs_grid_best": ev["tuned"]["cost"] / ev["grid_best"]["cost"],
+        "parameters": {k: {n: v[n] for n in names} for k, v in ev.items()},
+        "failed_test_trajectories": {k: v["failed"] for k, v in ev.items()},
+        "mode": spec["tune"]["mode"],
+        "temperature": spec["tune"]["temperature"],
+    }
+    fragment = "# Tuned by arfbl-jax tune; paste into a simulate configuration.\n"
+    sections = {"controller": ("k_rho", "eps", "eps1"), "gains": ("kp", "kd", "p")}
+    for section, keys in sections.items():
+        tuned = {k: result["tuned"][k] for k in keys if k in result["tuned"]}
+        if tuned:
+            fragment += f"[{section}]\n" + "".join(f"{k} = {v!r}\n" for k, v in tuned.items())
+    atomic_write(out / "tuned.toml", lambda tmp: Path(tmp).write_text(fragment))
+    csv = (
+        "step,loss,"
+        + ",".join(names)
+        + "\n"
+        + "".join(f"{r['step']},{r['loss']!r}," + ",".join(repr(r[n]) for n in names) + "\n" for r in result["log"])
+    )
+    atomic_write(out / "loss.csv", lambda tmp: Path(tmp).write_text(csv))
+    atomic_write(out / "evaluation.json", lambda tmp: Path(tmp).write_text(json.dumps(evaluation, indent=2) + "\n"))
+    table = ["| gains | " + " | ".join(names) + " | held-out cost | failed |", "|---|" + "---|" * (len(names) + 2)]
+    for k, v in ev.items():
+        table.append(f"| {k} | " + " | ".join(f"{v[n]:.4g}" for n in names) + f" | {v['cost']:.6g} | {v['failed']} |")
+    table.append("")
+    table.append(
+        f"Trajectories simulated: grid {grid['trajectories']}, tuning {result['train_trajectories']}; "
+        f"held-out evaluation on {spec['tune']['test_trajectories']} draws with the hard law."
+    )
+    atomic_write(out / "evaluation.md", lambda tmp: Path(tmp).write_text("\n".join(table) + "\n"))
+    _plot_loss(result["log"], out / "loss.png")
+    return evaluation
+
+
+def _plot_loss(log, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.semilogy([r["step"] for r in log], [r["loss"] for r in log], "o-", ms=3)
+    ax.set_xlabel("step")
+    ax.set_ylabel("training loss (smoothed law)")
+    fig.tight_layout()
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
+    plt.close(fig)

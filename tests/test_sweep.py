@@ -1,0 +1,171 @@
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import arfbl_jax as aj
+from arfbl_jax._cli import main
+from arfbl_jax._sweep import SweepError, resolve_spec
+
+SPEC = """
+[sweep]
+trajectories = 12
+chunk_size = 5
+controllers = ["arfbl", "fbl"]
+perturbation_delta = 0.2
+
+[grid]
+k_rho = [500.0, 2000.0]
+
+[random]
+eps = {uniform = [0.3, 0.7]}
+
+[base.run]
+t1 = 0.3
+"""
+
+
+def _spec(tmp_path, text=SPEC, name="spec.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def _records(ds):
+    return {
+        k: ds[k].values
+        for k in ("ss_rms", "max_e", "peak_tau", "tv_per_s", "final_rho", "status", "k_rho", "eps", "omega")
+    }
+
+
+@pytest.fixture(scope="module")
+def reference_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("ref")
+    assert main(["sweep", str(_spec(tmp)), "--out", str(tmp / "store")]) == 0
+    return aj.open_sweep(tmp / "store")
+
+
+def test_layout_and_pairing(reference_run):
+    ds = reference_run
+    assert ds.sizes["trajectory"] == 12 and ds.attrs["complete"] == 1
+    np.testing.assert_array_equal(ds["trajectory"].values, np.arange(12))
+    ctrl = ds["controller"].values.astype(str)
+    assert list(ctrl[:4]) == ["arfbl", "fbl", "arfbl", "fbl"]
+    # i = 2j + s; grid point j % 2, draw j // 2: the two controllers of one (j) share
+    # the reference, and both grid points of one draw share it too.
+    om = ds["omega"].values
+    np.testing.assert_array_equal(om[0], om[1])
+    np.testing.assert_array_equal(om[0], om[2])
+    assert not np.array_equal(om[0], om[4])
+    np.testing.assert_array_equal(ds["k_rho"].values[:4], [500, 500, 2000, 2000])
+    assert np.all((ds["eps"].values >= 0.3) & (ds["eps"].values <= 0.7))
+    assert np.all(ds["status"].values == 0)
+    # One trajectory against a direct simulation.
+    i = 2  # arfbl, grid point 1 (k_rho = 2000), draw 0
+    import jax
+
+    key = jax.random.fold_in(jax.random.key(0), 0)
+    k_ref, k_model = jax.random.split(jax.random.fold_in(key, 1))
+    ref = aj.SinusoidReference(aj.SinusoidReference.random(k_ref).omega, 0.25)
+    plant = aj.RRArm()
+    model = aj.random_perturbation(k_model, plant, 0.2)
+    sol = aj.simulate(plant, aj.ARFBL(model, aj.Gains.default(), k_rho=2000.0, eps=float(ds["eps"][i])), ref, t1=0.3)
+    assert float(ds["ss_rms"][i]) == pytest.approx(float(sol.metrics.ss_rms), rel=1e-10)
+
+
+def test_chunk_size_does_not_change_results(tmp_path, reference_run):
+    text = SPEC.replace("chunk_size = 5", "chunk_size = 7")
+    assert main(["sweep", str(_spec(tmp_path, text)), "--out", str(tmp_path / "store")]) == 0
+    other = aj.open_sweep(tmp_path / "store")
+    for k, v in _records(reference_run).items():
+        np.testing.assert_array_equal(_records(other)[k], v)
+
+
+def test_resume_after_kill_loses_and_duplicates_nothing(tmp_path, reference_run):
+    spec = _spec(tmp_path)
+    store = tmp_path / "store"
+    cmd = [sys.executable, "-m", "arfbl_jax._cli", "sweep", str(spec), "--out", str(store)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while time.time() < deadline and not (store.exists() and list((store / "chunks").glob("*.nc"))):
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = list((store / "chunks").glob("*.nc"))
+    assert 1 <= len(done) < 3, "the kill should land mid-sweep"
+    partial = aj.open_sweep(store)  # readable after kill -9
+    assert partial.attrs["complete"] == 0 and partial.sizes["trajectory"] < 12
+    assert main(["sweep", str(spec), "--out", str(store)]) == 0
+    ds = aj.open_sweep(store)
+    np.testing.assert_array_equal(ds["trajectory"].values, np.arange(12))
+    for k, v in _records(reference_run).items():
+        np.testing.assert_array_equal(_records(ds)[k], v)
+
+
+def test_changed_spec_is_refused(tmp_path, capsys):
+    store = tmp_path / "store"
+    assert main(["sweep", str(_spec(tmp_path)), "--out", str(store), "--trajectories", "2"]) == 0
+    changed = SPEC.replace("k_rho = [500.0, 2000.0]", "k_rho = [500.0, 3000.0]")
+    assert main(["sweep", str(_spec(tmp_path, changed, "b.toml")), "--out", str(store)]) == 2
+    assert "different spec" in capsys.readouterr().err
+    assert aj.open_sweep(store).sizes["trajectory"] == 2
+
+
+def test_failures_are_flagged_not_averaged(tmp_path):
+    # A violent controller: k_rho huge with a tiny boundary layer and a bad model
+    # diverges for some draws; every such trajectory must carry a non-zero status.
+    text = SPEC.replace('controllers = ["arfbl", "fbl"]', 'controllers = ["fbl"]').replace(
+        "perturbation_delta = 0.2", "perturbation_delta = 0.2\ndivergence_threshold = 0.001"
+    )
+    assert main(["sweep", str(_spec(tmp_path, text)), "--out", str(tmp_path / "s")]) == 0
+    ds = aj.open_sweep(tmp_path / "s")
+    flagged = ds["status"].values == 3
+    assert flagged.any() and np.all(ds["max_e"].values[flagged] > 0.001)
+    rows = aj.report(tmp_path / "s", tmp_path / "rep")
+    row = next(r for r in rows if r["axis"] == "all")
+    assert row["n_diverged"] == flagged.sum() and row["n_ok"] == (~flagged).sum()
+    ok = ds["max_e"].values[~flagged]
+    if ok.size:
+        assert row["max_e_p50"] == pytest.approx(np.percentile(ok, 50))
+    assert (tmp_path / "rep" / "summary.csv").exists() and (tmp_path / "rep" / "distributions.png").exists()
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("[sweep]\ntrajectoires = 3\n", "sweep.trajectoires"),
+        ("[grid]\ngain = [1.0]\n", "grid.gain"),
+        ("[random]\nk_rho = {normal = [1.0, 2.0]}\n", "random.k_rho"),
+        ("[sweep]\ncontrollers = ['pid']\n", "sweep.controllers"),
+        ("[base.controller]\neps = -1.0\n", "controller.eps"),
+    ],
+)
+def test_bad_specs(text, match):
+    import tomllib
+
+    with pytest.raises(SweepError, match=match):
+        resolve_spec(tomllib.loads(text))
+
+
+def test_shipped_specs_are_valid():
+    sweeps = Path(__file__).parent.parent / "sweeps"
+    for name in ("exp1_monte_carlo", "gain_grid", "calibration"):
+        aj.load_spec(sweeps / f"{name}.toml")
+    aj.load_tune_spec(sweeps / "tune_default.toml")
+
+
+def test_sharding_over_two_cpu_devices(tmp_path, reference_run):
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    code = (
+        "import jax, arfbl_jax as aj, sys; assert jax.device_count() == 2;"
+        "aj.run_sweep(aj.load_spec(sys.argv[1]), sys.argv[2], progress=False)"
+    )
+    subprocess.run([sys.executable, "-c", code, str(_spec(tmp_path)), str(tmp_path / "store")], env=env, check=True)
+    ds = aj.open_sweep(tmp_path / "store")
+    for k, v in _records(reference_run).items():
+        np.testing.assert_array_equal(_records(ds)[k], v)

@@ -1,0 +1,57 @@
+import json
+import tomllib
+
+import pytest
+
+from arfbl_jax import _config
+from arfbl_jax._cli import main
+from arfbl_jax._sweep import SweepError
+from arfbl_jax._tune import resolve_tune_spec
+
+SPEC = """
+[tune]
+train_trajectories = 3
+test_trajectories = 4
+steps = 5
+learning_rate = 0.3
+tv_weight = 1e-7
+
+[grid]
+k_rho = [300.0, 3000.0]
+eps = [0.1, 0.5]
+
+[base.run]
+t1 = 0.5
+"""
+
+
+@pytest.mark.slow
+def test_tune_improves_and_writes_everything(tmp_path):
+    spec = tmp_path / "tune.toml"
+    spec.write_text(SPEC)
+    assert main(["tune", str(spec), "--out", str(tmp_path / "out")]) == 0
+    ev = json.loads((tmp_path / "out" / "evaluation.json").read_text())
+    for key in ("default_cost", "grid_best_cost", "tuned_cost", "grid_trajectories", "tune_trajectories"):
+        assert key in ev
+    assert ev["grid_trajectories"] == 4 * 3 and ev["tune_trajectories"] <= 5 * 3
+    losses = [float(line.split(",")[1]) for line in (tmp_path / "out" / "loss.csv").read_text().splitlines()[1:]]
+    assert min(losses) < losses[0]  # the training loss went down
+    # The tuned fragment is a valid piece of a simulate configuration.
+    fragment = tomllib.loads((tmp_path / "out" / "tuned.toml").read_text())
+    cfg = _config.resolve(fragment)
+    assert cfg["controller"]["k_rho"] == pytest.approx(ev["parameters"]["tuned"]["k_rho"])
+    assert (tmp_path / "out" / "loss.png").read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("[tune]\nparameters = ['gain']\n[grid]\ngain = [1.0]\n", "tune.parameters"),
+        ("[tune]\nstepz = 3\n", "tune.stepz"),
+        ("[tune]\nmode = 'sideways'\n[grid]\nk_rho = [1.0]\neps = [1.0]\n", "tune.mode"),
+        ("[grid]\nk_rho = [1.0]\n", "grid"),
+    ],
+)
+def test_bad_tune_specs(text, match):
+    with pytest.raises(SweepError, match=match):
+        resolve_tune_spec(tomllib.loads(text))
