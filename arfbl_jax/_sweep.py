@@ -246,6 +246,9 @@ def _trajectory(spec, layout, kind, plant, v, ref, model, bounds):
     return rec
 
 
+_RUNNERS: dict = {}
+
+
 class _Runner:
     """The jitted, vmapped (and sharded) function of each controller kind."""
 
@@ -259,8 +262,6 @@ class _Runner:
         base_model = _config.build_model(base, plant)
         base_ref = _config.build_reference(base)
         self.devices = jax.local_devices()
-        mesh = jax.sharding.Mesh(np.array(self.devices), ("batch",))
-        self.sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
         t1, vf = base["run"]["t1"], base["controller"]["velocity_factor"]
 
         def bounds(model_ref):
@@ -277,21 +278,26 @@ class _Runner:
             return jax.vmap(sim)(v, ref, model, b)
 
         self.fns = {kind: jax.jit(lambda idx, kind=kind: chunk(idx, kind)) for kind in spec["sweep"]["controllers"]}
+        mesh = jax.sharding.Mesh(np.array(self.devices), ("batch",))
+        self.sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
 
     def run(self, indices: np.ndarray, batch: int) -> dict:
         """Records of the trajectories ``indices`` (any order), as NumPy arrays.  Each
         controller's batch is padded (with repeats, dropped after) to ``batch`` rounded
-        up to the device count, so every chunk reuses one compiled function."""
+        up to the device count, so every chunk reuses one compiled program."""
         s = indices % self.layout.n_static
         out = {}
-        n_dev = len(self.devices)
-        size = -(-batch // n_dev) * n_dev
+        size = -(-batch // len(self.devices)) * len(self.devices)
         for k, kind in enumerate(self.spec["sweep"]["controllers"]):
             idx = indices[s == k]
             if idx.size == 0:
                 continue
             padded = np.concatenate([idx, np.repeat(idx[-1:], size - idx.size)])
-            x = jax.device_put(jnp.asarray(padded), self.sharding) if n_dev > 1 else jnp.asarray(padded)
+            # The batch axis is sharded over the local devices (XLA partitions the
+            # vmapped program).  Per-device dispatch of a single-device program would
+            # keep the last bits independent of the device count, but concurrent
+            # executions on XLA's CPU client deadlocked here (2 of 3 runs).
+            x = jax.device_put(jnp.asarray(padded), self.sharding)
             rec = jax.tree.map(lambda a: np.asarray(a)[: idx.size], self.fns[kind](x))
             rec["index"] = idx
             rec["controller"] = np.full(idx.size, kind)
@@ -369,7 +375,11 @@ def run_sweep(
     todo = np.setdiff1d(np.arange(n), done)
     k, n_proc = jax.process_index(), jax.process_count()
     todo = todo[(todo // chunk) % n_proc == k]
-    runner = _Runner(spec)
+    key = spec_hash(spec)
+    if key not in _RUNNERS:  # compiled functions are reused by later calls in a process
+        _RUNNERS.clear()
+        _RUNNERS[key] = _Runner(spec)
+    runner = _RUNNERS[key]
     start, finished = time.perf_counter(), 0
     for a in range(0, todo.size, chunk):
         idx = todo[a : a + chunk]

@@ -149,7 +149,11 @@ def _worker(args, devices=1):
     import sys
     import tempfile
 
-    env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"}
+    # multi_thread_eigen=false: with it on, 2 forced host devices deadlocked intermittently.
+    env = {
+        **os.environ,
+        "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices} --xla_cpu_multi_thread_eigen=false",
+    }
     with tempfile.TemporaryDirectory() as tmp:
         out = subprocess.run(
             [sys.executable, __file__, "--sweep-worker", f"{tmp}/store", *map(str, args)],

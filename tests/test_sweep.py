@@ -160,12 +160,18 @@ def test_shipped_specs_are_valid():
 
 
 def test_sharding_over_two_cpu_devices(tmp_path, reference_run):
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    # Without multi_thread_eigen=false, two forced host devices on 2 cores deadlocked
+    # intermittently in XLA's CPU client (jax 0.10.2).
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2 --xla_cpu_multi_thread_eigen=false"}
     code = (
         "import jax, arfbl_jax as aj, sys; assert jax.device_count() == 2;"
         "aj.run_sweep(aj.load_spec(sys.argv[1]), sys.argv[2], progress=False)"
     )
-    subprocess.run([sys.executable, "-c", code, str(_spec(tmp_path)), str(tmp_path / "store")], env=env, check=True)
+    subprocess.run(
+        [sys.executable, "-c", code, str(_spec(tmp_path)), str(tmp_path / "store")], env=env, check=True, timeout=600
+    )
     ds = aj.open_sweep(tmp_path / "store")
+    # XLA compiles the partitioned program differently: equal to the last bits
+    # (measured: at most 4e-15 relative), not bit for bit (see README).
     for k, v in _records(reference_run).items():
-        np.testing.assert_array_equal(_records(ds)[k], v)
+        np.testing.assert_allclose(_records(ds)[k], v, rtol=1e-13, atol=1e-300)
