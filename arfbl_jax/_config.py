@@ -207,16 +207,21 @@ def _ratio_ok(t1, save_dt):
         raise ValueError(f"run.t1 = {t1} must be a whole multiple of save_dt = {save_dt}")
 
 
-def load(path: str | Path) -> dict:
-    """Read and resolve a TOML configuration file."""
+def read_toml(path, what: str, error=None) -> dict:
+    """A TOML file as a dict; a missing file or bad TOML raises ``error`` naming it."""
+    error = error or ConfigError
     try:
         with open(path, "rb") as f:
-            raw = tomllib.load(f)
+            return tomllib.load(f)
     except FileNotFoundError:
-        raise ConfigError(f"configuration file not found: {path}") from None
+        raise error(f"{what} not found: {path}") from None
     except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{path}: invalid TOML: {err}") from None
-    return resolve(raw)
+        raise error(f"{path}: invalid TOML: {err}") from None
+
+
+def load(path: str | Path) -> dict:
+    """Read and resolve a TOML configuration file."""
+    return resolve(read_toml(path, "configuration file"))
 
 
 def to_toml(cfg: dict) -> str:

@@ -19,7 +19,6 @@ import json
 import math
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 import equinox as eqx
@@ -54,14 +53,8 @@ class SweepError(ValueError):
 
 
 def load_spec(path) -> dict:
-    try:
-        with open(path, "rb") as f:
-            raw = tomllib.load(f)
-    except FileNotFoundError:
-        raise SweepError(f"sweep spec not found: {path}") from None
-    except tomllib.TOMLDecodeError as err:
-        raise SweepError(f"{path}: invalid TOML: {err}") from None
-    return resolve_spec(raw)
+    """Read and resolve a sweep spec (TOML)."""
+    return resolve_spec(_config.read_toml(path, "sweep spec", SweepError))
 
 
 def resolve_spec(raw: dict) -> dict:

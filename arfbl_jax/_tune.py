@@ -13,7 +13,6 @@ import json
 import math
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 import jax
@@ -52,14 +51,8 @@ _TUNE = {
 
 
 def load_tune_spec(path) -> dict:
-    try:
-        with open(path, "rb") as f:
-            raw = tomllib.load(f)
-    except FileNotFoundError:
-        raise SweepError(f"tune spec not found: {path}") from None
-    except tomllib.TOMLDecodeError as err:
-        raise SweepError(f"{path}: invalid TOML: {err}") from None
-    return resolve_tune_spec(raw)
+    """Read and resolve a tuning spec (TOML)."""
+    return resolve_tune_spec(_config.read_toml(path, "tune spec", SweepError))
 
 
 def resolve_tune_spec(raw: dict) -> dict:
