@@ -116,17 +116,20 @@ def sweep_worker(store, trajectories, t1, chunk):
     aj.run_sweep(spec, store, progress=False)
     rate = (trajectories - chunk) * t1 / (time.perf_counter() - t0)
     shutil.rmtree(store, ignore_errors=True)
-    import resource
-
-    rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    rss_mb = _peak_rss_mb()
     print(json.dumps({"devices": jax.device_count(), "sim_s_per_s": rate, "peak_rss_mb": rss_mb}))
+
+
+def _peak_rss_mb():
+    # VmHWM, not getrusage's ru_maxrss: on Linux ru_maxrss survives exec, so a worker
+    # started by a big parent would report the parent's peak.
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmHWM")) / 1024
 
 
 def grad_worker(mode, B=16):
     """Time (and peak memory) of one gradient of the tuning batch cost w.r.t.
     (k_rho, eps), relative to one forward evaluation of the same batch."""
-    import resource
-
     from arfbl_jax._tune import _draws, make_cost, resolve_tune_spec
 
     spec = resolve_tune_spec(
@@ -139,7 +142,7 @@ def grad_worker(mode, B=16):
     fns = {"value": jax.jit(loss), "forward": jax.jit(jax.jacfwd(loss)), "reverse": jax.jit(jax.grad(loss))}
     _, _, t_val = _timed(fns["value"], x, repeat=2)
     _, c, t = _timed(fns[mode], x, repeat=2) if mode != "value" else (None, 0, t_val)
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    rss = _peak_rss_mb()
     print(json.dumps({"mode": mode, "ratio": t / t_val, "seconds": t, "value_seconds": t_val, "peak_rss_mb": rss}))
 
 
