@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from . import _config
@@ -52,11 +53,26 @@ def experiment2(cfg: dict | None = None) -> dict:
     base = _with(
         cfg or _config.resolve({}), switching={"law": "hard"}, model={"kind": "gp"}, controller={"k_rho": 500.0}
     )
-    setup = _config.build(_with(base, run={"controller": "fbl"}))
-    model = setup.controller.model
-    _, data, fit = _config.build_gp(base, setup.plant)
-    arfbl = _config.build_controller(_with(base, run={"controller": "arfbl"}), setup.plant, model, setup.reference)
-    runs = {"FBL": _run(setup), "ARFBL": _run(dataclasses.replace(setup, controller=arfbl))}
+    plant = _config.build_plant(base)
+    model, data, fit = _config.build_gp(base, plant)
+    reference = _config.build_reference(base)
+    setup = _config.Setup(
+        plant,
+        None,
+        reference,
+        jnp.asarray(base["run"]["e0"], dtype=float),
+        base["run"]["t1"],
+        _config.build_integrator(base),
+    )
+    runs = {
+        name: _run(
+            dataclasses.replace(
+                setup,
+                controller=_config.build_controller(_with(base, run={"controller": kind}), plant, model, reference),
+            )
+        )
+        for name, kind in (("FBL", "fbl"), ("ARFBL", "arfbl"))
+    }
     quality = model_quality(model, setup.plant, jax.random.key(base["gp"]["data_seed"] + 10_000))
     return {"config": base, "runs": runs, "fit": fit, "data": data, "quality": quality}
 
