@@ -26,6 +26,7 @@ from ._gp import fit_gp as fit_gp
 from ._gp import identification_data as identification_data
 from ._gp import model_quality as model_quality
 from ._references import SinusoidReference as SinusoidReference
+from ._report import gp_claims as gp_claims
 from ._report import paired_claims as paired_claims
 from ._report import report as report
 from ._simulate import RK4 as RK4

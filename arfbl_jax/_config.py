@@ -105,6 +105,7 @@ SCHEMA: dict[str, dict[str, _Key]] = {
         "law": _Key(str, "hard", lambda v: v in ("hard", "smooth"), "hard or smooth"),
         "temperature": _Key(float, 0.1, _pos, "> 0"),
         "vdot_scale": _Key(float, 1.0, _pos, "> 0"),
+        "kernel": _Key(str, "sigmoid", lambda v: v in ("sigmoid", "smoothstep"), "sigmoid or smoothstep"),
     },
     "integrator": {
         "dt": _Key(float, 1e-3, _pos, "> 0"),

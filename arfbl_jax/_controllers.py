@@ -44,8 +44,11 @@ class Switching(eqx.Module):
 
     ``law="hard"`` is the paper's discontinuous law.  ``law="smooth"`` replaces each
     switch by a smooth, event-free version of width ``temperature`` times the scale
-    of the quantity compared: indicators ``[x >= 0]`` become ``sigmoid(x / width)`` and
-    ``max(a, b)`` becomes ``b + width softplus((a - b) / width)``.  The widths are
+    of the quantity compared: indicators ``[x >= 0]`` become ``sigmoid(x / width)``
+    (``kernel="sigmoid"``) or the C^1 ``smoothstep`` ramp over ``|x| <= width / 2``,
+    exactly 0 and 1 beyond it (``kernel="smoothstep"``: no growth of rho leaks in from
+    deep inside the boundary layer, which the sigmoid's tails allow); ``max(a, b)``
+    becomes ``b + width softplus((a - b) / width)``.  The widths are
     ``temperature * eps`` for ``||z||`` and ``temperature * vdot_scale`` for ``V_dot``.
     As ``temperature -> 0`` the smoothed law converges to the hard one.
     """
@@ -53,10 +56,13 @@ class Switching(eqx.Module):
     law: Literal["hard", "smooth"] = eqx.field(default="hard", static=True)
     temperature: Float[Array, ""] = eqx.field(default=0.1, converter=jnp.asarray)
     vdot_scale: Float[Array, ""] = eqx.field(default=1.0, converter=jnp.asarray)
+    kernel: Literal["sigmoid", "smoothstep"] = eqx.field(default="sigmoid", static=True)
 
     def __check_init__(self):
         if self.law not in ("hard", "smooth"):
             raise ValueError(f"switching law must be 'hard' or 'smooth', got {self.law!r}")
+        if self.kernel not in ("sigmoid", "smoothstep"):
+            raise ValueError(f"switching kernel must be 'sigmoid' or 'smoothstep', got {self.kernel!r}")
         check_range("temperature", self.temperature, lambda v: v > 0, "> 0")
         check_range("vdot_scale", self.vdot_scale, lambda v: v > 0, "> 0")
 
@@ -64,6 +70,9 @@ class Switching(eqx.Module):
         """``[x >= 0]``, or its sigmoid smoothing of width ``temperature * scale``."""
         if self.law == "hard":
             return jnp.where(x >= 0, 1.0, 0.0)
+        if self.kernel == "smoothstep":  # C^1, exactly 0 / 1 beyond half a width
+            u = jnp.clip(x / (self.temperature * scale) + 0.5, 0.0, 1.0)
+            return u * u * (3.0 - 2.0 * u)
         return jax.nn.sigmoid(x / (self.temperature * scale))
 
     def maximum(self, a, b, scale) -> Float[Array, ""]:

@@ -36,6 +36,8 @@ def metrics_dict(sol: Solution) -> dict:
         "max_z_ss": float(m.max_z_ss),
         "mean_e2": float(m.mean_e2),
         "mean_tau2": float(m.mean_tau2),
+        "rho_q3": float(m.rho_q3),
+        "max_z_q4": float(m.max_z_q4),
         "status": int(sol.status),
     }
 

@@ -91,6 +91,8 @@ class Metrics(eqx.Module):
     max_z_ss: Float[Array, ""]  # max ||z|| over t >= T/2 (claim 7)
     mean_e2: Float[Array, ""]  # mean ||e||^2 over all samples (tracking cost)
     mean_tau2: Float[Array, ""]  # mean ||tau||^2 over all samples (control effort)
+    rho_q3: Float[Array, ""]  # rho at the first sample with t >= 0.75 T (claim 6)
+    max_z_q4: Float[Array, ""]  # max ||z|| over t >= 0.75 T (claim 6)
 
 
 class _Accumulator(eqx.Module):
@@ -103,15 +105,17 @@ class _Accumulator(eqx.Module):
     max_z_ss: Array
     sum_e2: Array
     sum_tau2: Array
+    rho_q3: Array
+    max_z_q4: Array
 
     @classmethod
     def start(cls, tau0) -> "_Accumulator":
         zero = jnp.zeros_like(tau0[0])
-        return cls(zero, zero, jnp.zeros_like(tau0), zero, tau0, zero, zero, zero, zero)
+        return cls(zero, zero, jnp.zeros_like(tau0), zero, tau0, zero, zero, zero, zero, zero, zero)
 
-    def update(self, obs: Observation, k, k_ss) -> "_Accumulator":
-        """Take in sample ``k``."""
-        e2, tau, ss = dot(obs.e, obs.e), obs.tau, k >= k_ss
+    def update(self, obs: Observation, k, marks) -> "_Accumulator":
+        """Take in sample ``k``; ``marks`` = the first samples with t >= T/2, 0.75 T."""
+        e2, tau, ss, q4 = dot(obs.e, obs.e), obs.tau, k >= marks[0], k >= marks[1]
         return _Accumulator(
             self.sum_e2_ss + jnp.where(ss, e2, 0.0),
             jnp.maximum(self.max_e2, e2),
@@ -122,6 +126,8 @@ class _Accumulator(eqx.Module):
             jnp.maximum(self.max_z_ss, jnp.where(ss, obs.z_norm, 0.0)),
             self.sum_e2 + e2,
             self.sum_tau2 + dot(tau, tau),
+            jnp.where(k == marks[1], obs.rho, self.rho_q3),
+            jnp.maximum(self.max_z_q4, jnp.where(q4, obs.z_norm, 0.0)),
         )
 
     def finish(self, n_ss, n_all, t1, final_rho) -> Metrics:
@@ -135,6 +141,8 @@ class _Accumulator(eqx.Module):
             self.max_z_ss,
             self.sum_e2 / n_all,
             self.sum_tau2 / n_all,
+            self.rho_q3,
+            self.max_z_q4,
         )
 
 
@@ -211,6 +219,7 @@ def simulate(
     _ratio("t1", t1, "save_dt", integrator.save_dt)
     k_ss = math.ceil(n_samples / 2 - 1e-9)  # samples with t >= T/2
     n_ss = n_samples - k_ss + 1
+    marks = (k_ss, math.ceil(0.75 * n_samples - 1e-9))
 
     q_des0, qdot_des0, _ = reference(jnp.asarray(0.0))
     y0 = (q_des0 + e0, qdot_des0, jnp.zeros(()))
@@ -222,9 +231,9 @@ def simulate(
 
     if integrator.adaptive:
         term = diffrax.ODETerm(lambda t, y, a: closed_loop(t, y, *a)[0])
-        obs, acc, y1, status = _adaptive(term, observe, y0, args, n_samples, k_ss, integrator)
+        obs, acc, y1, status = _adaptive(term, observe, y0, args, n_samples, marks, integrator)
     else:
-        obs, acc, y1, status = _fixed(observe, y0, args, n_samples, per_save, k_ss, integrator)
+        obs, acc, y1, status = _fixed(observe, y0, args, n_samples, per_save, marks, integrator)
     ts = jnp.arange(n_samples // per_save + 1) * integrator.save_dt
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in y1]))
     status = jnp.where(finite, status, 1)
@@ -244,7 +253,7 @@ def _erk_step(tableau, field, t, y, f0, dt):
     return combine(tableau.b_sol, ks)
 
 
-def _fixed(observe, y0, args, n_samples, per_save, k_ss, integ):
+def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
     tableau = (integ.solver or RK4()).tableau
     substeps = _ratio("sample_dt", integ.sample_dt, "dt", integ.dt)
     field = lambda t, y: closed_loop(t, y, *args)[0]
@@ -260,7 +269,7 @@ def _fixed(observe, y0, args, n_samples, per_save, k_ss, integ):
         for j in range(1, substeps):
             tj = t + j * integ.dt
             y = _erk_step(tableau, field, tj, y, field(tj, y), integ.dt)
-        return (k + 1, y, acc.update(obs, k, k_ss)), obs
+        return (k + 1, y, acc.update(obs, k, marks)), obs
 
     # Checkpointed: reverse-mode AD keeps one carry per save block and recomputes the
     # block (memory O(n_save), not O(n_steps)); no effect on the forward pass.
@@ -273,7 +282,7 @@ def _fixed(observe, y0, args, n_samples, per_save, k_ss, integ):
     acc0 = _Accumulator.start(observe(0.0, y0).tau)
     (k, y1, acc), saved = jax.lax.scan(block, (jnp.asarray(0), y0, acc0), length=n_samples // per_save)
     last = observe(k * integ.sample_dt, y1)
-    acc = acc.update(last, k, k_ss)
+    acc = acc.update(last, k, marks)
     return _stack_last(saved, last), acc, y1, jnp.asarray(0)
 
 
@@ -281,7 +290,7 @@ def _stack_last(saved, last):
     return jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), saved, last)
 
 
-def _adaptive(term, observe, y0, args, n_samples, k_ss, integ):
+def _adaptive(term, observe, y0, args, n_samples, marks, integ):
     ts = jnp.arange(n_samples + 1) * integ.sample_dt
     sol = diffrax.diffeqsolve(
         term,
@@ -300,7 +309,7 @@ def _adaptive(term, observe, y0, args, n_samples, k_ss, integ):
 
     def accumulate(acc, k_obs):
         k, o = k_obs
-        return acc.update(o, k, k_ss), None
+        return acc.update(o, k, marks), None
 
     acc, _ = jax.lax.scan(accumulate, _Accumulator.start(obs.tau[0]), (jnp.arange(n_samples + 1), obs))
     per_save = _ratio("save_dt", integ.save_dt, "sample_dt", integ.sample_dt)

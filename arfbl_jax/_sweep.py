@@ -1,12 +1,16 @@
 """Monte-Carlo and parameter sweeps: chunked ``vmap`` over trajectories, streamed to
 an on-disk store that survives interruption.
 
-Trajectory ``i`` is defined by its index alone: its controller kind is
-``controllers[i % S]``; with ``j = i // S``, its grid point is ``j % G`` and its random
-draw is ``r = j // G``, whose randomness is ``fold_in(key(seed), r)``.  So every
-controller sees the same references and perturbations (paired comparisons), and a
-trajectory's numbers do not depend on the chunk size, the device count or how often the
-sweep was interrupted.
+Trajectory ``i`` is defined by its index alone: its static variant (controller kind x
+model: the base model, or a GP per draw with each of ``gp_samples`` samples) is
+``variants[i % S]``, controller fastest; with ``j = i // S``, its grid point is
+``j % G`` and its random draw is ``r = j // G``, whose randomness is
+``fold_in(key(seed), r)``.  So every controller and model sees the same references,
+perturbations and GP data sets (paired comparisons; the GP data of draw ``r`` are one
+identification trajectory, so data sets of different sizes are nested; each controller
+refits it, deterministically), and a trajectory's numbers do not depend on the chunk
+size or on how often the sweep was interrupted (across device counts they agree to the
+last bits, not bit for bit: XLA compiles the partitioned program differently).
 
 The store is a folder: ``spec.json`` (the resolved spec and its hash, written first) and
 ``chunks/*.nc``, one netCDF file per finished chunk, each written to a temporary name
@@ -31,6 +35,7 @@ from . import _config
 from ._config import ConfigError
 from ._controllers import ARFBL, FBL, RFBL, Gains, Switching
 from ._dynamics import random_perturbation
+from ._gp import MIN_SAMPLES, GPModel, fit_gp, identification_data
 from ._io import atomic_write
 from ._references import SinusoidReference
 from ._simulate import simulate
@@ -42,6 +47,8 @@ _SPEC = {
     "chunk_size": (int, 4096),
     "seed": (int, 0),
     "controllers": (list, ["arfbl"]),
+    "models": (list, ["base"]),
+    "gp_samples": (list, []),
     "random_reference": (bool, True),
     "perturbation_delta": (float, 0.0),
     "divergence_threshold": (float, math.pi),
@@ -80,6 +87,16 @@ def resolve_spec(raw: dict) -> dict:
     bad = [c for c in sweep["controllers"] if c not in ("fbl", "rfbl", "arfbl")]
     if bad or not sweep["controllers"]:
         raise SweepError(f"sweep.controllers: must be a non-empty list of fbl, rfbl, arfbl, got {sweep['controllers']}")
+    if (
+        not sweep["models"]
+        or any(m not in ("base", "gp") for m in sweep["models"])
+        or len(set(sweep["models"])) < len(sweep["models"])
+    ):
+        raise SweepError(f"sweep.models: a non-empty list of distinct 'base', 'gp', got {sweep['models']}")
+    if any(not isinstance(n, int) or isinstance(n, bool) or n < MIN_SAMPLES for n in sweep["gp_samples"]):
+        raise SweepError(f"sweep.gp_samples: integers >= {MIN_SAMPLES}, got {sweep['gp_samples']}")
+    if sweep["gp_samples"] and "gp" not in sweep["models"]:
+        raise SweepError("sweep.gp_samples: given, but sweep.models has no 'gp'")
     if not 0 <= sweep["perturbation_delta"] < 1:
         raise SweepError("sweep.perturbation_delta: must be in [0, 1)")
     grid = {}
@@ -113,6 +130,10 @@ def resolve_spec(raw: dict) -> dict:
         raise SweepError(
             "sweep.perturbation_delta: model perturbations need an analytic model, not base.model.kind = gp"
         )
+    if "gp" in sweep["models"] and not sweep["gp_samples"]:
+        sweep["gp_samples"] = [base["gp"]["n_samples"]]
+    if "gp" in sweep["models"] and base["gp"]["data_file"] is not None:
+        raise SweepError("sweep.models = gp draws a data set per draw: base.gp.data_file cannot be used")
     store = {"time_series": False, "decimate": 10, **raw.get("store", {})}
     if set(store) - {"time_series", "decimate"}:
         raise SweepError(f"unknown key(s) in [store]: {sorted(set(store) - {'time_series', 'decimate'})}")
@@ -149,9 +170,17 @@ class _Layout(eqx.Module):
         return s, j % self.n_grid, j // self.n_grid
 
 
+def variants(spec) -> list[tuple[str, str, int]]:
+    """The static variants ``(controller, model, gp_samples)``, controller fastest;
+    ``gp_samples`` is 0 for the base model."""
+    sw = spec["sweep"]
+    models = [("base", 0)] * ("base" in sw["models"]) + [("gp", n) for n in sw["gp_samples"]]
+    return [(c, m, n) for m, n in models for c in sw["controllers"]]
+
+
 def _layout(spec):
     grid = spec["grid"]
-    return _Layout(len(spec["sweep"]["controllers"]), tuple(grid), tuple(len(v) for v in grid.values()))
+    return _Layout(len(variants(spec)), tuple(grid), tuple(len(v) for v in grid.values()))
 
 
 def _axis_values(spec, layout, g, r):
@@ -164,7 +193,7 @@ def _axis_values(spec, layout, g, r):
         "p": base["gains"]["p"],
         "kp": base["gains"]["kp"],
         "kd": base["gains"]["kd"],
-        "e0": base["run"]["e0"] if not isinstance(base["run"]["e0"], list) else 0.0,
+        "e0": base["run"]["e0"],  # a scalar or one value per joint
         "temperature": base["switching"]["temperature"],
         "amplitude": base["reference"]["amplitude"],
         "delta": spec["sweep"]["perturbation_delta"],
@@ -188,7 +217,7 @@ def _perturbed(spec):
 
 
 def _draw(spec, layout, plant, base_model, base_ref, index):
-    """Axis values, reference and model of trajectory ``index``."""
+    """Axis values, reference and (base) model of trajectory ``index``."""
     _, g, r = layout.split(index)
     v, key = _axis_values(spec, layout, g, r)
     k_ref, k_model = jax.random.split(jax.random.fold_in(key, 1))
@@ -201,11 +230,34 @@ def _draw(spec, layout, plant, base_model, base_ref, index):
     return v, ref, model
 
 
+def _gp_draw(spec, layout, plant, index, n_samples):
+    """The GP model of trajectory ``index``: fitted (``base.gp`` settings) to draw
+    ``r``'s own identification data, ``n_samples`` samples of one reference-type
+    trajectory with the draw's amplitude."""
+    _, g, r = layout.split(index)
+    v, key = _axis_values(spec, layout, g, r)
+    k_data, k_fit = jax.random.split(jax.random.fold_in(key, 2))
+    gp, ref = spec["base"]["gp"], spec["base"]["reference"]
+    data = identification_data(
+        k_data,
+        plant,
+        n_samples=n_samples,
+        rate=gp["rate"],
+        amplitude=v["amplitude"],
+        n_terms=ref["n_terms"],
+        noise_std=gp["noise_std"],
+    )
+    fit = fit_gp(data, key=k_fit, n_restarts=gp["n_restarts"], n_steps=gp["n_steps"], learning_rate=gp["learning_rate"])
+    return GPModel.from_fit(data, fit), jnp.sum(fit.nmll)
+
+
 def _trajectory(spec, layout, kind, plant, v, ref, model, bounds):
     """Simulate one drawn trajectory with controller ``kind`` (static); its record."""
     base = spec["base"]
     gains = Gains(jnp.full(2, v["kp"]), jnp.full(2, v["kd"]), v["p"])
-    sw = Switching(base["switching"]["law"], v["temperature"], base["switching"]["vdot_scale"])
+    sw = Switching(
+        base["switching"]["law"], v["temperature"], base["switching"]["vdot_scale"], base["switching"]["kernel"]
+    )
     infeasible = jnp.asarray(False)
     if kind == "fbl":
         ctrl = FBL(model, gains)
@@ -229,6 +281,8 @@ def _trajectory(spec, layout, kind, plant, v, ref, model, bounds):
         "max_z_ss": m.max_z_ss,
         "mean_e2": m.mean_e2,
         "mean_tau2": m.mean_tau2,
+        "rho_q3": m.rho_q3,
+        "max_z_q4": m.max_z_q4,
         "status": status,
         "omega": ref.omega,
         **{axis: v[axis] for axis in (*layout.grid_axes, *sorted(spec["random"]))},
@@ -262,15 +316,21 @@ class _Runner:
             # removes most of the grid error): a sweep needs one per trajectory.
             return robust_bounds(plant, *model_ref, t1=t1, velocity_factor=vf, grid=91, coarse=25, vel=7)
 
-        def chunk(idx, kind):
+        def chunk(idx, variant):
+            kind, model_kind, n_samples = variant
             v, ref, model = jax.vmap(lambda i: _draw(spec, layout, plant, base_model, base_ref, i))(idx)
+            nmll = jnp.full(idx.shape, jnp.nan)
+            if model_kind == "gp":  # lax.map in batches: a fit's memory is O(restarts x n^2)
+                model, nmll = jax.lax.map(lambda i: _gp_draw(spec, layout, plant, i, n_samples), idx, batch_size=32)
             # The bounds' search grids are large: lax.map in small batches keeps memory
             # at O(grid), not O(batch x grid).
             b = jax.lax.map(bounds, (model, ref), batch_size=16) if kind == "rfbl" else None
             sim = lambda v, ref, model, b: _trajectory(spec, layout, kind, plant, v, ref, model, b)
-            return jax.vmap(sim)(v, ref, model, b)
+            rec = jax.vmap(sim)(v, ref, model, b)
+            return {**rec, "gp_samples": jnp.full(idx.shape, n_samples), "gp_nmll": nmll}
 
-        self.fns = {kind: jax.jit(lambda idx, kind=kind: chunk(idx, kind)) for kind in spec["sweep"]["controllers"]}
+        self.variants = variants(spec)
+        self.fns = [jax.jit(lambda idx, var=var: chunk(idx, var)) for var in self.variants]
         mesh = jax.sharding.Mesh(np.array(self.devices), ("batch",))
         self.sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
 
@@ -281,7 +341,7 @@ class _Runner:
         s = indices % self.layout.n_static
         out = {}
         size = -(-batch // len(self.devices)) * len(self.devices)
-        for k, kind in enumerate(self.spec["sweep"]["controllers"]):
+        for k, (kind, model_kind, _) in enumerate(self.variants):
             idx = indices[s == k]
             if idx.size == 0:
                 continue
@@ -291,9 +351,10 @@ class _Runner:
             # keep the last bits independent of the device count, but concurrent
             # executions on XLA's CPU client deadlocked here (2 of 3 runs).
             x = jax.device_put(jnp.asarray(padded), self.sharding)
-            rec = jax.tree.map(lambda a: np.asarray(a)[: idx.size], self.fns[kind](x))
+            rec = jax.tree.map(lambda a: np.asarray(a)[: idx.size], self.fns[k](x))
             rec["index"] = idx
             rec["controller"] = np.full(idx.size, kind)
+            rec["model"] = np.full(idx.size, model_kind)
             out = rec if not out else {key: np.concatenate([out[key], rec[key]]) for key in out}
         order = np.argsort(out["index"])
         return {k: v[order] for k, v in out.items()}

@@ -39,6 +39,21 @@ def test_smooth_switches_converge_to_hard():
     np.testing.assert_allclose(mx, 0.5 * np.array([1e-1, 1e-2, 1e-3]) * np.log(2), rtol=1e-6)
 
 
+def test_smoothstep_kernel_has_compact_support():
+    s = aj.Switching("smooth", 0.1, kernel="smoothstep")
+    x = jnp.linspace(-1, 1, 2001)
+    ind = np.asarray(s.indicator(x, 2.0))  # width 0.2: the ramp is |x| <= 0.1
+    hard = np.asarray(aj.Switching("hard").indicator(x, 2.0))
+    outside = np.abs(np.asarray(x)) > 0.1 + 1e-12
+    np.testing.assert_array_equal(ind[outside], hard[outside])  # exactly 0 or 1
+    assert float(s.indicator(jnp.asarray(0.0), 2.0)) == 0.5
+    # C^1: the derivative is continuous and vanishes at the ends of the ramp.
+    d = jax.vmap(jax.grad(lambda v: s.indicator(v, 2.0)))(jnp.array([-0.1, -0.0999, 0.0, 0.0999, 0.1]))
+    np.testing.assert_allclose(d, [0.0, 0.0, 7.5, 0.0, 0.0], atol=0.02)
+    with pytest.raises(ValueError, match="kernel"):
+        aj.Switching("smooth", 0.1, kernel="tanh")
+
+
 def test_robust_bounds_against_brute_force(plant, model, reference):
     b = aj.robust_bounds(plant, model, reference)
     q2 = np.linspace(-np.pi, np.pi, 4001)

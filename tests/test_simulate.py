@@ -42,6 +42,9 @@ def test_metrics_match_definitions(plant, model, reference, gains):
     assert float(m.max_z_ss) == pytest.approx(np.max(np.asarray(sol.obs.z_norm)[ss]), rel=1e-12)
     assert float(m.mean_e2) == pytest.approx(np.mean(e**2), rel=1e-12)
     assert float(m.mean_tau2) == pytest.approx(np.mean(np.sum(tau**2, -1)), rel=1e-12)
+    q4 = t >= 1.5 - 1e-12
+    assert float(m.rho_q3) == float(np.asarray(sol.obs.rho)[np.argmax(q4)])
+    assert float(m.max_z_q4) == pytest.approx(np.max(np.asarray(sol.obs.z_norm)[q4]), rel=1e-12)
     # The streamed (e, tau) come from the solver's first stage: check them against a
     # direct evaluation of the closed loop on the saved states.
     Q = gains.Q()

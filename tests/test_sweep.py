@@ -5,6 +5,8 @@ import sys
 import time
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -154,7 +156,7 @@ def test_bad_specs(text, match):
 
 def test_shipped_specs_are_valid():
     sweeps = Path(__file__).parent.parent / "sweeps"
-    for name in ("exp1_monte_carlo", "gain_grid", "calibration"):
+    for name in ("exp1_monte_carlo", "gain_grid", "calibration", "gp_data_sets"):
         aj.load_spec(sweeps / f"{name}.toml")
     aj.load_tune_spec(sweeps / "tune_default.toml")
 
@@ -175,3 +177,51 @@ def test_sharding_over_two_cpu_devices(tmp_path, reference_run):
     # (measured: at most 4e-15 relative), not bit for bit (see README).
     for k, v in _records(reference_run).items():
         np.testing.assert_allclose(_records(ds)[k], v, rtol=1e-13, atol=1e-300)
+
+
+GP_SPEC = """
+[sweep]
+trajectories = 8
+chunk_size = 8
+seed = 3
+controllers = ["arfbl", "fbl"]
+models = ["gp"]
+gp_samples = [10, 20]
+
+[base.run]
+t1 = 0.3
+
+[base.gp]
+n_restarts = 2
+n_steps = 40
+"""
+
+
+@pytest.mark.slow
+def test_gp_data_size_axis(tmp_path):
+    """Each draw's GP is fitted to its own data set, shared by the controllers of
+    that draw, and equals a GP built by hand from the documented key derivation."""
+    from arfbl_jax._config import build_plant
+
+    spec = aj.load_spec(_spec(tmp_path, GP_SPEC))
+    aj.run_sweep(spec, tmp_path / "s", progress=False)
+    ds = aj.open_sweep(tmp_path / "s")
+    n, nmll = ds["gp_samples"].values, ds["gp_nmll"].values
+    # i = 4 r + 2 m + c: controller c, size m, draw r.
+    np.testing.assert_array_equal(n, [10, 10, 20, 20] * 2)
+    assert list(ds["model"].values.astype(str)) == ["gp"] * 8
+    np.testing.assert_array_equal(nmll[0::2], nmll[1::2])  # FBL and ARFBL share the fit
+    assert len(set(nmll[0::2].tolist())) == 4  # each (draw, size) its own
+    # Draw 1, 20 samples, FBL (trajectory 7) rebuilt with the public API.
+    base = spec["base"]
+    plant = build_plant(base)
+    key = jax.random.fold_in(jax.random.key(3), 1)
+    ref = aj.SinusoidReference.random(jax.random.split(jax.random.fold_in(key, 1))[0])
+    k_data, k_fit = jax.random.split(jax.random.fold_in(key, 2))
+    data = aj.identification_data(k_data, plant, n_samples=20)
+    fit = aj.fit_gp(data, key=k_fit, n_restarts=2, n_steps=40)
+    sol = aj.simulate(plant, aj.FBL(aj.GPModel.from_fit(data, fit), aj.Gains.default()), ref, t1=0.3)
+    assert float(jnp.sum(fit.nmll)) == pytest.approx(nmll[7], rel=1e-10)
+    assert float(sol.metrics.ss_rms) == pytest.approx(ds["ss_rms"].values[7], rel=1e-8)
+    gp = aj.gp_claims(ds)
+    assert gp[0]["pairs"] == 4 and {r["value"] for r in gp if r["axis"] == "model"} == {"gp10", "gp20"}
