@@ -24,7 +24,7 @@ from . import _config
 from ._controllers import ARFBL, Gains, Switching
 from ._io import atomic_write
 from ._simulate import simulate
-from ._sweep import SweepError, _draw, _layout, resolve_spec
+from ._sweep import SweepError, _draw, _layout, open_sweep, resolve_spec, run_sweep
 
 PARAMS = {  # name: (box lower, box upper) — all positive, optimised in log space
     "k_rho": (1.0, 1e6),
@@ -47,6 +47,9 @@ _TUNE = {
     "tv_weight": (float, 0.0),
     "perturbation_delta": (float, 0.2),
     "mode": (str, "forward"),
+    "max_log_gradient": (float, 1e3),
+    "kernel": (str, "smoothstep"),
+    "vdot_scale": (float, 30.0),
 }
 
 
@@ -73,12 +76,14 @@ def resolve_tune_spec(raw: dict) -> dict:
     bad = [p for p in tune["parameters"] if p not in PARAMS]
     if bad or not tune["parameters"]:
         raise SweepError(f"tune.parameters: choose from {', '.join(PARAMS)}, got {tune['parameters']}")
+    if tune["kernel"] not in ("sigmoid", "smoothstep"):
+        raise SweepError(f"tune.kernel: sigmoid or smoothstep, got {tune['kernel']!r}")
     if tune["mode"] not in ("forward", "reverse"):
         raise SweepError(f"tune.mode: forward or reverse, got {tune['mode']!r}")
     for key in ("train_trajectories", "test_trajectories", "steps", "patience"):
         if tune[key] < 1:
             raise SweepError(f"tune.{key}: must be >= 1")
-    for key in ("learning_rate", "temperature"):
+    for key in ("learning_rate", "temperature", "vdot_scale", "max_log_gradient"):
         if not tune[key] > 0:
             raise SweepError(f"tune.{key}: must be > 0")
     grid = raw.get("grid", {})
@@ -138,7 +143,7 @@ def make_cost(spec, plant, refs, models, *, law):
             k_rho=p["k_rho"],
             eps=p["eps"],
             eps1=eps1,
-            switching=Switching(law, t["temperature"], base["switching"]["vdot_scale"]),
+            switching=Switching(law, t["temperature"], t["vdot_scale"], t["kernel"]),
         )
         sol = simulate(
             plant, ctrl, ref, e0=jnp.asarray(base["run"]["e0"], float), t1=base["run"]["t1"], integrator=integ
@@ -162,7 +167,16 @@ def _clip_log(names, x):
 
 def tune(spec, *, progress=True) -> dict:
     """Adam in log space on the smoothed batch cost; returns the loss log and the
-    best parameters seen (early stopping on the training loss)."""
+    best parameters seen (early stopping on the training loss).
+
+    Safeguard: where the gains make the 1 ms discrete loop unstable in the boundary
+    layer (the regime in which the hard law chatters), its tangent grows
+    exponentially and the gradient is meaningless (non-finite, or |d log cost / d log
+    param| above ``max_log_gradient``).  Such a step is undone and the step length
+    halved, and doubled again (up to the schedule's) after each good step: the
+    optimiser backs off the chattering cliff instead of being thrown by it, and keeps
+    moving along it.
+    """
     t = spec["tune"]
     names = t["parameters"]
     plant, refs, models = _draws(spec, t["seed"], t["train_trajectories"])
@@ -170,61 +184,86 @@ def tune(spec, *, progress=True) -> dict:
     defaults = _defaults(spec)
 
     def loss(x):
-        return cost(dict(zip(names, jnp.exp(x))))[0]
+        c = cost(dict(zip(names, jnp.exp(x))))[0]
+        return c, c
 
     if t["mode"] == "reverse":
-        value_and_grad = jax.jit(jax.value_and_grad(loss))
-    else:  # forward: one tangent per parameter, batched by jacfwd
-        value_and_grad = jax.jit(lambda x: (loss(x), jax.jacfwd(loss)(x)))
+        value_and_grad = jax.jit(lambda x: jax.value_and_grad(loss, has_aux=True)(x)[::-1])
+    else:  # forward: one tangent per parameter (batched by jacfwd), one shared primal
+        value_and_grad = jax.jit(lambda x: jax.jacfwd(loss, has_aux=True)(x)[::-1])
     optim = optax.adam(optax.cosine_decay_schedule(t["learning_rate"], t["steps"], alpha=0.1))
     x = jnp.log(jnp.array([defaults[n] for n in names]))
     state = optim.init(x)
-    log, best, best_x, stale = [], math.inf, x, 0
+    log, best, best_x, stale, scale, prev = [], math.inf, x, 0, 1.0, None
     start = time.perf_counter()
     for step in range(t["steps"]):
         value, grad = value_and_grad(x)
         value = float(value)
-        log.append({"step": step, "loss": value, **{n: float(v) for n, v in zip(names, jnp.exp(x))}})
-        if value < best:
+        log_grad = np.asarray(grad) / value
+        ok = bool(
+            np.isfinite(value) and np.all(np.isfinite(log_grad)) and np.abs(log_grad).max() <= t["max_log_gradient"]
+        )
+        log.append(
+            {"step": step, "loss": value, "accepted": int(ok), **{n: float(v) for n, v in zip(names, jnp.exp(x))}}
+        )
+        if ok and value < best:
             best, best_x, stale = value, x, 0
         else:
             stale += 1
         if progress:
             print(
                 f"\rstep {step + 1}/{t['steps']}  loss {value:.6g}  best {best:.6g}  "
-                f"{(time.perf_counter() - start) / (step + 1):.1f} s/step",
+                + " ".join(f"{n} {v:.4g}" for n, v in zip(names, np.exp(np.asarray(x))))
+                + ("" if ok else " (rejected)")
+                + f"  {(time.perf_counter() - start) / (step + 1):.1f} s/step",
                 end="",
                 file=sys.stderr,
                 flush=True,
             )
-        if stale >= t["patience"] or not np.isfinite(value):
+        if stale >= t["patience"]:
             break
+        if not ok:
+            if prev is None:
+                raise SweepError(
+                    f"tune: the gradient at the initial gains is unusable (loss {value:.3g}, "
+                    f"d log cost / d log param = {log_grad}); start from other gains or a larger temperature"
+                )
+            # Back to the last good point; the same adam step, half as long.
+            (x, state, grad), scale = prev, scale / 2
+        else:
+            scale = min(1.0, 2 * scale)  # a trust region: it grows back after a good step
+        prev = (x, state, grad)
         updates, state = optim.update(grad, state, x)
-        x = _clip_log(names, optax.apply_updates(x, updates))
+        x = _clip_log(names, x + scale * updates)
     if progress:
         print(file=sys.stderr)
     tuned = {n: float(v) for n, v in zip(names, jnp.exp(best_x))}
     return {"tuned": tuned, "log": log, "train_trajectories": t["train_trajectories"] * len(log)}
 
 
-def grid_search(spec) -> dict:
-    """Every grid point on the training draws, hard law; the best point."""
+def grid_search(spec, store, *, progress=False) -> dict:
+    """Every grid point on the training draws with the hard law, run by the sweep
+    engine into ``store`` (resumable: rerunning finishes it); the best point.
+
+    Grid trajectory ``i`` is grid point ``i % G`` on training draw ``i // G``, the same
+    draws the gradient tuning uses."""
     t = spec["tune"]
-    names = t["parameters"]
-    plant, refs, models = _draws(spec, t["seed"], t["train_trajectories"])
-    cost = jax.jit(make_cost(spec, plant, refs, models, law="hard"))
-    points = [
-        dict(zip(names, combo))
-        for combo in np.array(np.meshgrid(*[spec["grid"][n] for n in names], indexing="ij")).reshape(len(names), -1).T
-    ]
-    costs = [float(cost({k: jnp.asarray(v) for k, v in p.items()})[0]) for p in points]
-    best = int(np.nanargmin(costs))
-    return {
-        "best": {k: float(v) for k, v in points[best].items()},
-        "costs": costs,
-        "points": [{k: float(v) for k, v in p.items()} for p in points],
-        "trajectories": len(points) * t["train_trajectories"],
-    }
+    s = copy.deepcopy(spec["draws"])
+    n_grid = math.prod(len(v) for v in s["grid"].values())
+    n = n_grid * t["train_trajectories"]
+    s["sweep"].update(seed=t["seed"], trajectories=n, chunk_size=min(n, 4096))
+    s["base"]["switching"]["law"] = "hard"
+    run_sweep(s, store, progress=progress)
+    ds = open_sweep(store)
+    cost = ds["mean_e2"] + t["effort_weight"] * ds["mean_tau2"] + t["tv_weight"] * ds["tv_per_s"]
+    point = ds["trajectory"].values % n_grid
+    costs = np.array([float(cost.values[point == g].mean()) for g in range(n_grid)])
+    costs[~np.isfinite(costs)] = np.inf  # a point with a non-finite trajectory is out
+    axes = list(s["grid"])  # grid point g unravels in the sweep's axis order
+    values = np.array(np.meshgrid(*s["grid"].values(), indexing="ij")).reshape(len(axes), -1).T
+    points = [dict(zip(axes, map(float, v))) for v in values]
+    best = int(np.argmin(costs))
+    return {"best": points[best], "costs": costs.tolist(), "points": points, "trajectories": n}
 
 
 def evaluate(spec, params_sets: dict) -> dict:
@@ -242,8 +281,8 @@ def evaluate(spec, params_sets: dict) -> dict:
 def run_tune(spec, out_dir, *, progress=True) -> dict:
     out = Path(out_dir)
     names = spec["tune"]["parameters"]
+    grid = grid_search(spec, out / "grid_store", progress=progress)  # first: resumable, checks the store
     result = tune(spec, progress=progress)
-    grid = grid_search(spec)
     defaults = {n: _defaults(spec)[n] for n in names}
     ev = evaluate(spec, {"default": defaults, "grid_best": grid["best"], "tuned": result["tuned"]})
     evaluation = {
@@ -265,13 +304,13 @@ def run_tune(spec, out_dir, *, progress=True) -> dict:
         tuned = {k: result["tuned"][k] for k in keys if k in result["tuned"]}
         if tuned:
             fragment += f"[{section}]\n" + "".join(f"{k} = {v!r}\n" for k, v in tuned.items())
-    atomic_write(out / "tuned.toml", lambda tmp: Path(tmp).write_text(fragment))
-    csv = (
-        "step,loss,"
-        + ",".join(names)
-        + "\n"
-        + "".join(f"{r['step']},{r['loss']!r}," + ",".join(repr(r[n]) for n in names) + "\n" for r in result["log"])
+    fragment += (
+        f"# The step they were tuned and evaluated with:\n[integrator]\ndt = {spec['base']['integrator']['dt']!r}\n"
     )
+    atomic_write(out / "tuned.toml", lambda tmp: Path(tmp).write_text(fragment))
+    csv = "step,loss,accepted," + ",".join(names) + "\n"
+    for r in result["log"]:
+        csv += f"{r['step']},{r['loss']!r},{r['accepted']}," + ",".join(repr(r[n]) for n in names) + "\n"
     atomic_write(out / "loss.csv", lambda tmp: Path(tmp).write_text(csv))
     atomic_write(out / "evaluation.json", lambda tmp: Path(tmp).write_text(json.dumps(evaluation, indent=2) + "\n"))
     table = ["| gains | " + " | ".join(names) + " | held-out cost | failed |", "|---|" + "---|" * (len(names) + 2)]

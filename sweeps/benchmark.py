@@ -101,7 +101,9 @@ def _timed(fn, *args, repeat=1):
 
 
 def sweep_worker(store, trajectories, t1, chunk):
-    """Time the sweep engine: the first chunk compiles, the rest is timed."""
+    """Time the sweep engine (the first chunk compiles, the rest is timed) and, in the
+    same process, raw ``simulate`` on one batch of the same size, controller and T."""
+    import os
     import shutil
 
     spec = aj.resolve_spec(
@@ -110,14 +112,26 @@ def sweep_worker(store, trajectories, t1, chunk):
             "base": {"run": {"t1": t1}},
         }
     )
+    plant, gains = aj.RRArm(), aj.Gains.default()
+    ctrl = aj.ARFBL(aj.nominal_model(plant), gains, k_rho=K_RHO, eps=EPS)
+    refs = jax.vmap(aj.SinusoidReference.random)(jax.random.split(jax.random.key(1), chunk))
+    sim = jax.jit(jax.vmap(lambda r: aj.simulate(plant, ctrl, r, t1=t1).metrics))
+    _, _, t_raw = _timed(sim, refs, repeat=2)
     shutil.rmtree(store, ignore_errors=True)
     aj.run_sweep(spec, store, trajectories=chunk, progress=False)
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), os.times()
     aj.run_sweep(spec, store, progress=False)
-    rate = (trajectories - chunk) * t1 / (time.perf_counter() - t0)
+    wall, cpu1 = time.perf_counter() - t0, os.times()
+    rate = (trajectories - chunk) * t1 / wall
     shutil.rmtree(store, ignore_errors=True)
-    rss_mb = _peak_rss_mb()
-    print(json.dumps({"devices": jax.device_count(), "sim_s_per_s": rate, "peak_rss_mb": rss_mb}))
+    out = {
+        "devices": jax.device_count(),
+        "sim_s_per_s": rate,
+        "simulate_sim_s_per_s": chunk * t1 / t_raw,
+        "cores_busy": (cpu1.user + cpu1.system - cpu0.user - cpu0.system) / wall,
+        "peak_rss_mb": _peak_rss_mb(),
+    }
+    print(json.dumps(out))
 
 
 def _peak_rss_mb():
@@ -139,7 +153,12 @@ def grad_worker(mode, B=16):
     cost = make_cost(spec, plant, refs, models, law="smooth")
     loss = lambda x: cost({"k_rho": jnp.exp(x[0]), "eps": jnp.exp(x[1])})[0]
     x = jnp.log(jnp.array([1000.0, 0.5]))
-    fns = {"value": jax.jit(loss), "forward": jax.jit(jax.jacfwd(loss)), "reverse": jax.jit(jax.grad(loss))}
+    # Value and gradient together, as tune() computes them (forward: one shared primal).
+    fns = {
+        "value": jax.jit(loss),
+        "forward": jax.jit(jax.jacfwd(lambda x: (lambda c: (c, c))(loss(x)), has_aux=True)),
+        "reverse": jax.jit(jax.value_and_grad(loss)),
+    }
     _, _, t_val = _timed(fns["value"], x, repeat=2)
     _, c, t = _timed(fns[mode], x, repeat=2) if mode != "value" else (None, 0, t_val)
     rss = _peak_rss_mb()
@@ -153,10 +172,10 @@ def _worker(args, devices=1):
     import tempfile
 
     # multi_thread_eigen=false: with it on, 2 forced host devices deadlocked intermittently.
-    env = {
-        **os.environ,
-        "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices} --xla_cpu_multi_thread_eigen=false",
-    }
+    # One device runs with XLA's defaults (with these flags it hung once, in chunk 3).
+    env = dict(os.environ)
+    if devices > 1:
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices} --xla_cpu_multi_thread_eigen=false"
     with tempfile.TemporaryDirectory() as tmp:
         out = subprocess.run(
             [sys.executable, __file__, "--sweep-worker", f"{tmp}/store", *map(str, args)],
@@ -165,8 +184,7 @@ def _worker(args, devices=1):
             capture_output=True,
             text=True,
         ).stdout
-    result = json.loads(out.strip().splitlines()[-1])
-    return result["sim_s_per_s"], result["peak_rss_mb"]
+    return json.loads(out.strip().splitlines()[-1])
 
 
 def main():
@@ -268,20 +286,24 @@ def main():
         f"GP {rhs_ns['gp']:.0f} ns ({rhs_ns['gp'] / rhs_ns['analytic']:.1f}x)"
     )
 
-    # The sweep engine (chunks of B, streamed to a store) against raw simulate at the
-    # same batch size, on one and two (forced host) CPU devices, in subprocesses.
+    # The sweep engine (chunks of B, streamed to a store) against raw simulate of one
+    # batch of B with the same controller and T, timed in the same subprocess, on one
+    # and two (forced host) CPU devices.  T = 2 s keeps this part short.
     B = batches[-1]
-    n_sweep = 3 * B
-    sweep_1, _ = _worker((n_sweep, T1, B), devices=1)
-    sweep_2, _ = _worker((n_sweep, T1, B), devices=2)
-    print(
-        f"sweep engine, chunks of {B}: 1 device {sweep_1:.1f} sim-s/s, 2 devices {sweep_2:.1f} sim-s/s "
-        f"({sweep_2 / sweep_1:.2f}x)"
-    )
+    w1 = _worker((3 * B, 2.0, B), devices=1)
+    w2 = _worker((3 * B, 2.0, B), devices=2)
+    sweep_1, sweep_2 = w1["sim_s_per_s"], w2["sim_s_per_s"]
+    for w in (w1, w2):
+        print(
+            f"sweep engine, chunks of {B}, T = 2 s, {w['devices']} device(s): {w['sim_s_per_s']:.1f} sim-s/s; "
+            f"raw simulate in the same process {w['simulate_sim_s_per_s']:.1f} "
+            f"(ratio {w['sim_s_per_s'] / w['simulate_sim_s_per_s']:.2f}); {w['cores_busy']:.2f} cores busy"
+        )
+    print(f"2 devices / 1 device: {sweep_2 / sweep_1:.2f}x")
     # Peak memory of a 100,000-trajectory metrics-only sweep (T = 1 s to keep the
     # benchmark short: metrics-only memory does not grow with T).
     n_big = 2_000 if args.quick else 100_000
-    _, rss_mb = _worker((n_big, 1.0, 4096), devices=1)
+    rss_mb = _worker((n_big, 1.0, 4096), devices=1)["peak_rss_mb"]
     print(f"{n_big}-trajectory metrics-only sweep: peak RSS {rss_mb:.0f} MB")
 
     # Gradient of the tuning cost (B = 16, T = 10 s): forward vs reverse mode, each in
@@ -318,9 +340,11 @@ def main():
     summary["rhs_ns_analytic"] = rhs_ns["analytic"]
     summary["rhs_ns_gp"] = rhs_ns["gp"]
     summary["sweep_engine"] = sweep_1
-    summary["sweep_engine_vs_simulate"] = sweep_1 / summary["arfbl_jax"]
+    summary["sweep_engine_vs_simulate"] = sweep_1 / w1["simulate_sim_s_per_s"]
     summary["sweep_engine_2dev"] = sweep_2
     summary["sweep_2dev_speedup"] = sweep_2 / sweep_1
+    summary["sweep_cores_busy_1dev"] = w1["cores_busy"]
+    summary["sweep_cores_busy_2dev"] = w2["cores_busy"]
     summary["sweep_peak_rss_mb"] = rss_mb
     summary["sweep_rss_trajectories"] = n_big
     summary["grad_forward_ratio"] = grads["forward"]["ratio"]

@@ -55,3 +55,25 @@ def test_tune_improves_and_writes_everything(tmp_path):
 def test_bad_tune_specs(text, match):
     with pytest.raises(SweepError, match=match):
         resolve_tune_spec(tomllib.loads(text))
+
+
+@pytest.mark.slow
+def test_tuning_gradient_matches_central_differences():
+    """The forward-mode gradient tune() uses, of the batch cost in log parameters,
+    against central differences of the same cost."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from arfbl_jax._tune import _draws, make_cost
+
+    spec = resolve_tune_spec(tomllib.loads(SPEC.replace("t1 = 0.5", "t1 = 1.0")))
+    plant, refs, models = _draws(spec, 0, 3)
+    cost = make_cost(spec, plant, refs, models, law="smooth")
+    loss = jax.jit(lambda x: cost({"k_rho": jnp.exp(x[0]), "eps": jnp.exp(x[1])})[0])
+    x = jnp.log(jnp.array([2000.0, 0.3]))
+    grad = np.asarray(jax.jit(jax.jacfwd(loss))(x))
+    h = 1e-4
+    fd = np.array([(loss(x.at[i].add(h)) - loss(x.at[i].add(-h))) / (2 * h) for i in range(2)])
+    assert np.all(np.abs(grad) > 0)
+    np.testing.assert_allclose(grad, fd, rtol=1e-3)
