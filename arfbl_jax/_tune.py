@@ -125,6 +125,11 @@ def _defaults(spec):
     }
 
 
+def _trajectory_cost(t, mean_e2, mean_tau2, tv_per_s):
+    """One trajectory's cost from its metrics (simulated, or read from a sweep store)."""
+    return mean_e2 + t["effort_weight"] * mean_tau2 + t["tv_weight"] * tv_per_s
+
+
 def make_cost(spec, plant, refs, models, *, law):
     """Batch cost ``mean_batch(mean ||e||^2 + effort_weight mean ||tau||^2 +
     tv_weight TV/s)`` as a function of the parameter dict."""
@@ -149,7 +154,7 @@ def make_cost(spec, plant, refs, models, *, law):
             plant, ctrl, ref, e0=jnp.asarray(base["run"]["e0"], float), t1=base["run"]["t1"], integrator=integ
         )
         m = sol.metrics
-        cost = m.mean_e2 + t["effort_weight"] * m.mean_tau2 + t["tv_weight"] * m.tv_per_s
+        cost = _trajectory_cost(t, m.mean_e2, m.mean_tau2, m.tv_per_s)
         return cost, sol.status
 
     def cost(params):
@@ -255,7 +260,7 @@ def grid_search(spec, store, *, progress=False) -> dict:
     s["base"]["switching"]["law"] = "hard"
     run_sweep(s, store, progress=progress)
     ds = open_sweep(store)
-    cost = ds["mean_e2"] + t["effort_weight"] * ds["mean_tau2"] + t["tv_weight"] * ds["tv_per_s"]
+    cost = _trajectory_cost(t, ds["mean_e2"], ds["mean_tau2"], ds["tv_per_s"])
     point = ds["trajectory"].values % n_grid
     costs = np.array([float(cost.values[point == g].mean()) for g in range(n_grid)])
     costs[~np.isfinite(costs)] = np.inf  # a point with a non-finite trajectory is out
