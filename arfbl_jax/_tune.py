@@ -47,9 +47,11 @@ _TUNE = {
     "tv_weight": (float, 0.0),
     "perturbation_delta": (float, 0.2),
     "mode": (str, "forward"),
-    "max_log_gradient": (float, 1e3),
+    "max_log_gradient": (float, 10.0),
     "kernel": (str, "smoothstep"),
     "vdot_scale": (float, 30.0),
+    "starts": (list, []),
+    "max_screened_fraction": (float, 0.125),
 }
 
 
@@ -86,6 +88,18 @@ def resolve_tune_spec(raw: dict) -> dict:
     for key in ("learning_rate", "temperature", "vdot_scale", "max_log_gradient"):
         if not tune[key] > 0:
             raise SweepError(f"tune.{key}: must be > 0")
+    if not 0 <= tune["max_screened_fraction"] < 0.5:
+        raise SweepError(f"tune.max_screened_fraction: must be in [0, 0.5), got {tune['max_screened_fraction']}")
+    for i, start in enumerate(tune["starts"]):
+        if not isinstance(start, dict) or not start or set(start) - set(tune["parameters"]):
+            raise SweepError(
+                f"tune.starts[{i}]: a table of values for some of the tuned parameters "
+                f"{tune['parameters']}, e.g. {{k_rho = 10000.0}}; got {start!r}"
+            )
+        for name, value in start.items():
+            lo, hi = PARAMS[name]
+            if not isinstance(value, int | float) or isinstance(value, bool) or not lo <= value <= hi:
+                raise SweepError(f"tune.starts[{i}].{name}: a number in [{lo:g}, {hi:g}], got {value!r}")
     grid = raw.get("grid", {})
     if set(grid) != set(tune["parameters"]):
         raise SweepError(f"[grid] must give values for exactly the tuned parameters {tune['parameters']}")
@@ -132,7 +146,8 @@ def _trajectory_cost(t, mean_e2, mean_tau2, tv_per_s):
 
 def make_cost(spec, plant, refs, models, *, law):
     """Batch cost ``mean_batch(mean ||e||^2 + effort_weight mean ||tau||^2 +
-    tv_weight TV/s)`` as a function of the parameter dict."""
+    tv_weight TV/s)`` as a function of the parameter dict (``per_draw=True``: each
+    draw's cost, unaveraged), with each draw's status."""
     t = spec["tune"]
     base = spec["base"]
     integ = _config.build_integrator(base)
@@ -157,9 +172,9 @@ def make_cost(spec, plant, refs, models, *, law):
         cost = _trajectory_cost(t, m.mean_e2, m.mean_tau2, m.tv_per_s)
         return cost, sol.status
 
-    def cost(params):
+    def cost(params, per_draw=False):
         c, status = jax.vmap(one, in_axes=(None, 0, 0))(params, refs, models)
-        return jnp.mean(c), status
+        return (c if per_draw else jnp.mean(c)), status
 
     return cost
 
@@ -171,45 +186,82 @@ def _clip_log(names, x):
 
 
 def tune(spec, *, progress=True) -> dict:
-    """Adam in log space on the smoothed batch cost; returns the loss log and the
-    best parameters seen (early stopping on the training loss).
+    """Adam in log space on the smoothed batch cost, from the defaults and from each of
+    ``tune.starts`` (a start gives some parameters, the rest are the defaults), each
+    stopped early on its training loss.  Returns the loss log and the tuned
+    parameters: a start's best point, and with several starts the one whose cost with
+    the hard law on the training draws is lowest (those runs are counted too).
 
-    Safeguard: where the gains make the 1 ms discrete loop unstable in the boundary
-    layer (the regime in which the hard law chatters), its tangent grows
-    exponentially and the gradient is meaningless (non-finite, or |d log cost / d log
-    param| above ``max_log_gradient``).  Such a step is undone and the step length
-    halved, and doubled again (up to the schedule's) after each good step: the
-    optimiser backs off the chattering cliff instead of being thrown by it, and keeps
-    moving along it.
+    Safeguards: where the gains make the 1 ms discrete loop unstable in the boundary
+    layer (the regime in which the hard law chatters), a draw's tangent grows
+    exponentially and its gradient is meaningless (non-finite, or |d log cost / d log
+    param| above ``max_log_gradient``).  Up to ``max_screened_fraction`` of the
+    draws may be such isolated accidents: they are left out of that step's gradient
+    (the mean gradient of the others is used).  More of them means the cliff itself
+    (leaving them out would bias the gradient towards it: the draws that chatter are
+    the ones left out), so the step is undone and the step length halved, and
+    doubled again (up to the schedule's) after each good step: the optimiser backs
+    off the chattering cliff instead of being thrown by it, and keeps moving along it.
     """
     t = spec["tune"]
     names = t["parameters"]
     plant, refs, models = _draws(spec, t["seed"], t["train_trajectories"])
     cost = make_cost(spec, plant, refs, models, law="smooth")
-    defaults = _defaults(spec)
 
-    def loss(x):
-        c = cost(dict(zip(names, jnp.exp(x))))[0]
+    def loss(x, per_draw):
+        c = cost(dict(zip(names, jnp.exp(x))), per_draw)[0]
         return c, c
 
+    # (costs, their gradients): per draw in forward mode, where they come at no extra
+    # cost (one tangent per parameter, batched by jacfwd, one shared primal), so a draw
+    # whose tangent blew up can be screened out; of the mean in reverse mode.
     if t["mode"] == "reverse":
-        value_and_grad = jax.jit(lambda x: jax.value_and_grad(loss, has_aux=True)(x)[::-1])
-    else:  # forward: one tangent per parameter (batched by jacfwd), one shared primal
-        value_and_grad = jax.jit(lambda x: jax.jacfwd(loss, has_aux=True)(x)[::-1])
+        grad_fn = jax.jit(lambda x: (lambda g, c: (c[None], g[None]))(*jax.grad(loss, has_aux=True)(x, False)))
+    else:
+        grad_fn = jax.jit(lambda x: jax.jacfwd(loss, has_aux=True)(x, True)[::-1])
+    log, candidates = [], []
+    for i, start in enumerate([{}, *t["starts"]]):
+        p0 = {**_defaults(spec), **start}
+        x0 = jnp.log(jnp.array([p0[n] for n in names], dtype=float))
+        run, x, value = _descend(t, names, grad_fn, x0, i, progress)
+        log += run
+        candidates.append({"start": i, **{n: float(v) for n, v in zip(names, jnp.exp(x))}, "smooth_cost": value})
+    n = t["train_trajectories"] * len(log)
+    if len(candidates) > 1:
+        # The smoothed loss is a surrogate (at large k_rho it departs from the hard law):
+        # the starts' results are compared on the hard law, on the training draws.
+        hard = jax.jit(make_cost(spec, plant, refs, models, law="hard"))
+        for c in candidates:
+            c["hard_cost"] = float(hard({k: jnp.asarray(c[k]) for k in names})[0])
+        n += t["train_trajectories"] * len(candidates)
+    best = min(candidates, key=lambda c: np.nan_to_num(c.get("hard_cost", c["smooth_cost"]), nan=np.inf))
+    tuned = {k: best[k] for k in names}
+    return {"tuned": tuned, "log": log, "starts": candidates, "train_trajectories": n}
+
+
+def _descend(t, names, grad_fn, x, start, progress):
+    """One safeguarded adam run from ``x``: (its log, best x, best training loss)."""
     optim = optax.adam(optax.cosine_decay_schedule(t["learning_rate"], t["steps"], alpha=0.1))
-    x = jnp.log(jnp.array([defaults[n] for n in names]))
     state = optim.init(x)
     log, best, best_x, stale, scale, prev = [], math.inf, x, 0, 1.0, None
-    start = time.perf_counter()
+    begin = time.perf_counter()
     for step in range(t["steps"]):
-        value, grad = value_and_grad(x)
-        value = float(value)
-        log_grad = np.asarray(grad) / value
-        ok = bool(
-            np.isfinite(value) and np.all(np.isfinite(log_grad)) and np.abs(log_grad).max() <= t["max_log_gradient"]
-        )
+        costs, grads = map(np.asarray, grad_fn(x))
+        value = float(np.mean(costs))
+        with np.errstate(all="ignore"):
+            log_grad = grads / costs[:, None]
+            sane = np.all(np.isfinite(log_grad), axis=1) & (np.abs(log_grad).max(axis=1) <= t["max_log_gradient"])
+        ok = bool(np.isfinite(value) and (~sane).sum() <= t["max_screened_fraction"] * len(sane))
+        grad = jnp.asarray(grads[sane].mean(axis=0)) if ok else None
         log.append(
-            {"step": step, "loss": value, "accepted": int(ok), **{n: float(v) for n, v in zip(names, jnp.exp(x))}}
+            {
+                "start": start,
+                "step": step,
+                "loss": value,
+                "accepted": int(ok),
+                "screened": int((~sane).sum()),
+                **{n: float(v) for n, v in zip(names, jnp.exp(x))},
+            }
         )
         if ok and value < best:
             best, best_x, stale = value, x, 0
@@ -217,10 +269,11 @@ def tune(spec, *, progress=True) -> dict:
             stale += 1
         if progress:
             print(
-                f"\rstep {step + 1}/{t['steps']}  loss {value:.6g}  best {best:.6g}  "
+                f"\rstart {start}  step {step + 1}/{t['steps']}  loss {value:.6g}  best {best:.6g}  "
                 + " ".join(f"{n} {v:.4g}" for n, v in zip(names, np.exp(np.asarray(x))))
                 + ("" if ok else " (rejected)")
-                + f"  {(time.perf_counter() - start) / (step + 1):.1f} s/step",
+                + (f" ({(~sane).sum()} draws screened)" if ok and not sane.all() else "")
+                + f"  {(time.perf_counter() - begin) / (step + 1):.1f} s/step",
                 end="",
                 file=sys.stderr,
                 flush=True,
@@ -230,8 +283,9 @@ def tune(spec, *, progress=True) -> dict:
         if not ok:
             if prev is None:
                 raise SweepError(
-                    f"tune: the gradient at the initial gains is unusable (loss {value:.3g}, "
-                    f"d log cost / d log param = {log_grad}); start from other gains or a larger temperature"
+                    f"tune: the gradient at start {start} is unusable (loss {value:.3g}, "
+                    f"d log cost / d log param per draw = {log_grad.tolist()}); "
+                    "start from other gains or a larger temperature"
                 )
             # Back to the last good point; the same adam step, half as long.
             (x, state, grad), scale = prev, scale / 2
@@ -242,8 +296,7 @@ def tune(spec, *, progress=True) -> dict:
         x = _clip_log(names, x + scale * updates)
     if progress:
         print(file=sys.stderr)
-    tuned = {n: float(v) for n, v in zip(names, jnp.exp(best_x))}
-    return {"tuned": tuned, "log": log, "train_trajectories": t["train_trajectories"] * len(log)}
+    return log, best_x, best
 
 
 def grid_search(spec, store, *, progress=False) -> dict:
@@ -300,6 +353,7 @@ def run_tune(spec, out_dir, *, progress=True) -> dict:
         "tuned_vs_grid_best": ev["tuned"]["cost"] / ev["grid_best"]["cost"],
         "parameters": {k: {n: v[n] for n in names} for k, v in ev.items()},
         "failed_test_trajectories": {k: v["failed"] for k, v in ev.items()},
+        "starts": result["starts"],
         "mode": spec["tune"]["mode"],
         "temperature": spec["tune"]["temperature"],
     }
@@ -313,9 +367,8 @@ def run_tune(spec, out_dir, *, progress=True) -> dict:
         f"# The step they were tuned and evaluated with:\n[integrator]\ndt = {spec['base']['integrator']['dt']!r}\n"
     )
     atomic_write(out / "tuned.toml", lambda tmp: Path(tmp).write_text(fragment))
-    csv = "step,loss,accepted," + ",".join(names) + "\n"
-    for r in result["log"]:
-        csv += f"{r['step']},{r['loss']!r},{r['accepted']}," + ",".join(repr(r[n]) for n in names) + "\n"
+    keys = ["start", "step", "loss", "accepted", "screened", *names]
+    csv = ",".join(keys) + "\n" + "".join(",".join(repr(r[k]) for k in keys) + "\n" for r in result["log"])
     atomic_write(out / "loss.csv", lambda tmp: Path(tmp).write_text(csv))
     atomic_write(out / "evaluation.json", lambda tmp: Path(tmp).write_text(json.dumps(evaluation, indent=2) + "\n"))
     table = ["| gains | " + " | ".join(names) + " | held-out cost | failed |", "|---|" + "---|" * (len(names) + 2)]
@@ -338,7 +391,10 @@ def _plot_loss(log, path):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    ax.semilogy([r["step"] for r in log], [r["loss"] for r in log], "o-", ms=3)
+    for start in sorted({r["start"] for r in log}):
+        run = [r for r in log if r["start"] == start]
+        ax.semilogy([r["step"] for r in run], [r["loss"] for r in run], "o-", ms=3, label=f"start {start}")
+    ax.legend()
     ax.set_xlabel("step")
     ax.set_ylabel("training loss (smoothed law)")
     fig.tight_layout()

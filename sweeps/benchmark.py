@@ -151,12 +151,13 @@ def grad_worker(mode, B=16):
     )
     plant, refs, models = _draws(spec, 0, B)
     cost = make_cost(spec, plant, refs, models, law="smooth")
-    loss = lambda x: cost({"k_rho": jnp.exp(x[0]), "eps": jnp.exp(x[1])})[0]
+    loss = lambda x, per_draw=False: cost({"k_rho": jnp.exp(x[0]), "eps": jnp.exp(x[1])}, per_draw)[0]
     x = jnp.log(jnp.array([1000.0, 0.5]))
-    # Value and gradient together, as tune() computes them (forward: one shared primal).
+    # Value and gradient together, as tune() computes them (forward: one shared primal,
+    # each draw's cost and gradient).
     fns = {
         "value": jax.jit(loss),
-        "forward": jax.jit(jax.jacfwd(lambda x: (lambda c: (c, c))(loss(x)), has_aux=True)),
+        "forward": jax.jit(jax.jacfwd(lambda x: (lambda c: (c, c))(loss(x, True)), has_aux=True)),
         "reverse": jax.jit(jax.value_and_grad(loss)),
     }
     _, _, t_val = _timed(fns["value"], x, repeat=2)

@@ -1,3 +1,4 @@
+import csv
 import json
 import tomllib
 
@@ -15,6 +16,7 @@ test_trajectories = 4
 steps = 5
 learning_rate = 0.3
 tv_weight = 1e-7
+starts = [{k_rho = 3000.0}]
 
 [grid]
 k_rho = [300.0, 3000.0]
@@ -33,8 +35,14 @@ def test_tune_improves_and_writes_everything(tmp_path):
     ev = json.loads((tmp_path / "out" / "evaluation.json").read_text())
     for key in ("default_cost", "grid_best_cost", "tuned_cost", "grid_trajectories", "tune_trajectories"):
         assert key in ev
-    assert ev["grid_trajectories"] == 4 * 3 and ev["tune_trajectories"] <= 5 * 3
-    losses = [float(line.split(",")[1]) for line in (tmp_path / "out" / "loss.csv").read_text().splitlines()[1:]]
+    # Two starts of at most 5 steps, then each start's result with the hard law.
+    assert ev["grid_trajectories"] == 4 * 3 and ev["tune_trajectories"] <= (2 * 5 + 2) * 3
+    starts = ev["starts"]
+    assert [s["start"] for s in starts] == [0, 1]
+    chosen = min(starts, key=lambda s: s["hard_cost"])
+    assert ev["parameters"]["tuned"] == {"k_rho": chosen["k_rho"], "eps": chosen["eps"]}
+    with open(tmp_path / "out" / "loss.csv") as f:
+        losses = [float(row["loss"]) for row in csv.DictReader(f)]
     assert min(losses) < losses[0]  # the training loss went down
     # The tuned fragment is a valid piece of a simulate configuration.
     fragment = tomllib.loads((tmp_path / "out" / "tuned.toml").read_text())
@@ -50,6 +58,8 @@ def test_tune_improves_and_writes_everything(tmp_path):
         ("[tune]\nstepz = 3\n", "tune.stepz"),
         ("[tune]\nmode = 'sideways'\n[grid]\nk_rho = [1.0]\neps = [1.0]\n", "tune.mode"),
         ("[grid]\nk_rho = [1.0]\n", "grid"),
+        ("[tune]\nstarts = [{gain = 1.0}]\n[grid]\nk_rho = [1.0]\neps = [1.0]\n", r"tune.starts\[0\]"),
+        ("[tune]\nstarts = [{k_rho = -1.0}]\n[grid]\nk_rho = [1.0]\neps = [1.0]\n", r"tune.starts\[0\].k_rho"),
     ],
 )
 def test_bad_tune_specs(text, match):
