@@ -7,9 +7,9 @@ model: the base model, or a GP per draw with each of ``gp_samples`` samples) is
 ``j % G`` and its random draw is ``r = j // G``, whose randomness is
 ``fold_in(key(seed), r)``.  So every controller and model sees the same references,
 perturbations and GP data sets (paired comparisons; the GP data of draw ``r`` are one
-identification trajectory, so data sets of different sizes are nested; each controller
-refits it, deterministically), and a trajectory's numbers do not depend on the chunk
-size or on how often the sweep was interrupted (across device counts they agree to the
+identification trajectory, so data sets of different sizes are nested; it is fitted
+once for all the draw's controllers), and a trajectory's numbers do not depend on the
+chunk size or on how often the sweep was interrupted (across device counts they agree to the
 last bits, not bit for bit: XLA compiles the partitioned program differently).
 
 The store is a folder: ``spec.json`` (the resolved spec and its hash, written first) and
@@ -316,12 +316,17 @@ class _Runner:
             # removes most of the grid error): a sweep needs one per trajectory.
             return robust_bounds(plant, *model_ref, t1=t1, velocity_factor=vf, grid=91, coarse=25, vel=7)
 
-        def chunk(idx, variant):
+        def fit(idx, n_samples):  # lax.map in batches: a fit's memory is O(restarts x n^2)
+            return jax.lax.map(lambda i: _gp_draw(spec, layout, plant, i, n_samples), idx, batch_size=32)
+
+        def chunk(idx, gp, variant):
+            """Records of trajectories ``idx``; ``gp = (fitted, pos)``: their GP models
+            are ``fitted[pos]`` (fitted once per draw for all its controllers)."""
             kind, model_kind, n_samples = variant
             v, ref, model = jax.vmap(lambda i: _draw(spec, layout, plant, base_model, base_ref, i))(idx)
             nmll = jnp.full(idx.shape, jnp.nan)
-            if model_kind == "gp":  # lax.map in batches: a fit's memory is O(restarts x n^2)
-                model, nmll = jax.lax.map(lambda i: _gp_draw(spec, layout, plant, i, n_samples), idx, batch_size=32)
+            if model_kind == "gp":
+                model, nmll = jax.tree.map(lambda a: a[gp[1]], gp[0])
             # The bounds' search grids are large: lax.map in small batches keeps memory
             # at O(grid), not O(batch x grid).
             b = jax.lax.map(bounds, (model, ref), batch_size=16) if kind == "rfbl" else None
@@ -330,7 +335,8 @@ class _Runner:
             return {**rec, "gp_samples": jnp.full(idx.shape, n_samples), "gp_nmll": nmll}
 
         self.variants = variants(spec)
-        self.fns = [jax.jit(lambda idx, var=var: chunk(idx, var)) for var in self.variants]
+        self.fns = [jax.jit(lambda idx, gp, var=var: chunk(idx, gp, var)) for var in self.variants]
+        self.fits = {n: jax.jit(lambda idx, n=n: fit(idx, n)) for _, m, n in self.variants if m == "gp"}
         mesh = jax.sharding.Mesh(np.array(self.devices), ("batch",))
         self.sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
 
@@ -338,20 +344,32 @@ class _Runner:
         """Records of the trajectories ``indices`` (any order), as NumPy arrays.  Each
         controller's batch is padded (with repeats, dropped after) to ``batch`` rounded
         up to the device count, so every chunk reuses one compiled program."""
-        s = indices % self.layout.n_static
+        n_static = self.layout.n_static
+        s = indices % n_static
         out = {}
         size = -(-batch // len(self.devices)) * len(self.devices)
-        for k, (kind, model_kind, _) in enumerate(self.variants):
+        # The batch axis is sharded over the local devices (XLA partitions the vmapped
+        # program).  Per-device dispatch of a single-device program would keep the last
+        # bits independent of the device count, but concurrent executions on XLA's CPU
+        # client deadlocked here (2 of 3 runs).
+        put = lambda a: jax.device_put(
+            jnp.asarray(np.concatenate([a, np.repeat(a[-1:], size - a.size)])), self.sharding
+        )
+        fitted = {}  # gp_samples -> (draws j = i // n_static, their fits)
+        for n, fit in self.fits.items():
+            ks = [k for k, (_, m, nk) in enumerate(self.variants) if m == "gp" and nk == n]
+            j = np.unique(indices[np.isin(s, ks)] // n_static)
+            if j.size:  # a fit depends on the draw and grid point of j only
+                fitted[n] = (j, fit(put(j * n_static + ks[0])))
+        for k, (kind, model_kind, n) in enumerate(self.variants):
             idx = indices[s == k]
             if idx.size == 0:
                 continue
-            padded = np.concatenate([idx, np.repeat(idx[-1:], size - idx.size)])
-            # The batch axis is sharded over the local devices (XLA partitions the
-            # vmapped program).  Per-device dispatch of a single-device program would
-            # keep the last bits independent of the device count, but concurrent
-            # executions on XLA's CPU client deadlocked here (2 of 3 runs).
-            x = jax.device_put(jnp.asarray(padded), self.sharding)
-            rec = jax.tree.map(lambda a: np.asarray(a)[: idx.size], self.fns[k](x))
+            gp = None
+            if model_kind == "gp":
+                j, fits = fitted[n]
+                gp = (fits, put(np.searchsorted(j, idx // n_static)))
+            rec = jax.tree.map(lambda a: np.asarray(a)[: idx.size], self.fns[k](put(idx), gp))
             rec["index"] = idx
             rec["controller"] = np.full(idx.size, kind)
             rec["model"] = np.full(idx.size, model_kind)

@@ -270,7 +270,7 @@ def _descend(t, names, grad_fn, x, start, progress):
         if progress:
             print(
                 f"\rstart {start}  step {step + 1}/{t['steps']}  loss {value:.6g}  best {best:.6g}  "
-                + " ".join(f"{n} {v:.4g}" for n, v in zip(names, np.exp(np.asarray(x))))
+                + " ".join(f"{n} {log[-1][n]:.4g}" for n in names)
                 + ("" if ok else " (rejected)")
                 + (f" ({(~sane).sum()} draws screened)" if ok and not sane.all() else "")
                 + f"  {(time.perf_counter() - begin) / (step + 1):.1f} s/step",
