@@ -2,7 +2,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -88,21 +87,42 @@ def test_chunk_size_does_not_change_results(tmp_path, reference_run):
         np.testing.assert_array_equal(_records(other)[k], v)
 
 
+# Runs the CLI with the chunk writer patched to SIGKILL the process while it writes the
+# second chunk: the temporary file is written, the rename into place has not happened.
+# Deterministic, unlike a kill from outside at a chosen moment (chunks of this small
+# sweep are written milliseconds apart, so a poll-and-kill can miss the middle).
+_KILLED_MID_WRITE = """
+import os, signal, sys
+from arfbl_jax import _cli, _io, _sweep
+
+chunks = []
+
+def atomic_write(path, write):
+    def dying(tmp):
+        write(tmp)
+        if str(path).endswith(".nc"):
+            chunks.append(path)
+            if len(chunks) == 2:
+                os.kill(os.getpid(), signal.SIGKILL)
+    _io.atomic_write(path, dying)
+
+_sweep.atomic_write = atomic_write
+sys.exit(_cli.main(sys.argv[1:]))
+"""
+
+
 def test_resume_after_kill_loses_and_duplicates_nothing(tmp_path, reference_run):
     spec = _spec(tmp_path)
     store = tmp_path / "store"
-    cmd = [sys.executable, "-m", "arfbl_jax._cli", "sweep", str(spec), "--out", str(store)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 300
-    while time.time() < deadline and not (store.exists() and list((store / "chunks").glob("*.nc"))):
-        time.sleep(0.05)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    done = list((store / "chunks").glob("*.nc"))
-    assert 1 <= len(done) < 3, "the kill should land mid-sweep"
+    cmd = [sys.executable, "-c", _KILLED_MID_WRITE, "sweep", str(spec), "--out", str(store)]
+    proc = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=300)
+    assert proc.returncode == -signal.SIGKILL
+    assert len(list((store / "chunks").glob("*.nc"))) == 1  # the first chunk only
+    assert len(list((store / "chunks").glob(".*.tmp"))) == 1  # the second, never renamed
     partial = aj.open_sweep(store)  # readable after kill -9
-    assert partial.attrs["complete"] == 0 and partial.sizes["trajectory"] < 12
+    assert partial.attrs["complete"] == 0 and partial.sizes["trajectory"] == 5
     assert main(["sweep", str(spec), "--out", str(store)]) == 0
+    assert not list((store / "chunks").glob(".*.tmp"))
     ds = aj.open_sweep(store)
     np.testing.assert_array_equal(ds["trajectory"].values, np.arange(12))
     for k, v in _records(reference_run).items():
