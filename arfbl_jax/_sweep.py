@@ -9,8 +9,9 @@ model: the base model, or a GP per draw with each of ``gp_samples`` samples) is
 perturbations and GP data sets (paired comparisons; the GP data of draw ``r`` are one
 identification trajectory, so data sets of different sizes are nested; it is fitted
 once for all the draw's controllers), and a trajectory's numbers do not depend on the
-chunk size or on how often the sweep was interrupted (across device counts they agree to the
-last bits, not bit for bit: XLA compiles the partitioned program differently).
+chunk size or on how often the sweep was interrupted (with GP models, and across device
+counts, they agree to the last bits, about 1e-13 relative, not bit for bit: XLA compiles
+programs of other batch sizes, or partitioned ones, differently).
 
 The store is a folder: ``spec.json`` (the resolved spec and its hash, written first) and
 ``chunks/*.nc``, one netCDF file per finished chunk, each written to a temporary name
@@ -347,14 +348,19 @@ class _Runner:
         n_static = self.layout.n_static
         s = indices % n_static
         out = {}
-        size = -(-batch // len(self.devices)) * len(self.devices)
-        # The batch axis is sharded over the local devices (XLA partitions the vmapped
-        # program).  Per-device dispatch of a single-device program would keep the last
-        # bits independent of the device count, but concurrent executions on XLA's CPU
-        # client deadlocked here (2 of 3 runs).
-        put = lambda a: jax.device_put(
-            jnp.asarray(np.concatenate([a, np.repeat(a[-1:], size - a.size)])), self.sharding
-        )
+        n_dev = len(self.devices)
+        size = -(-batch // n_dev) * n_dev
+
+        def put(a):
+            # The batch axis is sharded over the local devices (XLA partitions the
+            # vmapped program).  Per-device dispatch of a single-device program would
+            # keep the last bits independent of the device count, but concurrent
+            # executions on XLA's CPU client deadlocked here (2 of 3 runs).  Only the
+            # GP fits can outgrow ``size``: a chunk not starting at a draw boundary (a
+            # resume with another chunk size) touches up to ``batch + 1`` draws.
+            n = max(size, -(-a.size // n_dev) * n_dev)
+            return jax.device_put(jnp.asarray(np.concatenate([a, np.repeat(a[-1:], n - a.size)])), self.sharding)
+
         fitted = {}  # gp_samples -> (draws j = i // n_static, their fits)
         for n, fit in self.fits.items():
             ks = [k for k, (_, m, nk) in enumerate(self.variants) if m == "gp" and nk == n]

@@ -245,3 +245,14 @@ def test_gp_data_size_axis(tmp_path):
     assert float(sol.metrics.ss_rms) == pytest.approx(ds["ss_rms"].values[7], rel=1e-8)
     gp = aj.gp_claims(ds)
     assert gp[0]["pairs"] == 4 and {r["value"] for r in gp if r["axis"] == "model"} == {"gp10", "gp20"}
+    # Resumed with another chunk size, chunk [3, 7) starts inside draw 0 and reaches
+    # two draws' 20-sample fits where a batch of its size holds one: the same records,
+    # up to rounding (GP programs of other batch sizes round differently, and the hard
+    # law's switching amplifies it: 2e-10 relative in TV measured; a wrongly gathered
+    # fit would be another GP, off by far more).
+    aj.run_sweep(spec, tmp_path / "r", trajectories=3, chunk_size=3, progress=False)
+    aj.run_sweep(spec, tmp_path / "r", chunk_size=4, progress=False)
+    resumed = aj.open_sweep(tmp_path / "r")
+    np.testing.assert_array_equal(resumed["trajectory"].values, np.arange(8))
+    for k in ("ss_rms", "gp_nmll", "tv_per_s"):
+        np.testing.assert_allclose(resumed[k].values, ds[k].values, rtol=1e-8)
