@@ -215,10 +215,14 @@ def tune(spec, *, progress=True) -> dict:
     # (costs, their gradients): per draw in forward mode, where they come at no extra
     # cost (one tangent per parameter, batched by jacfwd, one shared primal), so a draw
     # whose tangent blew up can be screened out; of the mean in reverse mode.
-    if t["mode"] == "reverse":
-        grad_fn = jax.jit(lambda x: (lambda g, c: (c[None], g[None]))(*jax.grad(loss, has_aux=True)(x, False)))
-    else:
-        grad_fn = jax.jit(lambda x: jax.jacfwd(loss, has_aux=True)(x, True)[::-1])
+    def grad_fn(x):
+        if t["mode"] == "reverse":
+            g, c = jax.grad(loss, has_aux=True)(x, False)
+            return c[None], g[None]  # the mean, as one row
+        g, c = jax.jacfwd(loss, has_aux=True)(x, True)
+        return c, g
+
+    grad_fn = jax.jit(grad_fn)
     log, candidates = [], []
     for i, start in enumerate([{}, *t["starts"]]):
         p0 = {**_defaults(spec), **start}
