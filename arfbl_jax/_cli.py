@@ -55,7 +55,8 @@ def _tune(args):
     ev = run_tune(load_tune_spec(args.spec), args.out)
     print(
         f"wrote {args.out}/: held-out cost default {ev['default_cost']:.6g}, grid best {ev['grid_best_cost']:.6g} "
-        f"({ev['grid_trajectories']} trajectories), tuned {ev['tuned_cost']:.6g} ({ev['tune_trajectories']} trajectories)"
+        f"({ev['grid_trajectories']} trajectories), tuned {ev['tuned_cost']:.6g} ({ev['tune_trajectories']} trajectories); "
+        f"tuned / grid best {ev['tuned_vs_grid_best']:.4f} +- {ev['tuned_vs_grid_best_se']:.4f}"
     )
     return 0
 

@@ -82,9 +82,11 @@ def resolve_tune_spec(raw: dict) -> dict:
         raise SweepError(f"tune.kernel: sigmoid or smoothstep, got {tune['kernel']!r}")
     if tune["mode"] not in ("forward", "reverse"):
         raise SweepError(f"tune.mode: forward or reverse, got {tune['mode']!r}")
-    for key in ("train_trajectories", "test_trajectories", "steps", "patience"):
+    for key in ("train_trajectories", "steps", "patience"):
         if tune[key] < 1:
             raise SweepError(f"tune.{key}: must be >= 1")
+    if tune["test_trajectories"] < 2:
+        raise SweepError("tune.test_trajectories: must be >= 2 (the evaluation reports a standard error)")
     for key in ("learning_rate", "temperature", "vdot_scale", "max_log_gradient"):
         if not tune[key] > 0:
             raise SweepError(f"tune.{key}: must be > 0")
@@ -329,15 +331,29 @@ def grid_search(spec, store, *, progress=False) -> dict:
 
 
 def evaluate(spec, params_sets: dict) -> dict:
-    """Held-out cost (hard law) of each parameter set on the test draws."""
+    """Held-out cost (hard law) of each parameter set on the test draws, with each
+    draw's cost (``"per_draw"``: the same draws for every set, for paired comparisons)."""
     t = spec["tune"]
     plant, refs, models = _draws(spec, t["seed"] + 1, t["test_trajectories"])
-    cost = jax.jit(make_cost(spec, plant, refs, models, law="hard"))
+    cost = jax.jit(make_cost(spec, plant, refs, models, law="hard"), static_argnums=1)
     out = {}
     for name, params in params_sets.items():
-        c, status = cost({k: jnp.asarray(v) for k, v in params.items()})
-        out[name] = {"cost": float(c), "failed": int(np.sum(np.asarray(status) != 0)), **params}
+        c, status = cost({k: jnp.asarray(v) for k, v in params.items()}, True)
+        c = np.asarray(c)
+        out[name] = {"cost": float(c.mean()), "failed": int(np.sum(np.asarray(status) != 0)), **params, "per_draw": c}
     return out
+
+
+def paired_ratio(a, b) -> tuple[float, float]:
+    """``mean(a) / mean(b)`` of per-draw costs on the same draws, and its standard
+    error (delta method: the spread of ``a_i - r b_i``, so what the draws have in
+    common cancels)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if len(a) < 2 or a.shape != b.shape:
+        raise ValueError(f"paired_ratio needs two equal-length sets of >= 2 costs, got {a.shape} and {b.shape}")
+    r = a.mean() / b.mean()
+    se = (a - r * b).std(ddof=1) / (math.sqrt(len(a)) * b.mean())
+    return float(r), float(se)
 
 
 def run_tune(spec, out_dir, *, progress=True) -> dict:
@@ -347,6 +363,7 @@ def run_tune(spec, out_dir, *, progress=True) -> dict:
     result = tune(spec, progress=progress)
     defaults = {n: _defaults(spec)[n] for n in names}
     ev = evaluate(spec, {"default": defaults, "grid_best": grid["best"], "tuned": result["tuned"]})
+    ratio, se = paired_ratio(ev["tuned"]["per_draw"], ev["grid_best"]["per_draw"])
     evaluation = {
         "default_cost": ev["default"]["cost"],
         "grid_best_cost": ev["grid_best"]["cost"],
@@ -354,7 +371,8 @@ def run_tune(spec, out_dir, *, progress=True) -> dict:
         "grid_trajectories": grid["trajectories"],
         "tune_trajectories": result["train_trajectories"],
         "test_trajectories": spec["tune"]["test_trajectories"],
-        "tuned_vs_grid_best": ev["tuned"]["cost"] / ev["grid_best"]["cost"],
+        "tuned_vs_grid_best": ratio,
+        "tuned_vs_grid_best_se": se,
         "parameters": {k: {n: v[n] for n in names} for k, v in ev.items()},
         "failed_test_trajectories": {k: v["failed"] for k, v in ev.items()},
         "starts": result["starts"],
@@ -381,7 +399,8 @@ def run_tune(spec, out_dir, *, progress=True) -> dict:
     table.append("")
     table.append(
         f"Trajectories simulated: grid {grid['trajectories']}, tuning {result['train_trajectories']}; "
-        f"held-out evaluation on {spec['tune']['test_trajectories']} draws with the hard law."
+        f"held-out evaluation on {spec['tune']['test_trajectories']} draws with the hard law; "
+        f"tuned / grid best = {ratio:.4f} +- {se:.4f} (standard error over the paired draws)."
     )
     atomic_write(out / "evaluation.md", lambda tmp: Path(tmp).write_text("\n".join(table) + "\n"))
     _plot_loss(result["log"], out / "loss.png")

@@ -35,6 +35,8 @@ def test_tune_improves_and_writes_everything(tmp_path):
     ev = json.loads((tmp_path / "out" / "evaluation.json").read_text())
     for key in ("default_cost", "grid_best_cost", "tuned_cost", "grid_trajectories", "tune_trajectories"):
         assert key in ev
+    assert ev["tuned_vs_grid_best"] == pytest.approx(ev["tuned_cost"] / ev["grid_best_cost"], rel=1e-12)
+    assert ev["tuned_vs_grid_best_se"] >= 0
     # Two starts of at most 5 steps, then each start's result with the hard law.
     assert ev["grid_trajectories"] == 4 * 3 and ev["tune_trajectories"] <= (2 * 5 + 2) * 3
     starts = ev["starts"]
@@ -58,6 +60,7 @@ def test_tune_improves_and_writes_everything(tmp_path):
         ("[tune]\nstepz = 3\n", "tune.stepz"),
         ("[tune]\nmode = 'sideways'\n[grid]\nk_rho = [1.0]\neps = [1.0]\n", "tune.mode"),
         ("[grid]\nk_rho = [1.0]\n", "grid"),
+        ("[tune]\ntest_trajectories = 1\n[grid]\nk_rho = [1.0]\neps = [1.0]\n", "tune.test_trajectories"),
         ("[tune]\nstarts = [{gain = 1.0}]\n[grid]\nk_rho = [1.0]\neps = [1.0]\n", r"tune.starts\[0\]"),
         ("[tune]\nstarts = [{k_rho = -1.0}]\n[grid]\nk_rho = [1.0]\neps = [1.0]\n", r"tune.starts\[0\].k_rho"),
     ],
@@ -87,3 +90,25 @@ def test_tuning_gradient_matches_central_differences():
     fd = np.array([(loss(x.at[i].add(h)) - loss(x.at[i].add(-h))) / (2 * h) for i in range(2)])
     assert np.all(np.abs(grad) > 0)
     np.testing.assert_allclose(grad, fd, rtol=1e-3)
+
+
+def test_paired_ratio_standard_error_matches_resampling():
+    """The delta-method standard error of mean(a) / mean(b) on paired draws against the
+    spread of the ratio over many independent sets of draws."""
+    import numpy as np
+
+    from arfbl_jax._tune import paired_ratio
+
+    rng = np.random.default_rng(0)
+
+    def draws(n):  # per-draw costs sharing most of their spread, as two gains on the same draws
+        common = rng.lognormal(0.0, 0.5, n)
+        return 1.03 * common * rng.lognormal(0.0, 0.05, n), common
+
+    ratios = [paired_ratio(*draws(256))[0] for _ in range(2000)]
+    ses = [paired_ratio(*draws(256))[1] for _ in range(200)]
+    assert np.mean(ses) == pytest.approx(np.std(ratios), rel=0.1)
+    assert np.mean(ratios) == pytest.approx(1.03 * np.exp(0.05**2 / 2), rel=1e-3)
+    # Identical costs up to a factor: the ratio is exact.
+    assert paired_ratio([2.0, 4.0, 6.0], [1.0, 2.0, 3.0]) == (2.0, 0.0)
+
