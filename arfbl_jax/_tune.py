@@ -204,6 +204,10 @@ def tune(spec, *, progress=True) -> dict:
     the ones left out), so the step is undone and the step length halved, and
     doubled again (up to the schedule's) after each good step: the optimiser backs
     off the chattering cliff instead of being thrown by it, and keeps moving along it.
+    Unless the batch loss, which counts every draw, is the lowest yet: past the cliff
+    it rises (the chattering draws' torque variation), so a point where it fell is no
+    cliff, however many tangents blew up there (some draw sets have several such
+    draws at every gain worth having: docs/tuning.md, seed 6).
     """
     t = spec["tune"]
     names = t["parameters"]
@@ -257,7 +261,9 @@ def _descend(t, names, grad_fn, x, start, progress):
         with np.errstate(all="ignore"):
             log_grad = grads / costs[:, None]
             sane = np.all(np.isfinite(log_grad), axis=1) & (np.abs(log_grad).max(axis=1) <= t["max_log_gradient"])
-        ok = bool(np.isfinite(value) and (~sane).sum() <= t["max_screened_fraction"] * len(sane))
+        # Too many screened draws means the cliff, unless the loss is the lowest yet.
+        few = (~sane).sum() <= t["max_screened_fraction"] * len(sane)
+        ok = bool(np.isfinite(value) and (few or value < best))
         grad = jnp.asarray(grads[sane].mean(axis=0)) if ok else None
         log.append(
             {

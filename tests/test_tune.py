@@ -112,3 +112,31 @@ def test_paired_ratio_standard_error_matches_resampling():
     # Identical costs up to a factor: the ratio is exact.
     assert paired_ratio([2.0, 4.0, 6.0], [1.0, 2.0, 3.0]) == (2.0, 0.0)
 
+
+@pytest.mark.parametrize("cliff", [False, True])
+def test_descent_takes_steps_with_many_screened_draws_only_if_the_loss_fell(cliff):
+    """Past u = 0.5 (u = log eps), 3 of 8 draws' gradients blow up: more than
+    max_screened_fraction allows.  Without a cliff the batch loss keeps falling there
+    and the descent goes on to the minimum at u = 1; with one (every draw's cost jumps
+    past 0.5) those steps are undone and the best point stays before it."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from arfbl_jax._tune import _descend
+
+    def grad_fn(x):
+        u = float(x[0])
+        costs = np.full(8, 1.0 + (u - 1.0) ** 2 + (0.5 if cliff and u > 0.5 else 0.0))
+        grads = np.full((8, 1), 2.0 * (u - 1.0))
+        if u > 0.5:
+            grads[:3] = 1e6
+        return costs, grads
+
+    t = {"learning_rate": 0.2, "steps": 40, "patience": 40, "max_log_gradient": 10.0, "max_screened_fraction": 0.125}
+    log, best_x, _ = _descend(t, ["eps"], grad_fn, jnp.zeros(1), 0, False)
+    past = [r for r in log if np.log(r["eps"]) > 0.5]
+    assert past and all(r["screened"] == 3 for r in past)  # it did step past 0.5
+    if cliff:
+        assert float(best_x[0]) <= 0.5 and not any(r["accepted"] for r in past)
+    else:
+        assert float(best_x[0]) == pytest.approx(1.0, abs=0.05)
