@@ -263,7 +263,7 @@ def _descend(t, names, grad_fn, x, start, progress):
             sane = np.all(np.isfinite(log_grad), axis=1) & (np.abs(log_grad).max(axis=1) <= t["max_log_gradient"])
         # Too many screened draws means the cliff, unless the loss is the lowest yet.
         few = (~sane).sum() <= t["max_screened_fraction"] * len(sane)
-        ok = bool(np.isfinite(value) and (few or value < best))
+        ok = bool(np.isfinite(value) and sane.any() and (few or value < best))
         grad = jnp.asarray(grads[sane].mean(axis=0)) if ok else None
         log.append(
             {
