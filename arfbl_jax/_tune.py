@@ -341,10 +341,11 @@ def evaluate(spec, params_sets: dict) -> dict:
     draw's cost (``"per_draw"``: the same draws for every set, for paired comparisons)."""
     t = spec["tune"]
     plant, refs, models = _draws(spec, t["seed"] + 1, t["test_trajectories"])
-    cost = jax.jit(make_cost(spec, plant, refs, models, law="hard"), static_argnums=1)
+    batch_cost = make_cost(spec, plant, refs, models, law="hard")
+    cost = jax.jit(lambda params: batch_cost(params, per_draw=True))
     out = {}
     for name, params in params_sets.items():
-        c, status = cost({k: jnp.asarray(v) for k, v in params.items()}, True)
+        c, status = cost({k: jnp.asarray(v) for k, v in params.items()})
         c = np.asarray(c)
         out[name] = {"cost": float(c.mean()), "failed": int(np.sum(np.asarray(status) != 0)), **params, "per_draw": c}
     return out
