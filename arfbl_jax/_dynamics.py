@@ -42,6 +42,27 @@ def solve(A: Float[Array, "n n"], b: Float[Array, " n"]) -> Float[Array, " n"]:
     return jnp.linalg.solve(A, b)
 
 
+@jax.custom_jvp
+def _trig(q: Float[Array, " 2"]) -> Float[Array, " 4"]:
+    """``(cos q1, cos q2, sin q2, cos(q1 + q2))``: the trigonometry of the RR arm."""
+    return jnp.stack([jnp.cos(q[0]), jnp.cos(q[1]), jnp.sin(q[1]), jnp.cos(q[0] + q[1])])
+
+
+@_trig.defjvp
+def _trig_jvp(primals, tangents):
+    # The plain derivative, computed behind a barrier.  XLA's CPU fusion recomputes an
+    # elementwise producer inside every fusion that consumes it, and the tangent
+    # program has several times more consumers of these sines and cosines than the
+    # value.  The barrier materialises them once per stage (one array: barriers on
+    # separate arrays did not help): the forward-mode gradient of the tuning batch
+    # is 1.35x faster (docs/tuning.md), equal to rounding.  In the primal rule it
+    # would only slow the value (about 10 %, measured), so it is here alone.
+    (q,), (dq,) = primals, tangents
+    angles = jnp.stack([q[0], q[1], q[0] + q[1]])
+    c1, c2, c12, s1, s2, s12 = jax.lax.optimization_barrier(jnp.concatenate([jnp.cos(angles), jnp.sin(angles)]))
+    return jnp.stack([c1, c2, s2, c12]), jnp.stack([-s1 * dq[0], -s2 * dq[1], c2 * dq[1], -s12 * (dq[0] + dq[1])])
+
+
 class AbstractModel(eqx.Module):
     """Inverse-dynamics model ``tau = M(q) qdd + n(q, qdot)`` (paper eq. 1)."""
 
@@ -92,20 +113,20 @@ class RRArm(AbstractModel):
     def _terms(self, q, qdot):
         # Scalar closed forms (M11, M12, M22, n1, n2): the hot path builds no 2x2
         # arrays, which under vmap would be materialised and transposed by XLA.
-        c2, s2 = jnp.cos(q[1]), jnp.sin(q[1])
+        c1, c2, s2, c12 = _trig(q)
         a = self.m2 * self.l1 * self.lc2
         m22 = self.I2 + self.m2 * self.lc2**2
         m12 = m22 + a * c2
         m11 = self.I1 + self.m1 * self.lc1**2 + m22 + self.m2 * self.l1**2 + 2 * a * c2
         h = -a * s2
-        g1, g2 = self._gravity(q)
+        g1, g2 = self._gravity(c1, c12)
         n1 = h * (2 * qdot[0] + qdot[1]) * qdot[1] + g1
         n2 = -h * qdot[0] ** 2 + g2
         return m11, m12, m22, n1, n2
 
-    def _gravity(self, q):
-        g2 = self.m2 * self.lc2 * self.gravity * jnp.cos(q[0] + q[1])
-        g1 = (self.m1 * self.lc1 + self.m2 * self.l1) * self.gravity * jnp.cos(q[0]) + g2
+    def _gravity(self, c1, c12):
+        g2 = self.m2 * self.lc2 * self.gravity * c12
+        g1 = (self.m1 * self.lc1 + self.m2 * self.l1) * self.gravity * c1 + g2
         return g1, g2
 
     def M(self, q):
@@ -124,7 +145,8 @@ class RRArm(AbstractModel):
         )
 
     def g(self, q):
-        return jnp.stack(self._gravity(q))
+        c1, _, _, c12 = _trig(q)
+        return jnp.stack(self._gravity(c1, c12))
 
     def n(self, q, qdot):
         return jnp.stack(self._terms(q, qdot)[3:])

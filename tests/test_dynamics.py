@@ -65,6 +65,14 @@ def test_equations_of_motion_match_lagrangian(plant):
     M = jax.vmap(p.M)(q)
     n = jax.vmap(p.n)(q, qdot)
     np.testing.assert_allclose(np.einsum("bij,bj->bi", M, qdd) + n, expected, rtol=1e-11, atol=1e-11)
+    # Derivatives w.r.t. q too: the arm's trigonometry has a hand-written JVP rule.
+    for jac in (jax.jacfwd, jax.jacrev):
+        np.testing.assert_allclose(
+            jax.vmap(jac(p.inverse_dynamics))(q, qdot, qdd),
+            jax.vmap(jax.jacfwd(tau_el))(q, qdot, qdd),
+            rtol=1e-10,
+            atol=1e-10,
+        )
 
 
 def test_forward_and_inverse_dynamics_invert_each_other(plant, model):
