@@ -55,7 +55,7 @@ def _trig_jvp(primals, tangents):
     # program has several times more consumers of these sines and cosines than the
     # value.  The barrier materialises them once per stage (one array: barriers on
     # separate arrays did not help): the forward-mode gradient of the tuning batch
-    # is 1.35x faster (docs/tuning.md), equal to rounding.  In the primal rule it
+    # is 1.3x faster (docs/tuning.md), equal to rounding.  In the primal rule it
     # would only slow the value (about 10 %, measured), so it is here alone.
     (q,), (dq,) = primals, tangents
     angles = jnp.stack([q[0], q[1], q[0] + q[1]])

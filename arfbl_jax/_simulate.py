@@ -46,6 +46,25 @@ class Observation(eqx.Module):
 State = tuple[Array, Array, Array]  # (q, qdot, rho)
 
 
+@jax.custom_jvp
+def _tracking_errors(q_des, qdot_des, qdd_des, q, qdot):
+    """``(e, edot, qdd_des)``."""
+    return q_des - q, qdot_des - qdot, qdd_des
+
+
+@_tracking_errors.defjvp
+def _tracking_errors_jvp(primals, tangents):
+    # The plain derivative; the barrier is the point (see _dynamics._trig): without it
+    # XLA recomputes the reference's sines and cosines inside the tangent fusions
+    # that use e, edot and qdd_des.  With it the forward-mode tuning gradient is 1.2x
+    # faster again (docs/tuning.md).  The value program never sees this rule.
+    q_des, qdot_des, qdd_des, q, qdot = primals
+    dq_des, dqdot_des, dqdd_des, dq, dqdot = tangents
+    n = q.shape[0]
+    flat = jax.lax.optimization_barrier(jnp.concatenate([q_des - q, qdot_des - qdot, qdd_des]))
+    return (flat[:n], flat[n : 2 * n], flat[2 * n :]), (dq_des - dq, dqdot_des - dqdot, dqdd_des)
+
+
 def closed_loop(
     t,
     y: State,
@@ -60,7 +79,7 @@ def closed_loop(
     """
     q, qdot, rho_state = y
     q_des, qdot_des, qdd_des = reference(t)
-    e, edot = q_des - q, qdot_des - qdot
+    e, edot, qdd_des = _tracking_errors(q_des, qdot_des, qdd_des, q, qdot)
     n = e.shape[0]
     Q11, Q12, Q21, Q22 = Q[:n, :n], Q[:n, n:], Q[n:, :n], Q[n:, n:]
     # xi = [e; edot] is kept in its two halves: no concatenation in the hot path.
