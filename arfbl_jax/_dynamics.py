@@ -11,6 +11,7 @@ import abc
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
 
@@ -42,6 +43,19 @@ def solve(A: Float[Array, "n n"], b: Float[Array, " n"]) -> Float[Array, " n"]:
     return jnp.linalg.solve(A, b)
 
 
+def _materialised(*arrays: Float[Array, " _"]) -> list[Array]:
+    """The 1-d ``arrays``, unchanged, behind one ``optimization_barrier``.
+
+    XLA's CPU fusion recomputes an elementwise producer inside every fusion that
+    consumes it, and a tangent program has several times more consumers than the
+    value: the barrier makes XLA compute them once.  One concatenated array: barriers
+    on separate arrays did not help (docs/tuning.md).  Used in JVP rules only; in a
+    primal it would slow the value (about 10 %, measured).
+    """
+    flat = jax.lax.optimization_barrier(jnp.concatenate(arrays))
+    return jnp.split(flat, np.cumsum([a.shape[0] for a in arrays])[:-1])
+
+
 @jax.custom_jvp
 def _trig(q: Float[Array, " 2"]) -> Float[Array, " 4"]:
     """``(cos q1, cos q2, sin q2, cos(q1 + q2))``: the trigonometry of the RR arm."""
@@ -50,17 +64,15 @@ def _trig(q: Float[Array, " 2"]) -> Float[Array, " 4"]:
 
 @_trig.defjvp
 def _trig_jvp(primals, tangents):
-    # The plain derivative, computed behind a barrier.  XLA's CPU fusion recomputes an
-    # elementwise producer inside every fusion that consumes it, and the tangent
-    # program has several times more consumers of these sines and cosines than the
-    # value.  The barrier materialises them once per stage (one array: barriers on
-    # separate arrays did not help): the forward-mode gradient of the tuning batch
-    # is 1.3x faster (docs/tuning.md), equal to rounding.  In the primal rule it
-    # would only slow the value (about 10 %, measured), so it is here alone.
+    # The plain derivative, its sines and cosines materialised: the forward-mode
+    # gradient of the tuning batch is 1.3x faster (docs/tuning.md), equal to rounding.
     (q,), (dq,) = primals, tangents
     angles = jnp.stack([q[0], q[1], q[0] + q[1]])
-    c1, c2, c12, s1, s2, s12 = jax.lax.optimization_barrier(jnp.concatenate([jnp.cos(angles), jnp.sin(angles)]))
-    return jnp.stack([c1, c2, s2, c12]), jnp.stack([-s1 * dq[0], -s2 * dq[1], c2 * dq[1], -s12 * (dq[0] + dq[1])])
+    cos, sin = _materialised(jnp.cos(angles), jnp.sin(angles))
+    return (
+        jnp.stack([cos[0], cos[1], sin[1], cos[2]]),
+        jnp.stack([-sin[0] * dq[0], -sin[1] * dq[1], cos[1] * dq[1], -sin[2] * (dq[0] + dq[1])]),
+    )
 
 
 class AbstractModel(eqx.Module):

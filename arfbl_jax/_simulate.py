@@ -10,7 +10,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ._controllers import AbstractController, safe_norm
-from ._dynamics import AbstractModel, dot, matvec
+from ._dynamics import AbstractModel, _materialised, dot, matvec
 from ._references import SinusoidReference
 
 
@@ -54,15 +54,13 @@ def _tracking_errors(q_des, qdot_des, qdd_des, q, qdot):
 
 @_tracking_errors.defjvp
 def _tracking_errors_jvp(primals, tangents):
-    # The plain derivative; the barrier is the point (see _dynamics._trig): without it
-    # XLA recomputes the reference's sines and cosines inside the tangent fusions
-    # that use e, edot and qdd_des.  With it the forward-mode tuning gradient is 1.2x
-    # faster again (docs/tuning.md).  The value program never sees this rule.
+    # The plain derivative, its values materialised (see _dynamics._materialised):
+    # without that XLA recomputes the reference's sines and cosines inside the tangent
+    # fusions that use them; with it the forward-mode tuning gradient is 1.2x faster
+    # again (docs/tuning.md).
     q_des, qdot_des, qdd_des, q, qdot = primals
     dq_des, dqdot_des, dqdd_des, dq, dqdot = tangents
-    n = q.shape[0]
-    flat = jax.lax.optimization_barrier(jnp.concatenate([q_des - q, qdot_des - qdot, qdd_des]))
-    return (flat[:n], flat[n : 2 * n], flat[2 * n :]), (dq_des - dq, dqdot_des - dqdot, dqdd_des)
+    return tuple(_materialised(q_des - q, qdot_des - qdot, qdd_des)), (dq_des - dq, dqdot_des - dqdot, dqdd_des)
 
 
 def closed_loop(
