@@ -37,6 +37,7 @@ PARAMS = {  # name: (box lower, box upper) — all positive, optimised in log sp
 _TUNE = {
     "parameters": (list, ["k_rho", "eps"]),
     "train_trajectories": (int, 16),
+    "check_trajectories": (int, 16),
     "test_trajectories": (int, 256),
     "seed": (int, 0),
     "steps": (int, 40),
@@ -85,6 +86,13 @@ def resolve_tune_spec(raw: dict) -> dict:
     for key in ("train_trajectories", "steps", "patience"):
         if tune[key] < 1:
             raise SweepError(f"tune.{key}: must be >= 1")
+    if "check_trajectories" not in raw.get("tune", {}):
+        tune["check_trajectories"] = tune["train_trajectories"]
+    if tune["check_trajectories"] < tune["train_trajectories"]:
+        raise SweepError(
+            f"tune.check_trajectories: must be >= train_trajectories = {tune['train_trajectories']} "
+            f"(the training draws come first), got {tune['check_trajectories']}"
+        )
     if tune["test_trajectories"] < 2:
         raise SweepError("tune.test_trajectories: must be >= 2 (the evaluation reports a standard error)")
     for key in ("learning_rate", "temperature", "vdot_scale", "max_log_gradient"):
@@ -192,7 +200,9 @@ def tune(spec, *, progress=True) -> dict:
     ``tune.starts`` (a start gives some parameters, the rest are the defaults), each
     stopped early on its training loss.  Returns the loss log and the tuned
     parameters: a start's best point, and with several starts the one whose cost with
-    the hard law on the training draws is lowest (those runs are counted too).
+    the hard law is lowest on the first ``check_trajectories`` draws of the training
+    seed (the training draws, then fresh ones: the descents have fitted the training
+    draws; by default the training draws only; those runs are counted too).
 
     Safeguards: where the gains make the 1 ms discrete loop unstable in the boundary
     layer (the regime in which the hard law chatters), a draw's tangent grows
@@ -239,11 +249,13 @@ def tune(spec, *, progress=True) -> dict:
     n = t["train_trajectories"] * len(log)
     if len(candidates) > 1:
         # The smoothed loss is a surrogate (at large k_rho it departs from the hard law):
-        # the starts' results are compared on the hard law, on the training draws.
-        hard = jax.jit(make_cost(spec, plant, refs, models, law="hard"))
+        # the starts' results are compared on the hard law, on more draws than the
+        # descents fitted (16 draws order two gains a factor 2 apart in k_rho as the
+        # held-out draws do only 2 times in 3: docs/tuning.md).
+        hard = jax.jit(make_cost(spec, *_draws(spec, t["seed"], t["check_trajectories"]), law="hard"))
         for c in candidates:
             c["hard_cost"] = float(hard({k: jnp.asarray(c[k]) for k in names})[0])
-        n += t["train_trajectories"] * len(candidates)
+        n += t["check_trajectories"] * len(candidates)
     best = min(candidates, key=lambda c: np.nan_to_num(c.get("hard_cost", c["smooth_cost"]), nan=np.inf))
     tuned = {k: best[k] for k in names}
     return {"tuned": tuned, "log": log, "starts": candidates, "train_trajectories": n}

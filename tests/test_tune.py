@@ -12,6 +12,7 @@ from arfbl_jax._tune import resolve_tune_spec
 SPEC = """
 [tune]
 train_trajectories = 3
+check_trajectories = 5
 test_trajectories = 4
 steps = 5
 learning_rate = 0.3
@@ -37,14 +38,16 @@ def test_tune_improves_and_writes_everything(tmp_path):
         assert key in ev
     assert ev["tuned_vs_grid_best"] == pytest.approx(ev["tuned_cost"] / ev["grid_best_cost"], rel=1e-12)
     assert ev["tuned_vs_grid_best_se"] >= 0
-    # Two starts of at most 5 steps, then each start's result with the hard law.
-    assert ev["grid_trajectories"] == 4 * 3 and ev["tune_trajectories"] <= (2 * 5 + 2) * 3
+    with open(tmp_path / "out" / "loss.csv") as f:
+        losses = [float(row["loss"]) for row in csv.DictReader(f)]
+    # Two starts of at most 5 steps on 3 draws, then each start's result with the hard
+    # law on 5 draws (the 3, then 2 more).
+    assert ev["grid_trajectories"] == 4 * 3 and len(losses) <= 2 * 5
+    assert ev["tune_trajectories"] == 3 * len(losses) + 2 * 5
     starts = ev["starts"]
     assert [s["start"] for s in starts] == [0, 1]
     chosen = min(starts, key=lambda s: s["hard_cost"])
     assert ev["parameters"]["tuned"] == {"k_rho": chosen["k_rho"], "eps": chosen["eps"]}
-    with open(tmp_path / "out" / "loss.csv") as f:
-        losses = [float(row["loss"]) for row in csv.DictReader(f)]
     assert min(losses) < losses[0]  # the training loss went down
     # The tuned fragment is a valid piece of a simulate configuration.
     fragment = tomllib.loads((tmp_path / "out" / "tuned.toml").read_text())
@@ -58,6 +61,7 @@ def test_tune_improves_and_writes_everything(tmp_path):
     [
         ("[tune]\nparameters = ['gain']\n[grid]\ngain = [1.0]\n", "tune.parameters"),
         ("[tune]\nstepz = 3\n", "tune.stepz"),
+        ("[tune]\ncheck_trajectories = 8\n[grid]\nk_rho = [1.0]\neps = [1.0]\n", "tune.check_trajectories"),
         ("[tune]\nmode = 'sideways'\n[grid]\nk_rho = [1.0]\neps = [1.0]\n", "tune.mode"),
         ("[grid]\nk_rho = [1.0]\n", "grid"),
         ("[tune]\ntest_trajectories = 1\n[grid]\nk_rho = [1.0]\neps = [1.0]\n", "tune.test_trajectories"),
