@@ -37,7 +37,7 @@ PARAMS = {  # name: (box lower, box upper) — all positive, optimised in log sp
 _TUNE = {
     "parameters": (list, ["k_rho", "eps"]),
     "train_trajectories": (int, 16),
-    "check_trajectories": (int, 16),
+    "check_trajectories": (int, 16),  # not given: train_trajectories (resolve_tune_spec)
     "test_trajectories": (int, 256),
     "seed": (int, 0),
     "steps": (int, 40),
