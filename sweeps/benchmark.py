@@ -16,6 +16,7 @@ reported separately.  The last line printed is one JSON object.
 
 import argparse
 import json
+import math
 import time
 
 import jax
@@ -141,7 +142,7 @@ def _peak_rss_mb():
         return next(int(line.split()[1]) for line in f if line.startswith("VmHWM")) / 1024
 
 
-def grad_worker(mode, B=16):
+def grad_worker(mode, B=16, repeat=7):
     """Time (and peak memory) of one gradient of the tuning batch cost w.r.t.
     (k_rho, eps), relative to one forward evaluation of the same batch."""
     from arfbl_jax._tune import _draws, make_cost, resolve_tune_spec
@@ -160,8 +161,15 @@ def grad_worker(mode, B=16):
         "forward": jax.jit(jax.jacfwd(lambda x: (lambda c: (c, c))(loss(x, True)), has_aux=True)),
         "reverse": jax.jit(jax.value_and_grad(loss)),
     }
-    _, _, t_val = _timed(fns["value"], x, repeat=2)
-    _, c, t = _timed(fns[mode], x, repeat=2) if mode != "value" else (None, 0, t_val)
+    # Interleaved repeats, best of each: on two cores this small batch's times swing by
+    # tens of % from run to run, so two runs of each, one method after the other, gave
+    # ratios of 1.7-3.6x between processes (docs/tuning.md).
+    _wall(fns["value"], x)  # compiles
+    _wall(fns[mode], x)
+    t_val = t = math.inf
+    for _ in range(repeat):
+        t_val = min(t_val, _wall(fns["value"], x)[1])
+        t = min(t, _wall(fns[mode], x)[1])
     rss = _peak_rss_mb()
     print(json.dumps({"mode": mode, "ratio": t / t_val, "seconds": t, "value_seconds": t_val, "peak_rss_mb": rss}))
 
