@@ -174,25 +174,32 @@ def grad_worker(mode, B=16, repeat=7):
     print(json.dumps({"mode": mode, "ratio": t / t_val, "seconds": t, "value_seconds": t_val, "peak_rss_mb": rss}))
 
 
-def _worker(args, devices=1):
+def _worker(args, devices=1, timeout=900):
+    """A sweep worker's result, or None if it hung (no result in ``timeout`` s)."""
     import os
     import subprocess
     import sys
     import tempfile
 
-    # multi_thread_eigen=false: with it on, 2 forced host devices deadlocked intermittently.
-    # One device runs with XLA's defaults (with these flags it hung once, in chunk 3).
+    # multi_thread_eigen=false: with it on, 2 forced host devices deadlocked intermittently;
+    # with it off they still did once (after the first chunk, README).  One device runs
+    # with XLA's defaults (with these flags it hung once, in chunk 3).
     env = dict(os.environ)
     if devices > 1:
         env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices} --xla_cpu_multi_thread_eigen=false"
     with tempfile.TemporaryDirectory() as tmp:
-        out = subprocess.run(
-            [sys.executable, __file__, "--sweep-worker", f"{tmp}/store", *map(str, args)],
-            env=env,
-            check=True,
-            capture_output=True,
-            text=True,
-        ).stdout
+        try:
+            out = subprocess.run(
+                [sys.executable, __file__, "--sweep-worker", f"{tmp}/store", *map(str, args)],
+                env=env,
+                check=True,
+                capture_output=True,
+                text=True,
+                timeout=timeout,
+            ).stdout
+        except subprocess.TimeoutExpired:
+            print(f"sweep worker on {devices} device(s) hung: no result in {timeout} s, killed")
+            return None
     return json.loads(out.strip().splitlines()[-1])
 
 
@@ -301,19 +308,22 @@ def main():
     B = batches[-1]
     w1 = _worker((3 * B, 2.0, B), devices=1)
     w2 = _worker((3 * B, 2.0, B), devices=2)
-    sweep_1, sweep_2 = w1["sim_s_per_s"], w2["sim_s_per_s"]
     for w in (w1, w2):
-        print(
-            f"sweep engine, chunks of {B}, T = 2 s, {w['devices']} device(s): {w['sim_s_per_s']:.1f} sim-s/s; "
-            f"raw simulate in the same process {w['simulate_sim_s_per_s']:.1f} "
-            f"(ratio {w['sim_s_per_s'] / w['simulate_sim_s_per_s']:.2f}); {w['cores_busy']:.2f} cores busy"
-        )
-    print(f"2 devices / 1 device: {sweep_2 / sweep_1:.2f}x")
+        if w:
+            print(
+                f"sweep engine, chunks of {B}, T = 2 s, {w['devices']} device(s): {w['sim_s_per_s']:.1f} sim-s/s; "
+                f"raw simulate in the same process {w['simulate_sim_s_per_s']:.1f} "
+                f"(ratio {w['sim_s_per_s'] / w['simulate_sim_s_per_s']:.2f}); {w['cores_busy']:.2f} cores busy"
+            )
+    if w1 and w2:
+        print(f"2 devices / 1 device: {w2['sim_s_per_s'] / w1['sim_s_per_s']:.2f}x")
     # Peak memory of a 100,000-trajectory metrics-only sweep (T = 1 s to keep the
     # benchmark short: metrics-only memory does not grow with T).
     n_big = 2_000 if args.quick else 100_000
-    rss_mb = _worker((n_big, 1.0, 4096), devices=1)["peak_rss_mb"]
-    print(f"{n_big}-trajectory metrics-only sweep: peak RSS {rss_mb:.0f} MB")
+    big = _worker((n_big, 1.0, 4096), devices=1)
+    rss_mb = big and big["peak_rss_mb"]
+    if big:
+        print(f"{n_big}-trajectory metrics-only sweep: peak RSS {rss_mb:.0f} MB")
 
     # Gradient of the tuning cost (B = 16, T = 10 s): forward vs reverse mode, each in
     # its own process for its peak memory.
@@ -348,12 +358,13 @@ def main():
     summary["arfbl_jax_gp"] = results[(B_gp, "arfbl_jax_gp")]
     summary["rhs_ns_analytic"] = rhs_ns["analytic"]
     summary["rhs_ns_gp"] = rhs_ns["gp"]
-    summary["sweep_engine"] = sweep_1
-    summary["sweep_engine_vs_simulate"] = sweep_1 / w1["simulate_sim_s_per_s"]
-    summary["sweep_engine_2dev"] = sweep_2
-    summary["sweep_2dev_speedup"] = sweep_2 / sweep_1
-    summary["sweep_cores_busy_1dev"] = w1["cores_busy"]
-    summary["sweep_cores_busy_2dev"] = w2["cores_busy"]
+    # None where the worker hung.
+    summary["sweep_engine"] = w1 and w1["sim_s_per_s"]
+    summary["sweep_engine_vs_simulate"] = w1 and w1["sim_s_per_s"] / w1["simulate_sim_s_per_s"]
+    summary["sweep_engine_2dev"] = w2 and w2["sim_s_per_s"]
+    summary["sweep_2dev_speedup"] = w1 and w2 and w2["sim_s_per_s"] / w1["sim_s_per_s"]
+    summary["sweep_cores_busy_1dev"] = w1 and w1["cores_busy"]
+    summary["sweep_cores_busy_2dev"] = w2 and w2["cores_busy"]
     summary["sweep_peak_rss_mb"] = rss_mb
     summary["sweep_rss_trajectories"] = n_big
     summary["grad_forward_ratio"] = grads["forward"]["ratio"]

@@ -182,16 +182,23 @@ def test_shipped_specs_are_valid():
 
 
 def test_sharding_over_two_cpu_devices(tmp_path, reference_run):
-    # Without multi_thread_eigen=false, two forced host devices on 2 cores deadlocked
-    # intermittently in XLA's CPU client (jax 0.10.2).
+    # Two forced host devices on 2 cores hang now and then in XLA's CPU client (jax
+    # 0.10.2; more often without multi_thread_eigen=false; README).  A hung run is
+    # killed and resumed, as the README tells users to: at most three tries of 12x the
+    # usual 15 s, and the records must still be right.
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2 --xla_cpu_multi_thread_eigen=false"}
     code = (
         "import jax, arfbl_jax as aj, sys; assert jax.device_count() == 2;"
         "aj.run_sweep(aj.load_spec(sys.argv[1]), sys.argv[2], progress=False)"
     )
-    subprocess.run(
-        [sys.executable, "-c", code, str(_spec(tmp_path)), str(tmp_path / "store")], env=env, check=True, timeout=600
-    )
+    args = [sys.executable, "-c", code, str(_spec(tmp_path)), str(tmp_path / "store")]
+    for attempt in range(3):
+        try:
+            subprocess.run(args, env=env, check=True, timeout=180)
+            break
+        except subprocess.TimeoutExpired:
+            if attempt == 2:
+                raise
     ds = aj.open_sweep(tmp_path / "store")
     # XLA compiles the partitioned program differently: equal to the last bits
     # (measured: at most 4e-15 relative), not bit for bit (see README).
