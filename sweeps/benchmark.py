@@ -101,6 +101,16 @@ def _timed(fn, *args, repeat=1):
     return out, first - best, best
 
 
+def _best_interleaved(calls, repeat):
+    """Best wall time of each ``(fn, args)`` of ``calls``, run in turn ``repeat`` times
+    (interleaved: each sees the same drifts of this machine's speed)."""
+    best = [math.inf] * len(calls)
+    for _ in range(repeat):
+        for i, (fn, args) in enumerate(calls):
+            best[i] = min(best[i], _wall(fn, *args)[1])
+    return best
+
+
 def sweep_worker(store, trajectories, t1, chunk):
     """Time the sweep engine (the first chunk compiles, the rest is timed) and, in the
     same process, raw ``simulate`` on one batch of the same size, controller and T."""
@@ -166,10 +176,7 @@ def grad_worker(mode, B=16, repeat=7):
     # ratios of 1.7-3.6x between processes (docs/tuning.md).
     _wall(fns["value"], x)  # compiles
     _wall(fns[mode], x)
-    t_val = t = math.inf
-    for _ in range(repeat):
-        t_val = min(t_val, _wall(fns["value"], x)[1])
-        t = min(t, _wall(fns[mode], x)[1])
+    t_val, t = _best_interleaved([(fns["value"], (x,)), (fns[mode], (x,))], repeat)
     rss = _peak_rss_mb()
     print(json.dumps({"mode": mode, "ratio": t / t_val, "seconds": t, "value_seconds": t_val, "peak_rss_mb": rss}))
 
@@ -247,9 +254,8 @@ def main():
         scan_args = (jnp.asarray(omega), tuple(map(jnp.asarray, y0)))
         sol, c_sim, t_sim = _timed(sim, refs)
         y_scan, c_scan, t_scan = _timed(scan, *scan_args)
-        for _ in range(args.repeat - 1):
-            t_sim = min(t_sim, _wall(sim, refs)[1])
-            t_scan = min(t_scan, _wall(scan, *scan_args)[1])
+        more = _best_interleaved([(sim, (refs,)), (scan, scan_args)], args.repeat - 1)
+        t_sim, t_scan = min(t_sim, more[0]), min(t_scan, more[1])
         row["arfbl_jax"] = (c_sim, t_sim)
         row["jax_scan"] = (c_scan, t_scan)
         gap = float(np.max(np.abs(np.asarray(sol.obs.q[:, -1, 0]) - np.asarray(y_scan[0]))))
