@@ -178,7 +178,14 @@ def test_shipped_specs_are_valid():
     sweeps = Path(__file__).parent.parent / "sweeps"
     for name in ("exp1_monte_carlo", "gain_grid", "calibration", "gp_data_sets"):
         aj.load_spec(sweeps / f"{name}.toml")
-    aj.load_tune_spec(sweeps / "tune_default.toml")
+    tune = aj.load_tune_spec(sweeps / "tune_default.toml")
+    # The budget: at most a tenth of the grid's trajectories, in the worst case
+    # (every start runs all its steps; each start's result checked on the hard law).
+    t = tune["tune"]
+    starts = 1 + len(t["starts"])
+    budget = starts * (t["steps"] * t["train_trajectories"] + t["check_trajectories"])
+    grid = len(tune["grid"]["k_rho"]) * len(tune["grid"]["eps"]) * t["train_trajectories"]
+    assert budget * 10 <= grid, (budget, grid)
 
 
 def test_sharding_over_two_cpu_devices(tmp_path, reference_run):
