@@ -1,3 +1,4 @@
+import math
 import os
 import signal
 import subprocess
@@ -184,7 +185,7 @@ def test_shipped_specs_are_valid():
     t = tune["tune"]
     starts = 1 + len(t["starts"])
     budget = starts * (t["steps"] * t["train_trajectories"] + t["check_trajectories"])
-    grid = len(tune["grid"]["k_rho"]) * len(tune["grid"]["eps"]) * t["train_trajectories"]
+    grid = math.prod(len(v) for v in tune["grid"].values()) * t["train_trajectories"]
     assert budget * 10 <= grid, (budget, grid)
 
 
