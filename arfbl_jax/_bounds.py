@@ -1,13 +1,49 @@
-"""The a-priori uncertainty bounds that RFBL needs (eqs. 8-10, ass. 4), computed
-exactly as experiments.md fixes them: by dense grids refined by local search."""
+"""The a-priori uncertainty bounds that RFBL needs (eqs. 8-10, ass. 4), computed by
+dense grids refined by local search."""
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jaxtyping import Array, Float
 
-from ._controllers import RobustBounds
-from ._dynamics import AbstractModel, RRArm, solve
+from ._dynamics import AbstractModel, RRArm
+from ._misc import concrete, solve
 from ._references import SinusoidReference
+
+
+class RobustBounds(eqx.Module):
+    """The a-priori bounds of eqs. 8-10 and assumption (ass. 4) used by RFBL."""
+
+    alpha: Float[Array, ""] = eqx.field(converter=jnp.asarray)
+    M_max: Float[Array, ""] = eqx.field(converter=jnp.asarray)
+    Phi: Float[Array, ""] = eqx.field(converter=jnp.asarray)
+    Q_M: Float[Array, ""] = eqx.field(converter=jnp.asarray)
+
+    def __check_init__(self):
+        a = concrete(self.alpha)
+        if a is not None and not a < 1:
+            raise ValueError(
+                f"RFBL needs alpha = max_q ||I - M^-1 M_hat|| < 1 (eq. 8), got "
+                f"alpha = {float(a):.4g}: the model is too far from the plant for "
+                "robust feedback linearisation from known bounds"
+            )
+
+
+class BoundsGrid(eqx.Module):
+    """Resolution of the search for the bounds: ``q`` points per angle for ``alpha``
+    and ``M_max``; ``q_coarse`` per angle and ``qdot`` per velocity for ``Phi``; each
+    grid maximum refined by ``refine_steps`` steps of projected sign-gradient ascent.
+    Static: a sweep and a single run with the same grid give the same bounds."""
+
+    q: int = eqx.field(default=181, static=True)
+    q_coarse: int = eqx.field(default=73, static=True)
+    qdot: int = eqx.field(default=21, static=True)
+    refine_steps: int = eqx.field(default=200, static=True)
+
+    def __check_init__(self):
+        for name in ("q", "q_coarse", "qdot", "refine_steps"):
+            if getattr(self, name) < 2:
+                raise ValueError(f"BoundsGrid.{name} must be >= 2, got {getattr(self, name)}")
 
 
 def _spectral_norm(A):
@@ -21,10 +57,9 @@ def _inv_norms(plant: AbstractModel, model: AbstractModel, q):
     return _spectral_norm(eye - M_inv @ M_hat), _spectral_norm(M_inv)
 
 
-@eqx.filter_jit
-def _refine(f, x0, lo, hi, steps=200, lr=1e-2):
-    """Projected gradient ascent on ``f`` from the best grid point (the grid brackets
-    the maximum; this removes the grid's discretisation error)."""
+def _refine(f, x0, lo, hi, steps, lr=1e-2):
+    """Projected sign-gradient ascent on ``f`` from the best grid point (the grid
+    brackets the maximum; this removes the grid's discretisation error)."""
     grad = jax.grad(f)
 
     def body(i, x):
@@ -40,47 +75,53 @@ def robust_bounds(
     reference: SinusoidReference,
     *,
     t1: float = 10.0,
-    velocity_factor: float = 1.5,
-    grid: int = 181,
-    coarse: int = 73,
-    vel: int = 21,
+    velocity_factor: float | Float[Array, ""] = 1.5,
+    grid: BoundsGrid = BoundsGrid(),
 ) -> RobustBounds:
     """``alpha = max_q ||I - M^-1 M_hat||_2``, ``M_max = max_q ||M^-1||_2``,
     ``Phi = max ||n_hat - n||`` over ``q in [-pi, pi]^2`` and
-    ``|qdot_i| <= velocity_factor * max_t |qdot^d_i(t)|`` (ours), and
+    ``|qdot_i| <= velocity_factor * max_t |qdot^d_i(t)|``, and
     ``Q_M = max_t ||qddot^d(t)||`` on a 1 ms grid over ``[0, t1]``.
 
-    Grids: ``grid`` points per angle for ``alpha`` and ``M_max``; ``coarse`` per angle
-    and ``vel`` per velocity for ``Phi``; each maximum is then refined by local search.
-    For :class:`RRArm` plants and models ``M`` depends on ``q2`` alone and the search
-    over ``q1`` is skipped.  Pure (vmaps over models and references).  Raises
-    ``ValueError`` if ``alpha >= 1`` (when concrete).
+    Compiled once per model type, ``t1`` and ``grid``: the plant, model, reference and
+    ``velocity_factor`` are traced (it vmaps over them).  For :class:`RRArm` plants and
+    models ``M`` depends on ``q2`` alone and the search over ``q1`` is skipped.  Under
+    ``jit`` an ``alpha >= 1`` gives bounds that RFBL reports as infeasible
+    (:class:`arfbl_jax.Status`); called outside ``jit``, it raises ``ValueError``.
     """
+    bounds = _search(plant, model, reference, t1, jnp.asarray(velocity_factor, dtype=float), grid)
+    RobustBounds(bounds.alpha, bounds.M_max, bounds.Phi, bounds.Q_M)  # the check, when concrete
+    return bounds
+
+
+@eqx.filter_jit
+def _search(plant, model, reference, t1, velocity_factor, grid) -> RobustBounds:
     ts = jnp.linspace(0.0, t1, int(round(t1 / 1e-3)) + 1)
     _, qdot_des, qdd_des = jax.vmap(reference)(ts)
     Q_M = jnp.max(jnp.linalg.norm(qdd_des, axis=-1))
     v_max = velocity_factor * jnp.max(jnp.abs(qdot_des), axis=0)
 
-    angles = jnp.linspace(-jnp.pi, jnp.pi, grid)
+    angles = jnp.linspace(-jnp.pi, jnp.pi, grid.q)
     lo_q, hi_q = -jnp.pi * jnp.ones(2), jnp.pi * jnp.ones(2)
     if isinstance(plant, RRArm) and isinstance(model, RRArm):
         qs = jnp.stack([jnp.zeros_like(angles), angles], -1)
     else:
         qs = jnp.stack(jnp.meshgrid(angles, angles, indexing="ij"), -1).reshape(-1, 2)
-    alphas, m_invs = jax.jit(jax.vmap(lambda q: _inv_norms(plant, model, q)))(qs)
-    alpha = _refine(lambda q: _inv_norms(plant, model, q)[0], qs[jnp.argmax(alphas)], lo_q, hi_q)
-    M_max = _refine(lambda q: _inv_norms(plant, model, q)[1], qs[jnp.argmax(m_invs)], lo_q, hi_q)
+    alphas, m_invs = jax.vmap(lambda q: _inv_norms(plant, model, q))(qs)
+    steps = grid.refine_steps
+    alpha = _refine(lambda q: _inv_norms(plant, model, q)[0], qs[jnp.argmax(alphas)], lo_q, hi_q, steps)
+    M_max = _refine(lambda q: _inv_norms(plant, model, q)[1], qs[jnp.argmax(m_invs)], lo_q, hi_q, steps)
 
     def n_err(x):
         q, qdot = x[:2], x[2:]
         return jnp.linalg.norm(model.n(q, qdot) - plant.n(q, qdot))
 
-    unit = jnp.linspace(-1.0, 1.0, vel)
-    angles = jnp.linspace(-jnp.pi, jnp.pi, coarse)
+    unit = jnp.linspace(-1.0, 1.0, grid.qdot)
+    angles = jnp.linspace(-jnp.pi, jnp.pi, grid.q_coarse)
     xs = jnp.stack(jnp.meshgrid(angles, angles, unit, unit, indexing="ij"), -1).reshape(-1, 4)
     xs = xs * jnp.concatenate([jnp.ones(2), v_max])
-    errs = jax.jit(jax.vmap(n_err))(xs)
+    errs = jax.vmap(n_err)(xs)
     lo_x = jnp.concatenate([lo_q, -v_max])
     hi_x = jnp.concatenate([hi_q, v_max])
-    Phi = _refine(n_err, xs[jnp.argmax(errs)], lo_x, hi_x)
+    Phi = _refine(n_err, xs[jnp.argmax(errs)], lo_x, hi_x, steps)
     return RobustBounds(alpha=alpha, M_max=M_max, Phi=Phi, Q_M=Q_M)

@@ -5,22 +5,20 @@ import sys
 
 
 def _simulate(args):
-    from . import _config
+    from ._experiment import Experiment
     from ._io import solution_dataset, write_netcdf
-    from ._simulate import simulate
+    from ._simulate import Status
 
-    cfg = _config.load(args.config)
-    setup = _config.build(cfg)
-    sol = simulate(
-        setup.plant, setup.controller, setup.reference, e0=setup.e0, t1=setup.t1, integrator=setup.integrator
-    )
-    write_netcdf(solution_dataset(sol, cfg), args.out)
-    m = sol.metrics
+    exp = Experiment.load(args.config)
+    plant, controller, reference = exp.build()
+    sol = exp.simulate(plant, controller, reference, throw=False)
+    write_netcdf(solution_dataset(sol, exp), args.out)
+    m, status = sol.metrics, Status(int(sol.status))
     print(
         f"wrote {args.out}: ss_rms = {float(m.ss_rms):.4g} rad, max ||e|| = {float(m.max_e):.4g} rad, "
-        f"final rho = {float(m.final_rho):.4g}, status = {int(sol.status)}"
+        f"final rho = {float(m.final_rho):.4g}, status = {int(status)} ({status.message})"
     )
-    return 0 if int(sol.status) == 0 else 3
+    return 0 if status == Status.SUCCESS else 3
 
 
 def _reproduce(args):
@@ -31,9 +29,9 @@ def _reproduce(args):
 
 
 def _sweep(args):
-    from ._sweep import load_spec, run_sweep
+    from ._sweep import SweepSpec, run_sweep
 
-    counts = run_sweep(load_spec(args.spec), args.out, trajectories=args.trajectories)
+    counts = run_sweep(SweepSpec.load(args.spec), args.out, trajectories=args.trajectories)
     print(
         f"{args.out}: {counts['trajectories']} trajectories ({counts['already_done']} were done, "
         f"{counts['simulated']} simulated now)"
@@ -50,9 +48,9 @@ def _report(args):
 
 
 def _tune(args):
-    from ._tune import load_tune_spec, run_tune
+    from ._tune import TuneSpec, run_tune
 
-    ev = run_tune(load_tune_spec(args.spec), args.out)
+    ev = run_tune(TuneSpec.load(args.spec), args.out)
     print(
         f"wrote {args.out}/: held-out cost default {ev['default_cost']:.6g}, grid best {ev['grid_best_cost']:.6g} "
         f"({ev['grid_trajectories']} trajectories), tuned {ev['tuned_cost']:.6g} ({ev['tune_trajectories']} trajectories); "
@@ -88,11 +86,9 @@ def main(argv=None) -> int:
 
     import arfbl_jax  # noqa: F401  (float64)
 
-    from ._config import ConfigError
-
     try:
         return args.func(args)
-    except (ConfigError, ValueError, OSError) as err:
+    except (ValueError, OSError) as err:  # ConfigError, SweepError, TuneError are ValueErrors
         print(f"arfbl-jax {args.command}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

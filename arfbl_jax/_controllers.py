@@ -2,41 +2,17 @@
 (eqs. 14, 12 with the update law of eq. 15 or eq. 18), with hard or smoothed switching.
 """
 
+import abc
 from typing import Literal
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, Bool, Float
 
-from ._dynamics import AbstractModel, dot
-
-
-def _concrete(x) -> np.ndarray | None:
-    """The value of ``x`` if it is known now (not a tracer), else None."""
-    try:
-        return np.asarray(x)
-    except jax.errors.TracerArrayConversionError:
-        return None
-
-
-def check_range(name: str, value, ok, allowed: str) -> None:
-    """Raise ``ValueError`` naming ``name`` if a concrete ``value`` fails ``ok``.
-
-    Traced values (inside jit or vmap) cannot be checked here and pass through.
-    """
-    v = _concrete(value)
-    if v is not None and not (np.all(np.isfinite(v)) and np.all(ok(v))):
-        raise ValueError(f"{name} must be {allowed}, got {v.tolist()}")
-
-
-def safe_norm(x: Float[Array, " n"]) -> Float[Array, ""]:
-    # sqrt has an infinite derivative at 0 (z = 0 at t = 0 when e0 = 0): the
-    # double-where keeps gradients finite there.
-    sq = dot(x, x)
-    pos = sq > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+from ._bounds import RobustBounds
+from ._dynamics import AbstractModel
+from ._misc import check_range
 
 
 class Switching(eqx.Module):
@@ -132,24 +108,29 @@ class Gains(eqx.Module):
 class AbstractController(eqx.Module):
     """``tau = M_hat(q) (qdd^d + K_P e + K_D edot + w) + n_hat(q, qdot)`` (eq. 14).
 
-    Subclasses say how large the robust term is (``rho``), how it is shaped (``w``)
-    and how the adaptive state evolves (``rho_dot``).
+    Final subclasses say how large the robust term is (``rho``), how it is shaped
+    (``w``), how the adaptive state evolves (``rho_dot``) and whether the law is
+    defined at all (``feasible``).
     """
 
     model: eqx.AbstractVar[AbstractModel]
     gains: eqx.AbstractVar[Gains]
 
+    @abc.abstractmethod
     def rho(self, rho_state, xi_norm) -> Float[Array, ""]:
         """The size of the robust term used now."""
-        return jnp.zeros_like(rho_state)
 
+    @abc.abstractmethod
     def w(self, rho, z, z_norm) -> Float[Array, " joint"]:
         """The robust term added to the auxiliary control (eq. 13)."""
-        return jnp.zeros_like(z)
 
+    @abc.abstractmethod
     def rho_dot(self, V_dot, z_norm) -> Float[Array, ""]:
         """Time derivative of the adaptive state."""
-        return jnp.zeros_like(V_dot)
+
+    @abc.abstractmethod
+    def feasible(self) -> Bool[Array, ""]:
+        """Whether the law is defined (RFBL's eq. 11 needs ``alpha < 1``)."""
 
 
 class FBL(AbstractController):
@@ -158,29 +139,23 @@ class FBL(AbstractController):
     model: AbstractModel
     gains: Gains
 
+    def rho(self, rho_state, xi_norm):
+        return jnp.zeros_like(rho_state)
+
+    def w(self, rho, z, z_norm):
+        return jnp.zeros_like(z)
+
+    def rho_dot(self, V_dot, z_norm):
+        return jnp.zeros_like(V_dot)
+
+    def feasible(self):
+        return jnp.asarray(True)
+
 
 def _boundary_layer(switching: Switching, eps, rho, z, z_norm):
     # Eq. 12: rho z / ||z|| outside the layer, rho z / eps inside; both are
     # rho z / max(||z||, eps), which has one smooth version.
     return rho * z / switching.maximum(z_norm, eps, eps)
-
-
-class RobustBounds(eqx.Module):
-    """The a-priori bounds of eqs. 8-10 and assumption (ass. 4) used by RFBL."""
-
-    alpha: Float[Array, ""] = eqx.field(converter=jnp.asarray)
-    M_max: Float[Array, ""] = eqx.field(converter=jnp.asarray)
-    Phi: Float[Array, ""] = eqx.field(converter=jnp.asarray)
-    Q_M: Float[Array, ""] = eqx.field(converter=jnp.asarray)
-
-    def __check_init__(self):
-        a = _concrete(self.alpha)
-        if a is not None and not a < 1:
-            raise ValueError(
-                f"RFBL needs alpha = max_q ||I - M^-1 M_hat|| < 1 (eq. 8), got "
-                f"alpha = {float(a):.4g}: the model is too far from the plant for "
-                "robust feedback linearisation from known bounds"
-            )
 
 
 class RFBL(AbstractController):
@@ -210,6 +185,12 @@ class RFBL(AbstractController):
     def w(self, rho, z, z_norm):
         return _boundary_layer(self.switching, self.eps, rho, z, z_norm)
 
+    def rho_dot(self, V_dot, z_norm):
+        return jnp.zeros_like(V_dot)
+
+    def feasible(self):
+        return self.bounds.alpha < 1
+
 
 class ARFBL(AbstractController):
     """Adaptive robust feedback linearisation: eq. 14 with ``w`` of eq. 12 and
@@ -236,6 +217,9 @@ class ARFBL(AbstractController):
 
     def w(self, rho, z, z_norm):
         return _boundary_layer(self.switching, self.eps, rho, z, z_norm)
+
+    def feasible(self):
+        return jnp.asarray(True)
 
     def rho_dot(self, V_dot, z_norm):
         s = self.switching

@@ -11,49 +11,9 @@ import abc
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
-
-def matvec(A: Float[Array, "n n"], x: Float[Array, " n"]) -> Float[Array, " n"]:
-    # Unrolled products and sums, neither a dot nor a reduction: under vmap a batch of
-    # tiny dots lowers to a slow batched matmul on CPU, and each reduction ends an XLA
-    # fusion; elementwise arithmetic fuses into one loop over the batch.
-    return _sum(A[:, j] * x[j] for j in range(x.shape[0]))
-
-
-def _sum(terms):
-    terms = iter(terms)
-    total = next(terms)
-    for t in terms:
-        total = total + t
-    return total
-
-
-def dot(x: Float[Array, " n"], y: Float[Array, " n"]) -> Float[Array, ""]:
-    """``x . y`` unrolled (see :func:`matvec`)."""
-    return _sum(x[j] * y[j] for j in range(x.shape[0]))
-
-
-def solve(A: Float[Array, "n n"], b: Float[Array, " n"]) -> Float[Array, " n"]:
-    """``A^{-1} b``; closed form (Cramer's rule) for the 2x2 case that matters here."""
-    if A.shape == (2, 2):
-        det = A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
-        return jnp.stack([A[1, 1] * b[0] - A[0, 1] * b[1], A[0, 0] * b[1] - A[1, 0] * b[0]]) / det
-    return jnp.linalg.solve(A, b)
-
-
-def _materialised(*arrays: Float[Array, " _"]) -> list[Array]:
-    """The 1-d ``arrays``, unchanged, behind one ``optimization_barrier``.
-
-    XLA's CPU fusion recomputes an elementwise producer inside every fusion that
-    consumes it, and a tangent program has several times more consumers than the
-    value: the barrier makes XLA compute them once.  One concatenated array: barriers
-    on separate arrays did not help (docs/tuning.md).  Used in JVP rules only; in a
-    primal it would slow the value (about 10 %, measured).
-    """
-    flat = jax.lax.optimization_barrier(jnp.concatenate(arrays))
-    return jnp.split(flat, np.cumsum([a.shape[0] for a in arrays])[:-1])
+from ._misc import materialised, matvec
 
 
 @jax.custom_jvp
@@ -68,7 +28,7 @@ def _trig_jvp(primals, tangents):
     # gradient of the tuning batch is 1.3x faster (docs/tuning.md), equal to rounding.
     (q,), (dq,) = primals, tangents
     angles = jnp.stack([q[0], q[1], q[0] + q[1]])
-    cos, sin = _materialised(jnp.cos(angles), jnp.sin(angles))
+    cos, sin = materialised(jnp.cos(angles), jnp.sin(angles))
     return (
         jnp.stack([cos[0], cos[1], sin[1], cos[2]]),
         jnp.stack([-sin[0] * dq[0], -sin[1] * dq[1], cos[1] * dq[1], -sin[2] * (dq[0] + dq[1])]),
@@ -76,7 +36,11 @@ def _trig_jvp(primals, tangents):
 
 
 class AbstractModel(eqx.Module):
-    """Inverse-dynamics model ``tau = M(q) qdd + n(q, qdot)`` (paper eq. 1)."""
+    """Inverse-dynamics model ``tau = M(q) qdd + n(q, qdot)`` (paper eq. 1).
+
+    Abstract: every method is implemented by the final model classes (:class:`RRArm`,
+    :class:`arfbl_jax.GPModel`), each in the form that is fastest for it.
+    """
 
     @abc.abstractmethod
     def M(self, q: Float[Array, " joint"]) -> Float[Array, "joint joint"]:
@@ -86,21 +50,21 @@ class AbstractModel(eqx.Module):
     def n(self, q: Float[Array, " joint"], qdot: Float[Array, " joint"]) -> Float[Array, " joint"]:
         """Coriolis, centrifugal and gravity torques ``C(q, qdot) qdot + g(q)``."""
 
+    @abc.abstractmethod
     def g(self, q: Float[Array, " joint"]) -> Float[Array, " joint"]:
-        """Gravity torques."""
-        return self.n(q, jnp.zeros_like(q))
+        """Gravity torques ``n(q, 0)``."""
 
+    @abc.abstractmethod
     def inverse_dynamics(self, q, qdot, qdd) -> Float[Array, " joint"]:
         """``tau = M(q) qdd + n(q, qdot)`` from the model's components (for a learned
         model this differs from its raw torque prediction)."""
-        return matvec(self.M(q), qdd) + self.n(q, qdot)
 
+    @abc.abstractmethod
     def forward_dynamics(self, q, qdot, tau) -> Float[Array, " joint"]:
         """``qdd = M(q)^{-1} (tau - n(q, qdot))``."""
-        return solve(self.M(q), tau - self.n(q, qdot))
 
 
-_FACTOR_NAMES = ("m1", "m2", "l1", "l2", "lc1", "lc2", "I1", "I2")
+FACTOR_NAMES = ("m1", "m2", "l1", "l2", "lc1", "lc2", "I1", "I2")
 
 
 class RRArm(AbstractModel):
@@ -183,11 +147,11 @@ class RRArm(AbstractModel):
 
     def scaled(self, **factors: Float[Array, ""]) -> "RRArm":
         """This arm with parameters multiplied by factors, e.g. ``scaled(m1=1.1)``."""
-        unknown = set(factors) - set(_FACTOR_NAMES)
+        unknown = set(factors) - set(FACTOR_NAMES)
         if unknown:
             raise ValueError(
                 f"unknown parameter factor(s) {sorted(unknown)}; "
-                f"allowed: {list(_FACTOR_NAMES)} (gravity is never perturbed)"
+                f"allowed: {list(FACTOR_NAMES)} (gravity is never perturbed)"
             )
         values = {k: getattr(self, k) * jnp.asarray(v) for k, v in factors.items()}
         return eqx.tree_at(lambda a: [getattr(a, k) for k in values], self, list(values.values()))
@@ -203,5 +167,5 @@ def nominal_model(arm: RRArm, *, mass_factor: float = 1.1, length_factor: float 
 def random_perturbation(key: PRNGKeyArray, arm: RRArm, delta=0.2) -> RRArm:
     """``arm`` with each of its 8 parameters (masses, inertias, lengths, centre-of-mass
     distances) multiplied by an independent ``U[1 - delta, 1 + delta]`` factor."""
-    factors = jax.random.uniform(key, (len(_FACTOR_NAMES),), minval=1.0 - delta, maxval=1.0 + delta)
-    return arm.scaled(**dict(zip(_FACTOR_NAMES, factors)))
+    factors = jax.random.uniform(key, (len(FACTOR_NAMES),), minval=1.0 - delta, maxval=1.0 + delta)
+    return arm.scaled(**dict(zip(FACTOR_NAMES, factors)))

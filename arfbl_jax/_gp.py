@@ -18,6 +18,7 @@ import optax
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from ._dynamics import AbstractModel, RRArm
+from ._misc import solve
 from ._references import SinusoidReference
 
 MIN_SAMPLES = 5
@@ -84,7 +85,7 @@ def identification_data(
     dynamics, plus optional Gaussian noise (experiments.md, experiment 2)."""
     k_ref, k_noise = jax.random.split(key)
     ref = SinusoidReference.random(k_ref, n_terms=n_terms, amplitude=amplitude)
-    ts = jnp.arange(n_samples) / rate
+    ts = jnp.arange(n_samples, dtype=float) / rate
     q, qdot, qdd = jax.vmap(ref)(ts)
     y = jax.vmap(plant.inverse_dynamics)(q, qdot, qdd)
     y = y + noise_std * jax.random.normal(k_noise, y.shape)
@@ -225,6 +226,9 @@ class GPModel(AbstractModel):
         a0 = self.k_a[:, 0]
         step = u[0] * (self.k_a[:, 1] - a0) + u[1] * (self.k_a[:, 2] - a0)
         return jnp.sum(wq * (self.k_v0 * step + k_v * a0), -1)
+
+    def forward_dynamics(self, q, qdot, tau):
+        return solve(self.M(q), tau - self.n(q, qdot))
 
 
 def _factor(x, X, inv_ell):

@@ -1,5 +1,6 @@
 """Writing runs to disk: netCDF via xarray, written atomically."""
 
+import dataclasses
 import json
 import os
 import tempfile
@@ -8,10 +9,9 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
-from ._config import to_toml
-from ._simulate import Solution
+from ._simulate import Metrics, Observation, Solution, Status
 
-_SERIES = ("q", "q_des", "e", "edot", "tau", "rho", "z_norm", "V_dot")
+METRICS = tuple(f.name for f in dataclasses.fields(Metrics))
 _UNITS = {
     "q": "rad",
     "q_des": "rad",
@@ -25,46 +25,39 @@ _UNITS = {
 
 
 def metrics_dict(sol: Solution) -> dict:
-    m = sol.metrics
-    return {
-        "ss_rms": float(m.ss_rms),
-        "max_e": float(m.max_e),
-        "peak_tau": [float(x) for x in np.asarray(m.peak_tau)],
-        "tv_per_s": float(m.tv_per_s),
-        "final_rho": float(m.final_rho),
-        "mean_rho_ss": float(m.mean_rho_ss),
-        "max_z_ss": float(m.max_z_ss),
-        "mean_e2": float(m.mean_e2),
-        "mean_tau2": float(m.mean_tau2),
-        "rho_q3": float(m.rho_q3),
-        "max_z_q4": float(m.max_z_q4),
-        "status": int(sol.status),
-    }
+    """The metrics (and ``status``) of one run as plain Python numbers, by field."""
+    out = {}
+    for name in METRICS:
+        x = np.asarray(getattr(sol.metrics, name))
+        out[name] = x.tolist() if x.ndim else float(x)
+    return {**out, "status": int(sol.status)}
 
 
-def solution_dataset(sol: Solution, cfg: dict | None = None) -> xr.Dataset:
+def solution_dataset(sol: Solution, experiment=None) -> xr.Dataset:
     """One run as an ``xarray.Dataset`` with dimensions ``time`` and ``joint``; the
-    resolved configuration and the metrics are attributes."""
+    metrics, the status and the experiment (TOML, and one attribute per key) are
+    attributes."""
     data = {}
-    for name in _SERIES:
-        x = np.asarray(getattr(sol.obs, name))
+    for f in dataclasses.fields(Observation):
+        x = np.asarray(getattr(sol.obs, f.name))
         dims = ("time", "joint") if x.ndim == 2 else ("time",)
-        data[name] = xr.Variable(dims, x, {"units": _UNITS[name]})
+        data[f.name] = xr.Variable(dims, x, {"units": _UNITS[f.name]})
     ds = xr.Dataset(data, coords={"time": np.asarray(sol.ts), "joint": [1, 2]})
     ds["time"].attrs["units"] = "s"
     for key, value in metrics_dict(sol).items():
         ds.attrs[f"metric_{key}"] = np.asarray(value) if isinstance(value, list) else value
-    if cfg is not None:
-        ds.attrs["config"] = to_toml(cfg)
-        for section, values in cfg.items():
-            for key, value in values.items():
+    ds.attrs["status_message"] = Status(int(sol.status)).message
+    if experiment is not None:
+        ds.attrs["config"] = experiment.to_toml()
+        for section in dataclasses.fields(experiment):
+            for key, value in dataclasses.asdict(getattr(experiment, section.name)).items():
                 if value is None:
                     continue
                 if isinstance(value, bool):
                     value = int(value)
-                elif isinstance(value, list):  # netCDF attributes are at most 1-d
+                elif isinstance(value, tuple):  # netCDF attributes are at most 1-d
                     value = json.dumps(value)
-                ds.attrs[f"config_{section}_{key}"] = value
+                ds.attrs[f"config_{section.name}_{key}"] = value
     return ds
 
 
@@ -82,5 +75,14 @@ def atomic_write(path: str | Path, write) -> None:
         raise
 
 
+def write_text(path: str | Path, text: str) -> None:
+    atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+
+
 def write_netcdf(ds: xr.Dataset, path: str | Path) -> None:
     atomic_write(path, lambda tmp: ds.to_netcdf(tmp, engine="netcdf4"))
+
+
+def save_figure(fig, path: str | Path, dpi: int = 100) -> None:
+    """A ``matplotlib.figure.Figure`` as PNG, written atomically."""
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=dpi))

@@ -1,178 +1,85 @@
 """``arfbl-jax reproduce``: the paper's experiments on the embedded defaults, with
-figures like the paper's and the claims of experiments.md decided with numbers."""
+figures like the paper's and the claims (:mod:`arfbl_jax._claims`) decided with
+numbers."""
 
-import copy
 import dataclasses
 import json
 import time
 from pathlib import Path
 
+import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
+from matplotlib.figure import Figure
 
-from . import _config
+from ._claims import BY_NUMBER, EQ18_EPS1, decide
+from ._experiment import Experiment
 from ._gp import model_quality
-from ._io import atomic_write, metrics_dict
-from ._simulate import Integrator, simulate
+from ._io import metrics_dict, save_figure, write_text
 
 
-def _run(setup: _config.Setup):
-    # A 1 ms save grid: the claims are decided on the 1 ms samples.
-    integ = Integrator(dt=setup.integrator.dt, save_dt=1e-3, solver=setup.integrator.solver)
-    fn = jax.jit(lambda p, c, r, e0: simulate(p, c, r, e0=e0, t1=setup.t1, integrator=integ))
-    sol = fn(setup.plant, setup.controller, setup.reference, setup.e0)
-    return setup, jax.tree.map(np.asarray, sol)
+@eqx.filter_jit
+def _simulate(exp: Experiment, plant, controller, reference):
+    return exp.simulate(plant, controller, reference, throw=False)
 
 
-def _with(cfg, **sections):
-    out = copy.deepcopy(cfg)
-    for section, values in sections.items():
-        out[section].update(values)
-    return _config.resolve(out)
+def _replace(exp: Experiment, **sections) -> Experiment:
+    """``exp`` with some keys of some sections replaced: ``_replace(exp, run={"t1": 2.0})``."""
+    new = {k: dataclasses.replace(getattr(exp, k), **v) for k, v in sections.items()}
+    return dataclasses.replace(exp, **new)
 
 
-def experiment1(cfg: dict | None = None) -> dict:
+def _run(exp: Experiment, plant, controller, reference):
+    # A 1 ms save grid: the figures show every sample the claims are decided on.
+    exp = _replace(exp, integrator={"save_dt": 1e-3})
+    return jax.tree.map(np.asarray, _simulate(exp, plant, controller, reference))
+
+
+def experiment1(exp: Experiment | None = None) -> dict:
     """Experiment 1 (perturbed nominal model): ARFBL vs RFBL (and FBL for context),
     and ARFBL with eq. 18 (``eps1 = 0.1``), all on the hard law."""
-    base = _with(cfg or _config.resolve({}), switching={"law": "hard"}, model={"kind": "nominal"})
-    runs = {}
-    for name, kw in {
-        "ARFBL": {"run": {"controller": "arfbl"}},
-        "RFBL": {"run": {"controller": "rfbl"}},
-        "FBL": {"run": {"controller": "fbl"}},
-        "ARFBL_eps1": {"run": {"controller": "arfbl"}, "controller": {"eps1": 0.1}},
-    }.items():
-        runs[name] = _run(_config.build(_with(base, **kw)))
-    return {"config": base, "runs": runs}
+    base = _replace(exp or Experiment(), switching={"law": "hard"}, model={"kind": "nominal"})
+    runs, bounds = {}, None
+    for name, kind, eps1 in (
+        ("ARFBL", "arfbl", None),
+        ("RFBL", "rfbl", None),
+        ("FBL", "fbl", None),
+        ("ARFBL_eps1", "arfbl", EQ18_EPS1),
+    ):
+        e = _replace(base, run={"controller": kind}, controller={} if eps1 is None else {"eps1": eps1})
+        plant, controller, reference = e.build()
+        bounds = controller.bounds if kind == "rfbl" else bounds
+        runs[name] = _run(e, plant, controller, reference)
+    return {"experiment": base, "runs": runs, "bounds": bounds}
 
 
-def experiment2(cfg: dict | None = None) -> dict:
+def experiment2(exp: Experiment | None = None) -> dict:
     """Experiment 2 (GP model from 50 samples): FBL vs ARFBL (``k_rho = 500``), hard
     law.  The GP is fitted once and shared by both controllers."""
-    base = _with(
-        cfg or _config.resolve({}), switching={"law": "hard"}, model={"kind": "gp"}, controller={"k_rho": 500.0}
-    )
-    plant = _config.build_plant(base)
-    model, data, fit = _config.build_gp(base, plant)
-    reference = _config.build_reference(base)
-    setup = _config.Setup(
-        plant,
-        None,
-        reference,
-        jnp.asarray(base["run"]["e0"], dtype=float),
-        base["run"]["t1"],
-        _config.build_integrator(base),
-    )
+    base = _replace(exp or Experiment(), switching={"law": "hard"}, model={"kind": "gp"}, controller={"k_rho": 500.0})
+    plant = base.make_plant()
+    model, data, fit = base.make_gp(plant)
+    reference = base.make_reference()
     runs = {
-        name: _run(
-            dataclasses.replace(
-                setup,
-                controller=_config.build_controller(_with(base, run={"controller": kind}), plant, model, reference),
-            )
-        )
+        name: _run(base, plant, base.make_controller(model, kind=kind), reference)
         for name, kind in (("FBL", "fbl"), ("ARFBL", "arfbl"))
     }
-    quality = model_quality(model, setup.plant, jax.random.key(base["gp"]["data_seed"] + 10_000))
-    return {"config": base, "runs": runs, "fit": fit, "data": data, "quality": quality}
-
-
-def claims_experiment2(exp) -> list[dict]:
-    cfg, runs = exp["config"], exp["runs"]
-    t1, eps = cfg["run"]["t1"], cfg["controller"]["eps"]
-    f, a = runs["FBL"][1], runs["ARFBL"][1]
-    ss_f, ss_a = float(f.metrics.ss_rms), float(a.metrics.ss_rms)
-    late = a.ts >= 0.75 * t1 - 1e-12
-    rho_T = float(a.obs.rho[-1])
-    rho_75 = float(a.obs.rho[np.argmax(late)])
-    z_late = float(np.max(a.obs.z_norm[late]))
-    peak_f, peak_a = [float(x) for x in f.metrics.peak_tau], [float(x) for x in a.metrics.peak_tau]
-    tv_f, tv_a = float(f.metrics.tv_per_s), float(a.metrics.tv_per_s)
-    seeds = {"data_seed": cfg["gp"]["data_seed"], "fit_seed": cfg["gp"]["fit_seed"]}
-    return [
-        {"claim": 3, "holds": ss_f >= 0.05, "evidence": {"ss_rms_fbl_gp": ss_f, "threshold": 0.05, **seeds}},
-        {
-            "claim": 4,
-            "holds": ss_a <= 0.5 * ss_f,
-            "evidence": {
-                "ss_rms_arfbl_gp": ss_a,
-                "ss_rms_fbl_gp": ss_f,
-                "ratio": ss_a / ss_f,
-                "threshold": 0.5,
-                **seeds,
-            },
-        },
-        {
-            "claim": 5,
-            "holds": all(x <= y for x, y in zip(peak_a, peak_f)) and tv_a <= tv_f,
-            "evidence": {
-                "peak_tau_arfbl": peak_a,
-                "peak_tau_fbl": peak_f,
-                "tv_per_s_arfbl": tv_a,
-                "tv_per_s_fbl": tv_f,
-                **seeds,
-            },
-        },
-        {
-            "claim": 6,
-            "holds": rho_T > 0 and rho_T - rho_75 <= 0.01 * rho_T and z_late < eps,
-            "evidence": {"rho_T": rho_T, "rho_0.75T": rho_75, "max_z_norm_last_quarter": z_late, "eps": eps, **seeds},
-        },
-    ]
-
-
-def _half(sol, t1):
-    return sol.ts >= t1 / 2 - 1e-12
+    quality = model_quality(model, plant, jax.random.key(base.gp.data_seed + 10_000))
+    return {"experiment": base, "runs": runs, "fit": fit, "data": data, "quality": quality}
 
 
 def claims_experiment1(exp) -> list[dict]:
-    cfg, runs = exp["config"], exp["runs"]
-    t1 = cfg["run"]["t1"]
-    a, r = runs["ARFBL"][1], runs["RFBL"][1]
-    ratio = float(a.metrics.ss_rms / r.metrics.ss_rms)
-    rho_rfbl = float(np.mean(r.obs.rho[_half(r, t1)]))
-    rho_a = float(a.obs.rho[-1])
-    e7 = runs["ARFBL_eps1"][1]
-    z_max = float(np.max(e7.obs.z_norm[_half(e7, t1)]))
-    eps = cfg["controller"]["eps"]
-    return [
-        {
-            "claim": 1,
-            "holds": ratio <= 1.5,
-            "evidence": {
-                "ss_rms_arfbl": float(a.metrics.ss_rms),
-                "ss_rms_rfbl": float(r.metrics.ss_rms),
-                "ratio": ratio,
-                "threshold": 1.5,
-            },
-        },
-        {
-            "claim": 2,
-            "holds": abs(rho_a - rho_rfbl) <= 0.25 * rho_rfbl,
-            "evidence": {
-                "rho_arfbl_T": rho_a,
-                "mean_rho_rfbl_second_half": rho_rfbl,
-                "relative_gap": abs(rho_a - rho_rfbl) / rho_rfbl,
-                "threshold": 0.25,
-            },
-        },
-        {
-            "claim": 7,
-            "holds": z_max < eps,
-            "evidence": {"eps1": 0.1, "max_z_norm_second_half": z_max, "eps": eps},
-        },
-    ]
+    eps = exp["experiment"].controller.eps
+    a, r = exp["runs"]["ARFBL"].metrics, exp["runs"]["RFBL"].metrics
+    eq18 = exp["runs"]["ARFBL_eps1"].metrics
+    return [decide(1, a, r, eps), decide(2, a, r, eps), decide(7, eq18, None, eps)]
 
 
-CLAIM_TEXT = {
-    1: "Exp. 1: ARFBL reaches a steady-state error comparable to RFBL (ss_rms(ARFBL) <= 1.5 ss_rms(RFBL))",
-    2: "Exp. 1: ARFBL's rho settles near RFBL's (|rho_ARFBL(T) - mean RFBL rho on [T/2, T]| <= 0.25 of that mean)",
-    3: "Exp. 2: FBL with the GP model fails to track (ss_rms >= 0.05 rad)",
-    4: "Exp. 2: ARFBL with the GP model tracks markedly better (ss_rms <= 0.5 ss_rms(FBL))",
-    5: "Exp. 2: ARFBL's torques are smoother and smaller than FBL's (peak |tau_i| and TV/s)",
-    6: "Exp. 2: rho grows, then settles in the boundary layer (rho(T) > 0, settled, ||z|| < eps on [0.75 T, T])",
-    7: "With eq. 18 (eps1 = 0.1), xi converges to S_eps (||z|| < eps on [T/2, T])",
-}
+def claims_experiment2(exp) -> list[dict]:
+    g = exp["experiment"].gp
+    eps = exp["experiment"].controller.eps
+    a, f = exp["runs"]["ARFBL"].metrics, exp["runs"]["FBL"].metrics
+    return [decide(n, a, f, eps, data_seed=g.data_seed, fit_seed=g.fit_seed) for n in (3, 4, 5, 6)]
 
 
 def _fmt(v):
@@ -187,14 +94,14 @@ def claims_markdown(claims, tables) -> str:
     lines = [
         "# Claims of the paper, checked",
         "",
-        "Decided by the tests of experiments.md on the paper's hard switching law.",
+        "Decided by the tests of docs/conventions.md on the paper's hard switching law.",
         "",
         "| claim | statement | holds | evidence |",
         "|---|---|---|---|",
     ]
     for c in claims:
         ev = "; ".join(f"{k} = {_fmt(v)}" for k, v in c["evidence"].items())
-        text = CLAIM_TEXT[c["claim"]].replace("|", "\\|")
+        text = BY_NUMBER[c["claim"]].statement.replace("|", "\\|")
         lines.append(f"| {c['claim']} | {text} | {'yes' if c['holds'] else '**no**'} | {ev} |")
     for title, rows in tables.items():
         lines += [
@@ -214,13 +121,13 @@ def claims_markdown(claims, tables) -> str:
 
 def _gp_markdown(exp2) -> str:
     fit, q = exp2["fit"], exp2["quality"]
-    g = exp2["config"]["gp"]
+    g = exp2["experiment"].gp
     lines = [
         "",
         "## Experiment 2: the GP model",
         "",
-        f"Data: {exp2['data'].X.shape[0]} samples (data_seed = {g['data_seed']}, noise_std = {g['noise_std']}); "
-        f"fit: {g['n_restarts']} restarts x {g['n_steps']} adam steps (fit_seed = {g['fit_seed']}).",
+        f"Data: {exp2['data'].X.shape[0]} samples (data_seed = {g.data_seed}, noise_std = {g.noise_std}); "
+        f"fit: {g.n_restarts} restarts x {g.n_steps} adam steps (fit_seed = {g.fit_seed}).",
         "",
         "| joint | lengthscales (q1, q2, qd1, qd2, qdd1, qdd2) | variance | noise std | NMLL (best) | NMLL of the restarts |",
         "|---|---|---|---|---|---|",
@@ -235,18 +142,14 @@ def _gp_markdown(exp2) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _figure_tracking(runs, names, title, path):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(3, 2, figsize=(11, 8), sharex=True)
-    ref = runs[names[0]][1]
+def _figure_tracking(runs, names, title) -> Figure:
+    fig = Figure(figsize=(11, 8), layout="tight")
+    axes = fig.subplots(3, 2, sharex=True)
+    ref = runs[names[0]]
     for j in range(2):
         axes[0, j].plot(ref.ts, ref.obs.q_des[:, j], "k--", lw=1, label="reference")
         for name in names:
-            s = runs[name][1]
+            s = runs[name]
             axes[0, j].plot(s.ts, s.obs.q[:, j], lw=1, label=name)
             axes[1, j].plot(s.ts, s.obs.e[:, j], lw=1, label=name)
             axes[2, j].plot(s.ts, s.obs.tau[:, j], lw=0.8, label=name)
@@ -257,28 +160,19 @@ def _figure_tracking(runs, names, title, path):
         axes[2, j].set_xlabel("t [s]")
     axes[0, 0].legend(fontsize=8)
     fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return fig
 
 
-def _figure_rho(runs, names, title, path):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 3.5))
+def _figure_rho(runs, names, title) -> Figure:
+    fig = Figure(figsize=(7, 3.5), layout="tight")
+    ax = fig.subplots()
     for name in names:
-        s = runs[name][1]
-        ax.plot(s.ts, s.obs.rho, lw=1, label=name)
+        ax.plot(runs[name].ts, runs[name].obs.rho, lw=1, label=name)
     ax.set_xlabel("t [s]")
     ax.set_ylabel("rho [rad/s^2]")
     ax.set_title(title)
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return fig
 
 
 def reproduce(out_dir: str | Path = "results", *, progress=print) -> list[dict]:
@@ -289,8 +183,8 @@ def reproduce(out_dir: str | Path = "results", *, progress=print) -> list[dict]:
     progress("experiment 1: perturbed nominal model (ARFBL, RFBL, FBL, ARFBL eq. 18)")
     exp1 = experiment1()
     claims = claims_experiment1(exp1)
-    tables = {"Experiment 1 runs": {k: metrics_dict(s) for k, (_, s) in exp1["runs"].items()}}
-    b = exp1["runs"]["RFBL"][0].controller.bounds
+    tables = {"Experiment 1 runs": {k: metrics_dict(s) for k, s in exp1["runs"].items()}}
+    b = exp1["bounds"]
     progress(
         "  RFBL bounds: " + ", ".join(f"{k} = {float(getattr(b, k)):.4g}" for k in ("alpha", "M_max", "Phi", "Q_M"))
     )
@@ -298,31 +192,27 @@ def reproduce(out_dir: str | Path = "results", *, progress=print) -> list[dict]:
     progress("experiment 2: GP model from 50 samples (FBL, ARFBL with k_rho = 500)")
     exp2 = experiment2()
     claims += claims_experiment2(exp2)
-    tables["Experiment 2 runs (GP model)"] = {k: metrics_dict(s) for k, (_, s) in exp2["runs"].items()}
+    tables["Experiment 2 runs (GP model)"] = {k: metrics_dict(s) for k, s in exp2["runs"].items()}
     fit = exp2["fit"]
     progress(
         f"  GP fit: NMLL per joint = {np.asarray(fit.nmll).round(3).tolist()}; "
         f"held-out torque RMSE = {np.round(exp2['quality']['torque_rmse'], 4).tolist()} N m"
     )
-    extra = _gp_markdown(exp2)
-
     figures = {
-        "fig2_arfbl_vs_rfbl.png": lambda p: _figure_tracking(
-            exp1["runs"], ["ARFBL", "RFBL"], "Experiment 1: ARFBL vs RFBL (perturbed model)", p
+        "fig2_arfbl_vs_rfbl.png": _figure_tracking(
+            exp1["runs"], ["ARFBL", "RFBL"], "Experiment 1: ARFBL vs RFBL (perturbed model)"
         ),
-        "fig3_rho.png": lambda p: _figure_rho(exp1["runs"], ["ARFBL", "RFBL"], "Experiment 1: rho of ARFBL vs RFBL", p),
-        "fig4_gp_fbl_vs_arfbl.png": lambda p: _figure_tracking(
-            exp2["runs"], ["FBL", "ARFBL"], "Experiment 2: FBL vs ARFBL with the GP model", p
+        "fig3_rho.png": _figure_rho(exp1["runs"], ["ARFBL", "RFBL"], "Experiment 1: rho of ARFBL vs RFBL"),
+        "fig4_gp_fbl_vs_arfbl.png": _figure_tracking(
+            exp2["runs"], ["FBL", "ARFBL"], "Experiment 2: FBL vs ARFBL with the GP model"
         ),
-        "fig5_gp_rho.png": lambda p: _figure_rho(
-            exp2["runs"], ["ARFBL"], "Experiment 2: rho of ARFBL with the GP model", p
-        ),
+        "fig5_gp_rho.png": _figure_rho(exp2["runs"], ["ARFBL"], "Experiment 2: rho of ARFBL with the GP model"),
     }
-    for name, draw in figures.items():
-        atomic_write(out / name, lambda tmp, draw=draw: draw(tmp + ".png") or Path(tmp + ".png").replace(tmp))
+    for name, fig in figures.items():
+        save_figure(fig, out / name, dpi=110)
     claims = sorted(claims, key=lambda c: c["claim"])
-    atomic_write(out / "claims.json", lambda tmp: Path(tmp).write_text(json.dumps(claims, indent=2) + "\n"))
-    atomic_write(out / "claims.md", lambda tmp: Path(tmp).write_text(claims_markdown(claims, tables) + extra))
+    write_text(out / "claims.json", json.dumps(claims, indent=2) + "\n")
+    write_text(out / "claims.md", claims_markdown(claims, tables) + _gp_markdown(exp2))
     for c in claims:
         progress(
             f"  claim {c['claim']}: {'holds' if c['holds'] else 'does NOT hold'}  "

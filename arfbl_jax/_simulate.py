@@ -1,5 +1,6 @@
 """The closed loop (plant + controller + reference) and its simulation with diffrax."""
 
+import enum
 import math
 
 import diffrax
@@ -9,9 +10,33 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from ._controllers import AbstractController, safe_norm
-from ._dynamics import AbstractModel, _materialised, dot, matvec
+from ._controllers import AbstractController
+from ._dynamics import AbstractModel
+from ._misc import dot, materialised, matvec, safe_norm
 from ._references import SinusoidReference
+
+
+class Status(enum.IntEnum):
+    """Outcome of one simulated trajectory (``Solution.status``; 0 is good)."""
+
+    SUCCESS = 0
+    NONFINITE = 1
+    SOLVER_FAILURE = 2
+    DIVERGED = 3
+    INFEASIBLE = 4
+
+    @property
+    def message(self) -> str:
+        return _MESSAGES[self]
+
+
+_MESSAGES = {
+    Status.SUCCESS: "ok",
+    Status.NONFINITE: "the state became non-finite",
+    Status.SOLVER_FAILURE: "the adaptive solver failed (e.g. it hit max_steps)",
+    Status.DIVERGED: "diverged: max ||e|| exceeded the divergence threshold",
+    Status.INFEASIBLE: "RFBL is infeasible: alpha >= 1, eq. 11 gives no valid rho",
+}
 
 
 class RK4(diffrax.AbstractERK):
@@ -60,7 +85,7 @@ def _tracking_errors_jvp(primals, tangents):
     # again (docs/tuning.md).
     q_des, qdot_des, qdd_des, q, qdot = primals
     dq_des, dqdot_des, dqdd_des, dq, dqdot = tangents
-    return tuple(_materialised(q_des - q, qdot_des - qdot, qdd_des)), (dq_des - dq, dqdot_des - dqdot, dqdd_des)
+    return tuple(materialised(q_des - q, qdot_des - qdot, qdd_des)), (dq_des - dq, dqdot_des - dqdot, dqdd_des)
 
 
 def closed_loop(
@@ -96,23 +121,33 @@ def closed_loop(
     return (qdot, qdd, rho_dot), obs
 
 
-class Metrics(eqx.Module):
-    """Per-trajectory metrics of experiments.md, on the 1 ms sample grid."""
+def _metric(doc: str, unit: str):
+    return eqx.field(metadata={"doc": doc, "unit": unit})
 
-    ss_rms: Float[Array, ""]  # sqrt(mean ||e||^2 over t >= T/2, both ends included)
-    max_e: Float[Array, ""]  # max ||e||
-    peak_tau: Float[Array, " joint"]  # max |tau_i|
-    tv_per_s: Float[Array, ""]  # sum_k sum_i |tau_i(t_k+1) - tau_i(t_k)| / T
-    final_rho: Float[Array, ""]
-    mean_rho_ss: Float[Array, ""]  # mean rho over t >= T/2 (claim 2)
-    max_z_ss: Float[Array, ""]  # max ||z|| over t >= T/2 (claim 7)
-    mean_e2: Float[Array, ""]  # mean ||e||^2 over all samples (tracking cost)
-    mean_tau2: Float[Array, ""]  # mean ||tau||^2 over all samples (control effort)
-    rho_q3: Float[Array, ""]  # rho at the first sample with t >= 0.75 T (claim 6)
-    max_z_q4: Float[Array, ""]  # max ||z|| over t >= 0.75 T (claim 6)
+
+class Metrics(eqx.Module):
+    """Per-trajectory metrics on the sample grid (1 ms).  ``T/2`` and ``0.75 T`` are
+    the first samples at or after those times; both ends of a window are included.
+    The fields' metadata (``doc``, ``unit``) drive what is written and reported."""
+
+    ss_rms: Float[Array, ""] = _metric("sqrt(mean ||e||^2) over t >= T/2 (steady-state RMS error)", "rad")
+    max_e: Float[Array, ""] = _metric("max ||e|| over the run", "rad")
+    peak_tau: Float[Array, " joint"] = _metric("max |tau_i| per joint", "N m")
+    tv_per_s: Float[Array, ""] = _metric(
+        "total variation of tau per second: sum_k sum_i |tau_i(t_k+1) - tau_i(t_k)| / T", "N m/s"
+    )
+    final_rho: Float[Array, ""] = _metric("rho(T)", "rad/s^2")
+    mean_rho_ss: Float[Array, ""] = _metric("mean rho over t >= T/2", "rad/s^2")
+    max_z_ss: Float[Array, ""] = _metric("max ||z|| over t >= T/2", "1")
+    mean_e2: Float[Array, ""] = _metric("mean ||e||^2 over all samples (tracking cost)", "rad^2")
+    mean_tau2: Float[Array, ""] = _metric("mean ||tau||^2 over all samples (control effort)", "N^2 m^2")
+    rho_q3: Float[Array, ""] = _metric("rho at t = 0.75 T", "rad/s^2")
+    max_z_q4: Float[Array, ""] = _metric("max ||z|| over t >= 0.75 T", "1")
 
 
 class _Accumulator(eqx.Module):
+    """Running sums and maxima from which :class:`Metrics` are finished."""
+
     sum_e2_ss: Array
     max_e2: Array
     peak_tau: Array
@@ -128,47 +163,45 @@ class _Accumulator(eqx.Module):
     @classmethod
     def start(cls, tau0) -> "_Accumulator":
         zero = jnp.zeros_like(tau0[0])
-        return cls(zero, zero, jnp.zeros_like(tau0), zero, tau0, zero, zero, zero, zero, zero, zero)
+        scalars = ("sum_e2_ss", "max_e2", "tv", "sum_rho_ss", "max_z_ss", "sum_e2", "sum_tau2", "rho_q3", "max_z_q4")
+        return cls(peak_tau=jnp.zeros_like(tau0), prev_tau=tau0, **dict.fromkeys(scalars, zero))
 
     def update(self, obs: Observation, k, marks) -> "_Accumulator":
         """Take in sample ``k``; ``marks`` = the first samples with t >= T/2, 0.75 T."""
         e2, tau, ss, q4 = dot(obs.e, obs.e), obs.tau, k >= marks[0], k >= marks[1]
         return _Accumulator(
-            self.sum_e2_ss + jnp.where(ss, e2, 0.0),
-            jnp.maximum(self.max_e2, e2),
-            jnp.maximum(self.peak_tau, jnp.abs(tau)),
-            self.tv + jnp.where(k > 0, jnp.sum(jnp.abs(tau - self.prev_tau)), 0.0),
-            tau,
-            self.sum_rho_ss + jnp.where(ss, obs.rho, 0.0),
-            jnp.maximum(self.max_z_ss, jnp.where(ss, obs.z_norm, 0.0)),
-            self.sum_e2 + e2,
-            self.sum_tau2 + dot(tau, tau),
-            jnp.where(k == marks[1], obs.rho, self.rho_q3),
-            jnp.maximum(self.max_z_q4, jnp.where(q4, obs.z_norm, 0.0)),
+            sum_e2_ss=self.sum_e2_ss + jnp.where(ss, e2, 0.0),
+            max_e2=jnp.maximum(self.max_e2, e2),
+            peak_tau=jnp.maximum(self.peak_tau, jnp.abs(tau)),
+            tv=self.tv + jnp.where(k > 0, jnp.sum(jnp.abs(tau - self.prev_tau)), 0.0),
+            prev_tau=tau,
+            sum_rho_ss=self.sum_rho_ss + jnp.where(ss, obs.rho, 0.0),
+            max_z_ss=jnp.maximum(self.max_z_ss, jnp.where(ss, obs.z_norm, 0.0)),
+            sum_e2=self.sum_e2 + e2,
+            sum_tau2=self.sum_tau2 + dot(tau, tau),
+            rho_q3=jnp.where(k == marks[1], obs.rho, self.rho_q3),
+            max_z_q4=jnp.maximum(self.max_z_q4, jnp.where(q4, obs.z_norm, 0.0)),
         )
 
     def finish(self, n_ss, n_all, t1, final_rho) -> Metrics:
         return Metrics(
-            jnp.sqrt(self.sum_e2_ss / n_ss),
-            jnp.sqrt(self.max_e2),
-            self.peak_tau,
-            self.tv / t1,
-            final_rho,
-            self.sum_rho_ss / n_ss,
-            self.max_z_ss,
-            self.sum_e2 / n_all,
-            self.sum_tau2 / n_all,
-            self.rho_q3,
-            self.max_z_q4,
+            ss_rms=jnp.sqrt(self.sum_e2_ss / n_ss),
+            max_e=jnp.sqrt(self.max_e2),
+            peak_tau=self.peak_tau,
+            tv_per_s=self.tv / t1,
+            final_rho=final_rho,
+            mean_rho_ss=self.sum_rho_ss / n_ss,
+            max_z_ss=self.max_z_ss,
+            mean_e2=self.sum_e2 / n_all,
+            mean_tau2=self.sum_tau2 / n_all,
+            rho_q3=self.rho_q3,
+            max_z_q4=self.max_z_q4,
         )
 
 
 class Solution(eqx.Module):
-    """A simulated run: time series on the save grid, metrics on the sample grid.
-
-    ``status`` is 0 for a good run, 1 if the state became non-finite, 2 if the adaptive
-    solver failed (e.g. hit ``max_steps``).
-    """
+    """A simulated run: time series on the save grid, metrics on the sample grid, and
+    its :class:`Status` as an integer array (0 is good)."""
 
     ts: Float[Array, " time"]
     obs: Observation
@@ -224,12 +257,22 @@ def simulate(
     e0: Float[Array, "*joint"] | float = 0.0,
     t1: float = 10.0,
     integrator: Integrator = Integrator(),
+    divergence_threshold: float | Float[Array, ""] = math.inf,
+    throw: bool = True,
 ) -> Solution:
     """Simulate the closed loop from ``q(0) = q^d(0) + e0``, ``qdot(0) = qdot^d(0)``,
     ``rho(0) = 0`` over ``[0, t1]``.
 
     Pure and jittable; ``jax.vmap`` over plants, controllers, references or ``e0``
     batches it.  ``t1`` and ``integrator`` fix array shapes and are static.
+
+    **Returns** a :class:`Solution` whose ``status`` is a :class:`Status`: non-finite
+    state, solver failure, ``max ||e|| > divergence_threshold`` (diverged; traced, so
+    it may vary across a batch), or an infeasible controller (RFBL with ``alpha >= 1``).
+
+    **Raises** with the status's message if ``throw`` (the default) and the status is
+    not ``SUCCESS``; batches that must go on (sweeps, tuning) pass ``throw=False``
+    and read the status.
     """
     n_samples = _ratio("t1", t1, "sample_dt", integrator.sample_dt)
     per_save = _ratio("save_dt", integrator.save_dt, "sample_dt", integrator.sample_dt)
@@ -251,10 +294,17 @@ def simulate(
         obs, acc, y1, status = _adaptive(term, observe, y0, args, n_samples, marks, integrator)
     else:
         obs, acc, y1, status = _fixed(observe, y0, args, n_samples, per_save, marks, integrator)
-    ts = jnp.arange(n_samples // per_save + 1) * integrator.save_dt
+    ts = jnp.arange(n_samples // per_save + 1, dtype=float) * integrator.save_dt
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in y1]))
-    status = jnp.where(finite, status, 1)
-    return Solution(ts, obs, acc.finish(n_ss, n_samples + 1, t1, obs.rho[-1]), status)
+    metrics = acc.finish(n_ss, n_samples + 1, t1, obs.rho[-1])
+    status = jnp.where(finite, status, Status.NONFINITE)
+    diverged = (status == Status.SUCCESS) & ~(metrics.max_e <= divergence_threshold)
+    status = jnp.where(diverged, Status.DIVERGED, status)
+    status = jnp.where(controller.feasible(), status, Status.INFEASIBLE)
+    if throw:
+        messages = [Status(k).message for k in range(len(Status))]
+        status = eqx.branched_error_if(status, status != Status.SUCCESS, status, messages)
+    return Solution(ts, obs, metrics, status)
 
 
 def _erk_step(tableau, field, t, y, f0, dt):
@@ -280,7 +330,7 @@ def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
         # evaluation serves both (a diffrax solver.step would evaluate it again, and
         # its stage loop materialises a stage buffer that costs 1.4x at B = 4096).
         k, y, acc = carry
-        t = k * integ.sample_dt
+        t = k.astype(float) * integ.sample_dt
         f0, obs = closed_loop(t, y, *args)
         y = _erk_step(tableau, field, t, y, f0, integ.dt)
         for j in range(1, substeps):
@@ -298,9 +348,9 @@ def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
 
     acc0 = _Accumulator.start(observe(0.0, y0).tau)
     (k, y1, acc), saved = jax.lax.scan(block, (jnp.asarray(0), y0, acc0), length=n_samples // per_save)
-    last = observe(k * integ.sample_dt, y1)
+    last = observe(k.astype(float) * integ.sample_dt, y1)
     acc = acc.update(last, k, marks)
-    return _stack_last(saved, last), acc, y1, jnp.asarray(0)
+    return _stack_last(saved, last), acc, y1, jnp.asarray(Status.SUCCESS)
 
 
 def _stack_last(saved, last):
@@ -308,7 +358,7 @@ def _stack_last(saved, last):
 
 
 def _adaptive(term, observe, y0, args, n_samples, marks, integ):
-    ts = jnp.arange(n_samples + 1) * integ.sample_dt
+    ts = jnp.arange(n_samples + 1, dtype=float) * integ.sample_dt
     sol = diffrax.diffeqsolve(
         term,
         integ.solver or diffrax.Tsit5(),
@@ -332,5 +382,5 @@ def _adaptive(term, observe, y0, args, n_samples, marks, integ):
     per_save = _ratio("save_dt", integ.save_dt, "sample_dt", integ.sample_dt)
     saved = jax.tree.map(lambda x: x[::per_save], obs)
     y1 = jax.tree.map(lambda x: x[-1], sol.ys)
-    status = jnp.where(sol.result == diffrax.RESULTS.successful, 0, 2)
+    status = jnp.where(sol.result == diffrax.RESULTS.successful, Status.SUCCESS, Status.SOLVER_FAILURE)
     return saved, acc, y1, status

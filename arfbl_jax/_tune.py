@@ -1,32 +1,35 @@
-"""Gradient-based tuning of ARFBL's ``k_rho`` and ``eps`` (and optionally ``eps1``,
-``kp``, ``kd``, ``p``) through the smoothed closed loop, evaluated honestly on held-out
-draws with the paper's hard law, against the defaults and the best point of a grid
-sweep over the same parameters.
+"""Gradient-based tuning of ARFBL's parameters (``k_rho`` and ``eps``; optionally
+``eps1``, ``kp``, ``kd``, ``p``) through the smoothed closed loop, evaluated on
+held-out draws with the paper's hard law, against the defaults and the best point of a
+grid sweep over the same parameters.
 
-Training and test draws (reference and perturbed model) come from the sweep machinery:
-draw ``r`` of seed ``s`` is ``fold_in(key(s), r)``; training uses ``seed``, the
-held-out test ``seed + 1``.
+Training and test draws (reference and perturbed model) are a sweep's draws
+(:class:`arfbl_jax.Sampler`): draw ``r`` of seed ``s`` is ``fold_in(key(s), r)``;
+training uses ``seed``, the held-out test ``seed + 1``.
 """
 
-import copy
+import dataclasses
 import json
 import math
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from matplotlib.figure import Figure
 
-from . import _config
-from ._controllers import ARFBL, Gains, Switching
-from ._io import atomic_write
-from ._simulate import simulate
-from ._sweep import SweepError, _draw, _layout, open_sweep, resolve_spec, run_sweep
+from ._experiment import Experiment
+from ._io import save_figure, write_text
+from ._schema import NONNEGATIVE, POSITIVE, ConfigError, Section, at_least, convert, from_dict, read_toml, setting
+from ._sweep import Axis, SweepSettings, SweepSpec, open_sweep, run_sweep
 
-PARAMS = {  # name: (box lower, box upper) — all positive, optimised in log space
+BOX = {  # name: (lower, upper) of the search box; all positive, optimised in log space
     "k_rho": (1.0, 1e6),
     "eps": (1e-3, 10.0),
     "eps1": (1e-4, 10.0),
@@ -34,175 +37,226 @@ PARAMS = {  # name: (box lower, box upper) — all positive, optimised in log sp
     "kd": (0.1, 1e3),
     "p": (1e-1, 1e6),
 }
-_TUNE = {
-    "parameters": (list, ["k_rho", "eps"]),
-    "train_trajectories": (int, 16),
-    "check_trajectories": (int, 16),  # not given: train_trajectories (resolve_tune_spec)
-    "test_trajectories": (int, 256),
-    "seed": (int, 0),
-    "steps": (int, 40),
-    "learning_rate": (float, 0.15),
-    "patience": (int, 8),
-    "temperature": (float, 0.1),
-    "effort_weight": (float, 0.0),
-    "tv_weight": (float, 0.0),
-    "perturbation_delta": (float, 0.2),
-    "mode": (str, "forward"),
-    "max_log_gradient": (float, 10.0),
-    "kernel": (str, "smoothstep"),
-    "vdot_scale": (float, 30.0),
-    "starts": (list, []),
-    "max_screened_fraction": (float, 0.125),
-}
+Tunable = Literal["k_rho", "eps", "eps1", "kp", "kd", "p"]
 
 
-def load_tune_spec(path) -> dict:
-    """Read and resolve a tuning spec (TOML)."""
-    return resolve_tune_spec(_config.read_toml(path, "tune spec", SweepError))
+class TuneError(ValueError):
+    """The descent cannot go on (its gradient is unusable where it starts)."""
 
 
-def resolve_tune_spec(raw: dict) -> dict:
-    for section in raw:
-        if section not in ("tune", "grid", "base"):
-            raise SweepError(f"unknown section [{section}]; allowed: base, grid, tune")
-    tune = {}
-    for key in raw.get("tune", {}):
-        if key not in _TUNE:
-            raise SweepError(f"unknown key tune.{key}; allowed: {', '.join(_TUNE)}")
-    for key, (kind, default) in _TUNE.items():
-        value = raw.get("tune", {}).get(key, default)
-        if kind is float and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        if not isinstance(value, kind) or isinstance(value, bool) and kind is not bool:
-            raise SweepError(f"tune.{key}: expected {kind.__name__}, got {value!r}")
-        tune[key] = value
-    bad = [p for p in tune["parameters"] if p not in PARAMS]
-    if bad or not tune["parameters"]:
-        raise SweepError(f"tune.parameters: choose from {', '.join(PARAMS)}, got {tune['parameters']}")
-    if tune["kernel"] not in ("sigmoid", "smoothstep"):
-        raise SweepError(f"tune.kernel: sigmoid or smoothstep, got {tune['kernel']!r}")
-    if tune["mode"] not in ("forward", "reverse"):
-        raise SweepError(f"tune.mode: forward or reverse, got {tune['mode']!r}")
-    for key in ("train_trajectories", "steps", "patience"):
-        if tune[key] < 1:
-            raise SweepError(f"tune.{key}: must be >= 1")
-    if "check_trajectories" not in raw.get("tune", {}):
-        tune["check_trajectories"] = tune["train_trajectories"]
-    if tune["check_trajectories"] < tune["train_trajectories"]:
-        raise SweepError(
-            f"tune.check_trajectories: must be >= train_trajectories = {tune['train_trajectories']} "
-            f"(the training draws come first), got {tune['check_trajectories']}"
-        )
-    if tune["test_trajectories"] < 2:
-        raise SweepError("tune.test_trajectories: must be >= 2 (the evaluation reports a standard error)")
-    for key in ("learning_rate", "temperature", "vdot_scale", "max_log_gradient"):
-        if not tune[key] > 0:
-            raise SweepError(f"tune.{key}: must be > 0")
-    if not 0 <= tune["max_screened_fraction"] < 0.5:
-        raise SweepError(f"tune.max_screened_fraction: must be in [0, 0.5), got {tune['max_screened_fraction']}")
-    for i, start in enumerate(tune["starts"]):
-        if not isinstance(start, dict) or not start or set(start) - set(tune["parameters"]):
-            raise SweepError(
-                f"tune.starts[{i}]: a table of values for some of the tuned parameters "
-                f"{tune['parameters']}, e.g. {{k_rho = 10000.0}}; got {start!r}"
-            )
-        for name, value in start.items():
-            lo, hi = PARAMS[name]
-            if not isinstance(value, int | float) or isinstance(value, bool) or not lo <= value <= hi:
-                raise SweepError(f"tune.starts[{i}].{name}: a number in [{lo:g}, {hi:g}], got {value!r}")
-    grid = raw.get("grid", {})
-    if set(grid) != set(tune["parameters"]):
-        raise SweepError(f"[grid] must give values for exactly the tuned parameters {tune['parameters']}")
-    # The draws reuse the sweep machinery (one ARFBL "sweep" per seed).
-    sweep = resolve_spec(
-        {
-            "sweep": {"controllers": ["arfbl"], "perturbation_delta": tune["perturbation_delta"]},
-            "grid": grid,
-            "base": raw.get("base", {}),
-        }
+@dataclass(frozen=True)
+class TuneSettings(Section):
+    name = "tune"
+    parameters: tuple[Tunable, ...] = setting(("k_rho", "eps"), "ARFBL parameters to tune (log space)")
+    train_trajectories: int = setting(16, "training draws (seed)", **at_least(1))
+    check_trajectories: int | None = setting(
+        None,
+        "draws of the training seed the starts' results are compared on with the hard law "
+        "(the training draws, then fresh ones; default train_trajectories)",
+        **at_least(1),
     )
-    return {"tune": tune, "grid": sweep["grid"], "base": sweep["base"], "draws": sweep}
+    test_trajectories: int = setting(256, "held-out draws (seed + 1) of the evaluation", **at_least(2))
+    seed: int = setting(0, "training seed", **NONNEGATIVE)
+    steps: int = setting(40, "adam steps per start (cosine schedule)", **at_least(1))
+    learning_rate: float = setting(0.15, "adam's initial step in log parameters", **POSITIVE)
+    patience: int = setting(8, "stop a start after this many steps without a lower loss", **at_least(1))
+    temperature: float = setting(0.1, "smoothing of the switches for the gradient", **POSITIVE)
+    effort_weight: float = setting(0.0, "cost weight of mean ||tau||^2", **NONNEGATIVE)
+    tv_weight: float = setting(0.0, "cost weight of tau's total variation per second", **NONNEGATIVE)
+    perturbation_delta: float = setting(
+        0.2, "each draw's model: parameters x U[1 - delta, 1 + delta]", check=lambda v: 0 <= v < 1, allowed="in [0, 1)"
+    )
+    mode: Literal["forward", "reverse"] = setting("forward", "forward (jacfwd, per-draw gradients) or reverse mode")
+    max_log_gradient: float = setting(
+        10.0, "a draw with |d log cost / d log param| above it is screened out of that step", **POSITIVE
+    )
+    kernel: Literal["sigmoid", "smoothstep"] = setting("smoothstep", "smoothing kernel for the gradient")
+    vdot_scale: float = setting(30.0, "V_dot's smoothing scale for the gradient", **POSITIVE)
+    max_screened_fraction: float = setting(
+        0.125,
+        "more screened draws than this fraction: the step is undone (unless the loss is the lowest yet)",
+        check=lambda v: 0 <= v < 0.5,
+        allowed="in [0, 0.5)",
+    )
 
 
-def _draws(spec, seed, n):
-    s = copy.deepcopy(spec["draws"])
-    s["sweep"]["seed"] = seed
-    s["grid"] = {}  # one grid point: draw r is trajectory r
-    layout = _layout(s)
-    base = s["base"]
-    plant = _config.build_plant(base)
-    model0 = _config.build_model(base, plant)
-    ref0 = _config.build_reference(base)
-    v, ref, model = jax.vmap(lambda i: _draw(s, layout, plant, model0, ref0, i))(jnp.arange(n))
-    return plant, ref, model
+@dataclass(frozen=True)
+class TuneSpec:
+    """Gradient tuning against a grid: the `[tune]` settings, the grid over exactly
+    the tuned parameters, and the base experiment (`[base.*]`).
+
+    `tune.starts` lists further starting points as tables of some tuned parameters
+    (`starts = [{k_rho = 4000.0}]`), the rest at the defaults."""
+
+    tune: TuneSettings = field(default_factory=TuneSettings)
+    starts: tuple[tuple[tuple[str, float], ...], ...] = ()
+    grid: tuple[Axis, ...] = ()
+    base: Experiment = field(default_factory=Experiment)
+    schema_notes = (
+        """
+`tune.starts`: a list of tables, each giving some of the tuned parameters (inside the
+search box: """
+        + ", ".join(f"`{k}` in [{lo:g}, {hi:g}]" for k, (lo, hi) in BOX.items())
+        + """).
+`[grid]`: one list of values per tuned parameter, no other axis."""
+    )
+
+    def __post_init__(self):
+        t = self.tune
+        if not t.parameters or len(set(t.parameters)) < len(t.parameters):
+            raise ConfigError(f"tune.parameters: a non-empty list of distinct names from {', '.join(BOX)}")
+        if t.check_trajectories is None:
+            object.__setattr__(self, "tune", dataclasses.replace(t, check_trajectories=t.train_trajectories))
+        elif t.check_trajectories < t.train_trajectories:
+            raise ConfigError(
+                f"tune.check_trajectories: must be >= train_trajectories = {t.train_trajectories} "
+                f"(the training draws come first), got {t.check_trajectories}"
+            )
+        for i, start in enumerate(self.starts):
+            names = [k for k, _ in start]
+            if not start or set(names) - set(t.parameters):
+                raise ConfigError(
+                    f"tune.starts[{i}]: a table of values for some of the tuned parameters "
+                    f"{list(t.parameters)}, e.g. {{k_rho = 10000.0}}; got {dict(start)!r}"
+                )
+            for name, value in start:
+                lo, hi = BOX[name]
+                if not lo <= value <= hi:
+                    raise ConfigError(f"tune.starts[{i}].{name}: a number in [{lo:g}, {hi:g}], got {value!r}")
+        if {a.name for a in self.grid} != set(t.parameters) or len(self.grid) != len(t.parameters):
+            raise ConfigError(f"[grid] must give values for exactly the tuned parameters {list(t.parameters)}")
+        self.draws(0, self.grid)  # the grid's values pass the run's checks
+
+    @classmethod
+    def from_dict(cls, raw: dict) -> "TuneSpec":
+        if not isinstance(raw, dict):
+            raise ConfigError("a tune spec must be a table")
+        for section in raw:
+            if section not in ("tune", "grid", "base"):
+                raise ConfigError(f"unknown section [{section}]; allowed: tune, grid, base")
+        tune = dict(raw.get("tune", {}))
+        starts = tune.pop("starts", [])
+        if not isinstance(starts, list) or not all(isinstance(s, dict) for s in starts):
+            raise ConfigError(f"tune.starts: a list of tables, e.g. [{{k_rho = 10000.0}}], got {starts!r}")
+        starts = tuple(
+            tuple((k, convert(f"tune.starts[{i}].{k}", v, float)) for k, v in s.items()) for i, s in enumerate(starts)
+        )
+        grid = raw.get("grid", {})
+        if not isinstance(grid, dict):
+            raise ConfigError("[grid] must be a table")
+        return cls(
+            tune=from_dict(TuneSettings, tune, "tune"),
+            starts=starts,
+            grid=tuple(Axis(k, convert(f"grid.{k}", v, tuple[float, ...])) for k, v in grid.items()),
+            base=from_dict(Experiment, raw.get("base", {}), "base"),
+        )
+
+    @classmethod
+    def load(cls, path) -> "TuneSpec":
+        """Read a tuning spec (TOML)."""
+        return cls.from_dict(read_toml(path))
+
+    def draws(self, seed: int, grid=(), law: str | None = None, trajectories: int = 1) -> SweepSpec:
+        """The ARFBL sweep whose draws this tuning trains, checks and tests on."""
+        base = self.base
+        if law is not None:
+            base = dataclasses.replace(base, switching=dataclasses.replace(base.switching, law=law))
+        sweep = SweepSettings(
+            trajectories=trajectories,
+            chunk_size=min(trajectories, 4096),
+            seed=seed,
+            controllers=("arfbl",),
+            perturbation_delta=self.tune.perturbation_delta,
+        )
+        return SweepSpec(sweep=sweep, grid=tuple(grid), base=base)
+
+    def defaults(self) -> dict[str, float]:
+        """Where the first descent starts: the base experiment's values (``eps1`` at
+        least 1e-3: log space)."""
+        b = self.base
+        values = dict(k_rho=b.controller.k_rho, eps=b.controller.eps, eps1=max(b.controller.eps1, 1e-3))
+        values.update(
+            kp=b.gains.kp, kd=b.gains.kd if b.gains.kd is not None else 2 * math.sqrt(b.gains.kp), p=b.gains.p
+        )
+        return values
 
 
-def _defaults(spec):
-    b = spec["base"]
-    return {
-        "k_rho": b["controller"]["k_rho"],
-        "eps": b["controller"]["eps"],
-        "eps1": max(b["controller"]["eps1"], 1e-3),
-        "kp": b["gains"]["kp"],
-        "kd": b["gains"]["kd"],
-        "p": b["gains"]["p"],
-    }
-
-
-def _trajectory_cost(t, mean_e2, mean_tau2, tv_per_s):
+def trajectory_cost(t: TuneSettings, mean_e2, mean_tau2, tv_per_s):
     """One trajectory's cost from its metrics (simulated, or read from a sweep store)."""
-    return mean_e2 + t["effort_weight"] * mean_tau2 + t["tv_weight"] * tv_per_s
+    return mean_e2 + t.effort_weight * mean_tau2 + t.tv_weight * tv_per_s
 
 
-def make_cost(spec, plant, refs, models, *, law):
-    """Batch cost ``mean_batch(mean ||e||^2 + effort_weight mean ||tau||^2 +
-    tv_weight TV/s)`` as a function of the parameter dict (``per_draw=True``: each
-    draw's cost, unaveraged), with each draw's status."""
-    t = spec["tune"]
-    base = spec["base"]
-    integ = _config.build_integrator(base)
-    defaults = _defaults(spec)
+class BatchCost(eqx.Module):
+    """Each draw's cost ``mean ||e||^2 + effort_weight mean ||tau||^2 + tv_weight TV/s``
+    of ARFBL with given parameter values, on fixed draws, with the switching law
+    ``law`` smoothed as ``[tune]`` says; and each draw's status."""
 
-    def one(params, ref, model):
-        p = {**defaults, **params}
-        gains = Gains(jnp.full(2, p["kp"]), jnp.full(2, p["kd"]), p["p"])
-        eps1 = p["eps1"] if "eps1" in params else base["controller"]["eps1"]
-        ctrl = ARFBL(
-            model,
-            gains,
-            k_rho=p["k_rho"],
-            eps=p["eps"],
-            eps1=eps1,
-            switching=Switching(law, t["temperature"], t["vdot_scale"], t["kernel"]),
+    spec: TuneSpec = eqx.field(static=True)
+    experiment: Experiment = eqx.field(static=True)
+    plant: eqx.Module
+    refs: eqx.Module
+    models: eqx.Module
+
+    @classmethod
+    def make(cls, spec: TuneSpec, seed: int, n: int, law: str) -> "BatchCost":
+        sampler = spec.draws(seed).sampler()
+        _, refs, models = jax.vmap(sampler.draw)(jnp.arange(n))
+        t = spec.tune
+        switching = dataclasses.replace(
+            spec.base.switching, law=law, temperature=t.temperature, vdot_scale=t.vdot_scale, kernel=t.kernel
         )
-        sol = simulate(
-            plant, ctrl, ref, e0=jnp.asarray(base["run"]["e0"], float), t1=base["run"]["t1"], integrator=integ
-        )
-        m = sol.metrics
-        cost = _trajectory_cost(t, m.mean_e2, m.mean_tau2, m.tv_per_s)
-        return cost, sol.status
+        return cls(spec, dataclasses.replace(spec.base, switching=switching), sampler.plant, refs, models)
 
-    def cost(params, per_draw=False):
-        c, status = jax.vmap(one, in_axes=(None, 0, 0))(params, refs, models)
-        return (c if per_draw else jnp.mean(c)), status
+    def __call__(self, values: dict):
+        exp = self.experiment
 
-    return cost
+        def one(ref, model):
+            params = exp.make_params(**values)
+            sol = exp.simulate(self.plant, exp.make_controller(model, params, kind="arfbl"), ref, params, throw=False)
+            m = sol.metrics
+            return trajectory_cost(self.spec.tune, m.mean_e2, m.mean_tau2, m.tv_per_s), sol.status
+
+        return jax.vmap(one)(self.refs, self.models)
+
+
+@eqx.filter_jit
+def _costs(cost: BatchCost, values: dict):
+    return cost(values)
+
+
+@eqx.filter_jit
+def _costs_and_gradients(cost: BatchCost, names: tuple, x, mode: str):
+    """(costs, their gradients in log parameters): per draw in forward mode, where they
+    come at no extra cost (one tangent per parameter, batched by jacfwd, one shared
+    primal), so a draw whose tangent blew up can be screened out; of the mean in
+    reverse mode (one row)."""
+
+    def loss(x, per_draw):
+        c = cost(dict(zip(names, jnp.exp(x))))[0]
+        c = c if per_draw else jnp.mean(c)
+        return c, c
+
+    if mode == "reverse":
+        g, c = jax.grad(loss, has_aux=True)(x, False)
+        return c[None], g[None]
+    g, c = jax.jacfwd(loss, has_aux=True)(x, True)
+    return c, g
 
 
 def _clip_log(names, x):
-    lo = jnp.log(jnp.array([PARAMS[n][0] for n in names]))
-    hi = jnp.log(jnp.array([PARAMS[n][1] for n in names]))
+    lo = jnp.log(jnp.array([BOX[n][0] for n in names]))
+    hi = jnp.log(jnp.array([BOX[n][1] for n in names]))
     return jnp.clip(x, lo, hi)
 
 
-def tune(spec, *, progress=True) -> dict:
+def tune(spec: TuneSpec, *, progress=True) -> dict:
     """Adam in log space on the smoothed batch cost, from the defaults and from each of
-    ``tune.starts`` (a start gives some parameters, the rest are the defaults), each
+    ``starts`` (a start gives some parameters, the rest are the defaults), each
     stopped early on its training loss.  Returns the loss log and the tuned
     parameters: a start's best point, and with several starts the one whose cost with
     the hard law is lowest on the first ``check_trajectories`` draws of the training
     seed (the training draws, then fresh ones: the descents have fitted the training
-    draws; by default the training draws only; those runs are counted too).
+    draws; those runs are counted too).
 
     Safeguards: where the gains make the 1 ms discrete loop unstable in the boundary
     layer (the regime in which the hard law chatters), a draw's tangent grows
@@ -216,65 +270,46 @@ def tune(spec, *, progress=True) -> dict:
     off the chattering cliff instead of being thrown by it, and keeps moving along it.
     Unless the batch loss, which counts every draw, is the lowest yet: past the cliff
     it rises (the chattering draws' torque variation), so a point where it fell is no
-    cliff, however many tangents blew up there (some draw sets have several such
-    draws at every gain worth having: docs/tuning.md, seed 6).
+    cliff, however many tangents blew up there.
     """
-    t = spec["tune"]
-    names = t["parameters"]
-    plant, refs, models = _draws(spec, t["seed"], t["train_trajectories"])
-    cost = make_cost(spec, plant, refs, models, law="smooth")
-
-    def loss(x, per_draw):
-        c = cost(dict(zip(names, jnp.exp(x))), per_draw)[0]
-        return c, c
-
-    # (costs, their gradients): per draw in forward mode, where they come at no extra
-    # cost (one tangent per parameter, batched by jacfwd, one shared primal), so a draw
-    # whose tangent blew up can be screened out; of the mean in reverse mode.
-    def grad_fn(x):
-        if t["mode"] == "reverse":
-            g, c = jax.grad(loss, has_aux=True)(x, False)
-            return c[None], g[None]  # the mean, as one row
-        g, c = jax.jacfwd(loss, has_aux=True)(x, True)
-        return c, g
-
-    grad_fn = jax.jit(grad_fn)
+    t = spec.tune
+    names = t.parameters
+    cost = BatchCost.make(spec, t.seed, t.train_trajectories, "smooth")
+    grad_fn = lambda x: _costs_and_gradients(cost, names, x, t.mode)
     log, candidates = [], []
-    for i, start in enumerate([{}, *t["starts"]]):
-        p0 = {**_defaults(spec), **start}
+    for i, start in enumerate([(), *spec.starts]):
+        p0 = {**spec.defaults(), **dict(start)}
         x0 = jnp.log(jnp.array([p0[n] for n in names], dtype=float))
         run, x, value = _descend(t, names, grad_fn, x0, i, progress)
         log += run
         candidates.append({"start": i, **{n: float(v) for n, v in zip(names, jnp.exp(x))}, "smooth_cost": value})
-    n = t["train_trajectories"] * len(log)
+    n = t.train_trajectories * len(log)
     if len(candidates) > 1:
         # The smoothed loss is a surrogate (at large k_rho it departs from the hard law):
         # the starts' results are compared on the hard law, on more draws than the
-        # descents fitted (16 draws order two gains a factor 2 apart in k_rho as the
-        # held-out draws do only 2 times in 3: docs/tuning.md).
-        hard = jax.jit(make_cost(spec, *_draws(spec, t["seed"], t["check_trajectories"]), law="hard"))
+        # descents fitted (docs/tuning.md).
+        hard = BatchCost.make(spec, t.seed, t.check_trajectories, "hard")
         for c in candidates:
-            c["hard_cost"] = float(hard({k: jnp.asarray(c[k]) for k in names})[0])
-        n += t["check_trajectories"] * len(candidates)
+            c["hard_cost"] = float(jnp.mean(_costs(hard, {k: jnp.asarray(c[k]) for k in names})[0]))
+        n += t.check_trajectories * len(candidates)
     best = min(candidates, key=lambda c: np.nan_to_num(c.get("hard_cost", c["smooth_cost"]), nan=np.inf))
-    tuned = {k: best[k] for k in names}
-    return {"tuned": tuned, "log": log, "starts": candidates, "train_trajectories": n}
+    return {"tuned": {k: best[k] for k in names}, "log": log, "starts": candidates, "train_trajectories": n}
 
 
 def _descend(t, names, grad_fn, x, start, progress):
     """One safeguarded adam run from ``x``: (its log, best x, best training loss)."""
-    optim = optax.adam(optax.cosine_decay_schedule(t["learning_rate"], t["steps"], alpha=0.1))
+    optim = optax.adam(optax.cosine_decay_schedule(t.learning_rate, t.steps, alpha=0.1))
     state = optim.init(x)
     log, best, best_x, stale, scale, prev = [], math.inf, x, 0, 1.0, None
     begin = time.perf_counter()
-    for step in range(t["steps"]):
+    for step in range(t.steps):
         costs, grads = map(np.asarray, grad_fn(x))
         value = float(np.mean(costs))
         with np.errstate(all="ignore"):
             log_grad = grads / costs[:, None]
-            sane = np.all(np.isfinite(log_grad), axis=1) & (np.abs(log_grad).max(axis=1) <= t["max_log_gradient"])
+            sane = np.all(np.isfinite(log_grad), axis=1) & (np.abs(log_grad).max(axis=1) <= t.max_log_gradient)
         # Too many screened draws means the cliff, unless the loss is the lowest yet.
-        few = (~sane).sum() <= t["max_screened_fraction"] * len(sane)
+        few = (~sane).sum() <= t.max_screened_fraction * len(sane)
         ok = bool(np.isfinite(value) and sane.any() and (few or value < best))
         grad = jnp.asarray(grads[sane].mean(axis=0)) if ok else None
         log.append(
@@ -293,7 +328,7 @@ def _descend(t, names, grad_fn, x, start, progress):
             stale += 1
         if progress:
             print(
-                f"\rstart {start}  step {step + 1}/{t['steps']}  loss {value:.6g}  best {best:.6g}  "
+                f"\rstart {start}  step {step + 1}/{t.steps}  loss {value:.6g}  best {best:.6g}  "
                 + " ".join(f"{n} {log[-1][n]:.4g}" for n in names)
                 + ("" if ok else " (rejected)")
                 + (f" ({(~sane).sum()} draws screened)" if ok and not sane.all() else "")
@@ -302,11 +337,11 @@ def _descend(t, names, grad_fn, x, start, progress):
                 file=sys.stderr,
                 flush=True,
             )
-        if stale >= t["patience"]:
+        if stale >= t.patience:
             break
         if not ok:
             if prev is None:
-                raise SweepError(
+                raise TuneError(
                     f"tune: the gradient at start {start} is unusable (loss {value:.3g}, "
                     f"d log cost / d log param per draw = {log_grad.tolist()}); "
                     "start from other gains or a larger temperature"
@@ -323,43 +358,37 @@ def _descend(t, names, grad_fn, x, start, progress):
     return log, best_x, best
 
 
-def grid_search(spec, store, *, progress=False) -> dict:
+def grid_search(spec: TuneSpec, store, *, progress=False) -> dict:
     """Every grid point on the training draws with the hard law, run by the sweep
     engine into ``store`` (resumable: rerunning finishes it); the best point.
 
     Grid trajectory ``i`` is grid point ``i % G`` on training draw ``i // G``, the same
     draws the gradient tuning uses."""
-    t = spec["tune"]
-    s = copy.deepcopy(spec["draws"])
-    n_grid = math.prod(len(v) for v in s["grid"].values())
-    n = n_grid * t["train_trajectories"]
-    s["sweep"].update(seed=t["seed"], trajectories=n, chunk_size=min(n, 4096))
-    s["base"]["switching"]["law"] = "hard"
-    run_sweep(s, store, progress=progress)
+    t = spec.tune
+    sweep = spec.draws(t.seed, spec.grid, law="hard")
+    n = sweep.n_grid * t.train_trajectories
+    sweep = spec.draws(t.seed, spec.grid, law="hard", trajectories=n)
+    run_sweep(sweep, store, progress=progress)
     ds = open_sweep(store)
-    cost = _trajectory_cost(t, ds["mean_e2"], ds["mean_tau2"], ds["tv_per_s"])
-    point = ds["trajectory"].values % n_grid
-    costs = np.array([float(cost.values[point == g].mean()) for g in range(n_grid)])
+    cost = trajectory_cost(t, ds["mean_e2"].values, ds["mean_tau2"].values, ds["tv_per_s"].values)
+    point = ds["grid_point"].values
+    costs = np.array([float(cost[point == g].mean()) for g in range(sweep.n_grid)])
     costs[~np.isfinite(costs)] = np.inf  # a point with a non-finite trajectory is out
-    axes = list(s["grid"])  # grid point g unravels in the sweep's axis order
-    values = np.array(np.meshgrid(*s["grid"].values(), indexing="ij")).reshape(len(axes), -1).T
-    points = [dict(zip(axes, map(float, v))) for v in values]
+    values = np.array(np.meshgrid(*(a.values for a in spec.grid), indexing="ij")).reshape(len(spec.grid), -1).T
+    points = [{a.name: float(v) for a, v in zip(spec.grid, row)} for row in values]
     best = int(np.argmin(costs))
     return {"best": points[best], "costs": costs.tolist(), "points": points, "trajectories": n}
 
 
-def evaluate(spec, params_sets: dict) -> dict:
+def evaluate(spec: TuneSpec, params_sets: dict) -> dict:
     """Held-out cost (hard law) of each parameter set on the test draws, with each
     draw's cost (``"per_draw"``: the same draws for every set, for paired comparisons)."""
-    t = spec["tune"]
-    plant, refs, models = _draws(spec, t["seed"] + 1, t["test_trajectories"])
-    batch_cost = make_cost(spec, plant, refs, models, law="hard")
-    cost = jax.jit(lambda params: batch_cost(params, per_draw=True))
+    t = spec.tune
+    cost = BatchCost.make(spec, t.seed + 1, t.test_trajectories, "hard")
     out = {}
     for name, params in params_sets.items():
-        c, status = cost({k: jnp.asarray(v) for k, v in params.items()})
-        c = np.asarray(c)
-        out[name] = {"cost": float(c.mean()), "failed": int(np.sum(np.asarray(status) != 0)), **params, "per_draw": c}
+        c, status = map(np.asarray, _costs(cost, {k: jnp.asarray(v) for k, v in params.items()}))
+        out[name] = {"cost": float(c.mean()), "failed": int(np.sum(status != 0)), **params, "per_draw": c}
     return out
 
 
@@ -375,12 +404,15 @@ def paired_ratio(a, b) -> tuple[float, float]:
     return float(r), float(se)
 
 
-def run_tune(spec, out_dir, *, progress=True) -> dict:
+def run_tune(spec: TuneSpec, out_dir, *, progress=True) -> dict:
+    """Grid search, tuning, held-out evaluation; writes ``tuned.toml``, ``loss.csv``,
+    ``loss.png``, ``evaluation.json`` and ``evaluation.md`` to ``out_dir``."""
     out = Path(out_dir)
-    names = spec["tune"]["parameters"]
+    t = spec.tune
+    names = t.parameters
     grid = grid_search(spec, out / "grid_store", progress=progress)  # first: resumable, checks the store
     result = tune(spec, progress=progress)
-    defaults = {n: _defaults(spec)[n] for n in names}
+    defaults = {n: spec.defaults()[n] for n in names}
     ev = evaluate(spec, {"default": defaults, "grid_best": grid["best"], "tuned": result["tuned"]})
     ratio, se = paired_ratio(ev["tuned"]["per_draw"], ev["grid_best"]["per_draw"])
     evaluation = {
@@ -389,56 +421,49 @@ def run_tune(spec, out_dir, *, progress=True) -> dict:
         "tuned_cost": ev["tuned"]["cost"],
         "grid_trajectories": grid["trajectories"],
         "tune_trajectories": result["train_trajectories"],
-        "test_trajectories": spec["tune"]["test_trajectories"],
+        "test_trajectories": t.test_trajectories,
         "tuned_vs_grid_best": ratio,
         "tuned_vs_grid_best_se": se,
         "parameters": {k: {n: v[n] for n in names} for k, v in ev.items()},
         "failed_test_trajectories": {k: v["failed"] for k, v in ev.items()},
         "starts": result["starts"],
-        "mode": spec["tune"]["mode"],
-        "temperature": spec["tune"]["temperature"],
+        "mode": t.mode,
+        "temperature": t.temperature,
     }
     fragment = "# Tuned by arfbl-jax tune; paste into a simulate configuration.\n"
-    sections = {"controller": ("k_rho", "eps", "eps1"), "gains": ("kp", "kd", "p")}
-    for section, keys in sections.items():
+    for section, keys in {"controller": ("k_rho", "eps", "eps1"), "gains": ("kp", "kd", "p")}.items():
         tuned = {k: result["tuned"][k] for k in keys if k in result["tuned"]}
         if tuned:
             fragment += f"[{section}]\n" + "".join(f"{k} = {v!r}\n" for k, v in tuned.items())
-    fragment += (
-        f"# The step they were tuned and evaluated with:\n[integrator]\ndt = {spec['base']['integrator']['dt']!r}\n"
-    )
-    atomic_write(out / "tuned.toml", lambda tmp: Path(tmp).write_text(fragment))
+    fragment += f"# The step they were tuned and evaluated with:\n[integrator]\ndt = {spec.base.integrator.dt!r}\n"
+    write_text(out / "tuned.toml", fragment)
     keys = ["start", "step", "loss", "accepted", "screened", *names]
-    csv = ",".join(keys) + "\n" + "".join(",".join(repr(r[k]) for k in keys) + "\n" for r in result["log"])
-    atomic_write(out / "loss.csv", lambda tmp: Path(tmp).write_text(csv))
-    atomic_write(out / "evaluation.json", lambda tmp: Path(tmp).write_text(json.dumps(evaluation, indent=2) + "\n"))
+    write_text(
+        out / "loss.csv",
+        ",".join(keys) + "\n" + "".join(",".join(repr(r[k]) for k in keys) + "\n" for r in result["log"]),
+    )
+    write_text(out / "evaluation.json", json.dumps(evaluation, indent=2) + "\n")
     table = ["| gains | " + " | ".join(names) + " | held-out cost | failed |", "|---|" + "---|" * (len(names) + 2)]
     for k, v in ev.items():
         table.append(f"| {k} | " + " | ".join(f"{v[n]:.4g}" for n in names) + f" | {v['cost']:.6g} | {v['failed']} |")
     table.append("")
     table.append(
         f"Trajectories simulated: grid {grid['trajectories']}, tuning {result['train_trajectories']}; "
-        f"held-out evaluation on {spec['tune']['test_trajectories']} draws with the hard law; "
+        f"held-out evaluation on {t.test_trajectories} draws with the hard law; "
         f"tuned / grid best = {ratio:.4f} +- {se:.4f} (standard error over the paired draws)."
     )
-    atomic_write(out / "evaluation.md", lambda tmp: Path(tmp).write_text("\n".join(table) + "\n"))
-    _plot_loss(result["log"], out / "loss.png")
+    write_text(out / "evaluation.md", "\n".join(table) + "\n")
+    save_figure(_loss_figure(result["log"]), out / "loss.png")
     return evaluation
 
 
-def _plot_loss(log, path):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+def _loss_figure(log) -> Figure:
+    fig = Figure(figsize=(6, 3.5), layout="tight")
+    ax = fig.subplots()
     for start in sorted({r["start"] for r in log}):
         run = [r for r in log if r["start"] == start]
         ax.semilogy([r["step"] for r in run], [r["loss"] for r in run], "o-", ms=3, label=f"start {start}")
     ax.legend()
     ax.set_xlabel("step")
     ax.set_ylabel("training loss (smoothed law)")
-    fig.tight_layout()
-    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
-    plt.close(fig)
+    return fig

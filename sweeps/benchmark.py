@@ -117,7 +117,7 @@ def sweep_worker(store, trajectories, t1, chunk):
     import os
     import shutil
 
-    spec = aj.resolve_spec(
+    spec = aj.SweepSpec.from_dict(
         {
             "sweep": {"trajectories": trajectories, "chunk_size": chunk, "controllers": ["arfbl"]},
             "base": {"run": {"t1": t1}},
@@ -155,14 +155,17 @@ def _peak_rss_mb():
 def grad_worker(mode, B=16, repeat=7):
     """Time (and peak memory) of one gradient of the tuning batch cost w.r.t.
     (k_rho, eps), relative to one forward evaluation of the same batch."""
-    from arfbl_jax._tune import _draws, make_cost, resolve_tune_spec
+    from arfbl_jax._tune import BatchCost
 
-    spec = resolve_tune_spec(
+    spec = aj.TuneSpec.from_dict(
         {"tune": {"train_trajectories": B, "tv_weight": 1e-7}, "grid": {"k_rho": [1000.0], "eps": [0.5]}}
     )
-    plant, refs, models = _draws(spec, 0, B)
-    cost = make_cost(spec, plant, refs, models, law="smooth")
-    loss = lambda x, per_draw=False: cost({"k_rho": jnp.exp(x[0]), "eps": jnp.exp(x[1])}, per_draw)[0]
+    cost = BatchCost.make(spec, 0, B, "smooth")
+
+    def loss(x, per_draw=False):
+        c = cost({"k_rho": jnp.exp(x[0]), "eps": jnp.exp(x[1])})[0]
+        return c if per_draw else jnp.mean(c)
+
     x = jnp.log(jnp.array([1000.0, 0.5]))
     # Value and gradient together, as tune() computes them (forward: one shared primal,
     # each draw's cost and gradient).

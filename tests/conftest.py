@@ -1,19 +1,21 @@
+import sys
+from pathlib import Path
+
 import jax
-import numpy as np
 import pytest
 
 jax.config.update("jax_enable_x64", True)
+sys.path.insert(0, str(Path(__file__).parent))  # helpers.py, scipy_hard_law.py
 
 import arfbl_jax as aj  # noqa: E402
 
 
-def assert_tree_allclose(a, b, *, rtol=1e-12, atol=1e-12):
-    """Leafwise ``np.testing.assert_allclose`` over two pytrees of one structure."""
-    la, ta = jax.tree.flatten(a)
-    lb, tb = jax.tree.flatten(b)
-    assert ta == tb, f"tree structures differ: {ta} vs {tb}"
-    for x, y in zip(la, lb):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol)
+@pytest.fixture
+def strict_promotion():
+    """Strict dtype promotion for tests of the package's own numerics (optax and
+    GPJax promote implicitly, so it cannot be global)."""
+    with jax.numpy_dtype_promotion("strict"):
+        yield
 
 
 @pytest.fixture(scope="session")

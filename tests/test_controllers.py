@@ -6,6 +6,8 @@ import scipy.linalg
 
 import arfbl_jax as aj
 
+pytestmark = pytest.mark.usefixtures("strict_promotion")
+
 
 def test_Q_solves_lyapunov_equation():
     gains = aj.Gains(jnp.array([100.0, 64.0]), jnp.array([20.0, 10.0]), 1000.0)
@@ -52,38 +54,6 @@ def test_smoothstep_kernel_has_compact_support():
     np.testing.assert_allclose(d, [0.0, 0.0, 7.5, 0.0, 0.0], atol=0.02)
     with pytest.raises(ValueError, match="kernel"):
         aj.Switching("smooth", 0.1, kernel="tanh")
-
-
-def test_robust_bounds_against_brute_force(plant, model, reference):
-    b = aj.robust_bounds(plant, model, reference)
-    q2 = np.linspace(-np.pi, np.pi, 4001)
-    alpha, m_inv = 0.0, 0.0
-    for x in q2:
-        q = jnp.array([0.0, x])
-        Minv = np.linalg.inv(np.asarray(plant.M(q)))
-        alpha = max(alpha, np.linalg.norm(np.eye(2) - Minv @ np.asarray(model.M(q)), 2))
-        m_inv = max(m_inv, np.linalg.norm(Minv, 2))
-    assert float(b.alpha) == pytest.approx(alpha, rel=1e-6)
-    assert float(b.M_max) == pytest.approx(m_inv, rel=1e-6)
-    # Phi: the bound must dominate every random sample in its box.
-    ts = jnp.linspace(0, 10, 10001)
-    _, v, a = jax.vmap(reference)(ts)
-    vmax = 1.5 * np.abs(np.asarray(v)).max(0)
-    assert float(b.Q_M) == pytest.approx(np.linalg.norm(np.asarray(a), axis=1).max())
-    key_q, key_v = jax.random.split(jax.random.key(0))
-    qs = jax.random.uniform(key_q, (100_000, 2), minval=-np.pi, maxval=np.pi)
-    vs = jax.random.uniform(key_v, (100_000, 2), minval=-1, maxval=1) * vmax
-    errs = jax.vmap(lambda q, v: jnp.linalg.norm(model.n(q, v) - plant.n(q, v)))(qs, vs)
-    assert float(errs.max()) <= float(b.Phi) * (1 + 1e-9)
-    assert float(errs.max()) >= 0.97 * float(b.Phi)
-
-
-def test_rfbl_refuses_alpha_at_least_one(plant, reference, gains):
-    with pytest.raises(ValueError, match="alpha"):
-        aj.RobustBounds(alpha=1.0, M_max=1.0, Phi=1.0, Q_M=1.0)
-    bad = plant.scaled(m1=3.0, m2=3.0, I1=3.0, I2=3.0)  # M_hat = 3 M: alpha = 2
-    with pytest.raises(ValueError, match="alpha"):
-        aj.robust_bounds(plant, bad, reference)
 
 
 @pytest.mark.parametrize(

@@ -6,6 +6,8 @@ import pytest
 
 import arfbl_jax as aj
 
+pytestmark = pytest.mark.usefixtures("strict_promotion")
+
 
 def _random_states(key, n=64):
     kq, kv, ka = jax.random.split(key, 3)
@@ -80,9 +82,9 @@ def test_forward_and_inverse_dynamics_invert_each_other(plant, model):
     for arm in (plant, model):
         tau = jax.vmap(arm.inverse_dynamics)(q, qdot, qdd)
         np.testing.assert_allclose(jax.vmap(arm.forward_dynamics)(q, qdot, tau), qdd, rtol=1e-10, atol=1e-10)
-        # The generic (matrix) path of the base class agrees with the closed forms.
-        generic = jax.vmap(lambda q, v, t: aj.AbstractModel.forward_dynamics(arm, q, v, t))
-        np.testing.assert_allclose(generic(q, qdot, tau), qdd, rtol=1e-10, atol=1e-10)
+        # The closed forms agree with a matrix solve of M qdd = tau - n.
+        M, n = jax.vmap(arm.M)(q), jax.vmap(arm.n)(q, qdot)
+        np.testing.assert_allclose(np.linalg.solve(M, (tau - n)[..., None])[..., 0], qdd, rtol=1e-10, atol=1e-10)
 
 
 def test_energy_conserved_without_torque(plant):

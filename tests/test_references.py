@@ -5,6 +5,8 @@ import pytest
 
 import arfbl_jax as aj
 
+pytestmark = pytest.mark.usefixtures("strict_promotion")
+
 
 def test_derivatives_are_exact():
     ref = aj.SinusoidReference.random(jax.random.key(3))

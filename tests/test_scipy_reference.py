@@ -6,6 +6,8 @@ from scipy_hard_law import HardARFBL
 
 import arfbl_jax as aj
 
+pytestmark = pytest.mark.usefixtures("strict_promotion")
+
 T1 = 1.0
 
 

@@ -3,9 +3,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import assert_tree_allclose
+from helpers import assert_tree_allclose
 
 import arfbl_jax as aj
+
+pytestmark = pytest.mark.usefixtures("strict_promotion")
 
 # Temperature 0.1 is resolved by the 1 ms RK4 step; far sharper and the discrete
 # map chatters, its derivative is then meaningless (see docs/notation.md).

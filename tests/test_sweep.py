@@ -1,5 +1,4 @@
 import math
-import os
 import signal
 import subprocess
 import sys
@@ -12,7 +11,6 @@ import pytest
 
 import arfbl_jax as aj
 from arfbl_jax._cli import main
-from arfbl_jax._sweep import SweepError, resolve_spec
 
 SPEC = """
 [sweep]
@@ -67,6 +65,11 @@ def test_layout_and_pairing(reference_run):
     np.testing.assert_array_equal(ds["k_rho"].values[:4], [500, 500, 2000, 2000])
     assert np.all((ds["eps"].values >= 0.3) & (ds["eps"].values <= 0.7))
     assert np.all(ds["status"].values == 0)
+    # The layout is stored: i = 2 (2 g + r) + v for variant v, grid point g, draw r.
+    i = ds["trajectory"].values
+    np.testing.assert_array_equal(ds["variant"].values, i % 2)
+    np.testing.assert_array_equal(ds["grid_point"].values, (i // 2) % 2)
+    np.testing.assert_array_equal(ds["draw"].values, i // 4)
     # One trajectory against a direct simulation.
     i = 2  # arfbl, grid point 1 (k_rho = 2000), draw 0
     import jax
@@ -81,7 +84,9 @@ def test_layout_and_pairing(reference_run):
 
 
 def test_chunk_size_does_not_change_results(tmp_path, reference_run):
-    text = SPEC.replace("chunk_size = 5", "chunk_size = 7")
+    # Chunks [0, 6), [6, 12) instead of [0, 5), [5, 10), [10, 12); 3 trajectories per
+    # controller per batch in both, so the compiled program is shared.
+    text = SPEC.replace("chunk_size = 5", "chunk_size = 6")
     assert main(["sweep", str(_spec(tmp_path, text)), "--out", str(tmp_path / "store")]) == 0
     other = aj.open_sweep(tmp_path / "store")
     for k, v in _records(reference_run).items():
@@ -143,11 +148,11 @@ def test_failures_are_flagged_not_averaged(tmp_path):
     # A violent controller: k_rho huge with a tiny boundary layer and a bad model
     # diverges for some draws; every such trajectory must carry a non-zero status.
     text = SPEC.replace('controllers = ["arfbl", "fbl"]', 'controllers = ["fbl"]').replace(
-        "perturbation_delta = 0.2", "perturbation_delta = 0.2\ndivergence_threshold = 0.001"
+        "t1 = 0.3", "t1 = 0.3\ndivergence_threshold = 0.001"
     )
     assert main(["sweep", str(_spec(tmp_path, text)), "--out", str(tmp_path / "s")]) == 0
     ds = aj.open_sweep(tmp_path / "s")
-    flagged = ds["status"].values == 3
+    flagged = ds["status"].values == aj.Status.DIVERGED
     assert flagged.any() and np.all(ds["max_e"].values[flagged] > 0.001)
     rows = aj.report(tmp_path / "s", tmp_path / "rep")
     row = next(r for r in rows if r["axis"] == "all")
@@ -166,52 +171,52 @@ def test_failures_are_flagged_not_averaged(tmp_path):
         ("[random]\nk_rho = {normal = [1.0, 2.0]}\n", "random.k_rho"),
         ("[sweep]\ncontrollers = ['pid']\n", "sweep.controllers"),
         ("[base.controller]\neps = -1.0\n", "controller.eps"),
+        # Axis values pass the check of the setting they override.
+        ("[grid]\nkd = [-20.0]\n", "grid.kd: must be > 0"),
+        ("[grid]\nk_rho = [1000.0, -1000.0]\n", "grid.k_rho"),
+        ("[grid]\ndelta = [1.5]\n", "grid.delta: must be in"),
+        ("[grid]\ntemperature = [0.0]\n", "grid.temperature"),
+        ("[random]\nk_rho = {uniform = [-10.0, 10.0]}\n", "random.k_rho: must be > 0"),
+        ("[random]\namplitude = {uniform = [0.1]}\n", "random.amplitude"),
+        ("[base.run]\ndivergence_threshold = -1.0\n", "run.divergence_threshold"),
     ],
 )
 def test_bad_specs(text, match):
     import tomllib
 
-    with pytest.raises(SweepError, match=match):
-        resolve_spec(tomllib.loads(text))
+    with pytest.raises(aj.ConfigError, match=match):
+        aj.SweepSpec.from_dict(tomllib.loads(text))
 
 
 def test_shipped_specs_are_valid():
     sweeps = Path(__file__).parent.parent / "sweeps"
     for name in ("exp1_monte_carlo", "gain_grid", "calibration", "gp_data_sets"):
-        aj.load_spec(sweeps / f"{name}.toml")
-    tune = aj.load_tune_spec(sweeps / "tune_default.toml")
-    # The issue's budget: at most a tenth of the grid's trajectories, in the worst case
-    # (every start runs all its steps; each start's result checked on the hard law).
-    t = tune["tune"]
-    starts = 1 + len(t["starts"])
-    budget = starts * (t["steps"] * t["train_trajectories"] + t["check_trajectories"])
-    grid = math.prod(len(v) for v in tune["grid"].values()) * t["train_trajectories"]
+        aj.SweepSpec.load(sweeps / f"{name}.toml")
+    spec = aj.TuneSpec.load(sweeps / "tune_default.toml")
+    # The budget: at most a tenth of the grid's trajectories, in the worst case (every
+    # start runs all its steps; each start's result checked on the hard law).
+    t = spec.tune
+    starts = 1 + len(spec.starts)
+    budget = starts * (t.steps * t.train_trajectories + t.check_trajectories)
+    grid = math.prod(len(a.values) for a in spec.grid) * t.train_trajectories
     assert budget * 10 <= grid, (budget, grid)
 
 
-def test_sharding_over_two_cpu_devices(tmp_path, reference_run):
-    # Two forced host devices on 2 cores hang now and then in XLA's CPU client (jax
-    # 0.10.2; more often without multi_thread_eigen=false; README).  A hung run is
-    # killed and resumed, as the README tells users to: at most three tries of 12x the
-    # usual 15 s, and the records must still be right.
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2 --xla_cpu_multi_thread_eigen=false"}
-    code = (
-        "import jax, arfbl_jax as aj, sys; assert jax.device_count() == 2;"
-        "aj.run_sweep(aj.load_spec(sys.argv[1]), sys.argv[2], progress=False)"
-    )
-    args = [sys.executable, "-c", code, str(_spec(tmp_path)), str(tmp_path / "store")]
-    for attempt in range(3):
-        try:
-            subprocess.run(args, env=env, check=True, timeout=180)
-            break
-        except subprocess.TimeoutExpired:
-            if attempt == 2:
-                raise
-    ds = aj.open_sweep(tmp_path / "store")
-    # XLA compiles the partitioned program differently: equal to the last bits
-    # (measured: at most 4e-15 relative), not bit for bit (see README).
-    for k, v in _records(reference_run).items():
-        np.testing.assert_allclose(_records(ds)[k], v, rtol=1e-13, atol=1e-300)
+def test_rfbl_in_a_sweep_is_the_single_run(tmp_path):
+    """RFBL's bounds in a sweep come from the experiment's own bounds grid, so a drawn
+    trajectory equals a single run of the same draw."""
+    text = SPEC.replace('["arfbl", "fbl"]', '["rfbl"]').replace("trajectories = 12", "trajectories = 2")
+    text += "[base.bounds]\nq = 31\nq_coarse = 9\nqdot = 3\n"
+    spec = aj.SweepSpec.from_dict(__import__("tomllib").loads(text))
+    aj.run_sweep(spec, tmp_path / "s", progress=False)
+    ds = aj.open_sweep(tmp_path / "s")
+    sampler = spec.sampler()
+    params, ref, model = sampler.draw(1)
+    exp = spec.base
+    bounds = exp.make_bounds(sampler.plant, model, ref)
+    sol = exp.simulate(sampler.plant, exp.make_controller(model, params, kind="rfbl", bounds=bounds), ref, params)
+    assert float(ds["final_rho"][1]) == pytest.approx(float(sol.metrics.final_rho), rel=1e-9)
+    assert float(ds["ss_rms"][1]) == pytest.approx(float(sol.metrics.ss_rms), rel=1e-6)
 
 
 GP_SPEC = """
@@ -236,9 +241,7 @@ n_steps = 40
 def test_gp_data_size_axis(tmp_path):
     """Each draw's GP is fitted to its own data set, shared by the controllers of
     that draw, and equals a GP built by hand from the documented key derivation."""
-    from arfbl_jax._config import build_plant
-
-    spec = aj.load_spec(_spec(tmp_path, GP_SPEC))
+    spec = aj.SweepSpec.load(_spec(tmp_path, GP_SPEC))
     aj.run_sweep(spec, tmp_path / "s", progress=False)
     ds = aj.open_sweep(tmp_path / "s")
     n, nmll = ds["gp_samples"].values, ds["gp_nmll"].values
@@ -248,8 +251,7 @@ def test_gp_data_size_axis(tmp_path):
     np.testing.assert_array_equal(nmll[0::2], nmll[1::2])  # FBL and ARFBL share the fit
     assert len(set(nmll[0::2].tolist())) == 4  # each (draw, size) its own
     # Draw 1, 20 samples, FBL (trajectory 7) rebuilt with the public API.
-    base = spec["base"]
-    plant = build_plant(base)
+    plant = spec.base.make_plant()
     key = jax.random.fold_in(jax.random.key(3), 1)
     ref = aj.SinusoidReference.random(jax.random.split(jax.random.fold_in(key, 1))[0])
     k_data, k_fit = jax.random.split(jax.random.fold_in(key, 2))
@@ -258,7 +260,7 @@ def test_gp_data_size_axis(tmp_path):
     sol = aj.simulate(plant, aj.FBL(aj.GPModel.from_fit(data, fit), aj.Gains.default()), ref, t1=0.3)
     assert float(jnp.sum(fit.nmll)) == pytest.approx(nmll[7], rel=1e-10)
     assert float(sol.metrics.ss_rms) == pytest.approx(ds["ss_rms"].values[7], rel=1e-8)
-    gp = aj.gp_claims(ds)
+    gp = aj.claim_rows(ds, "fbl")
     assert gp[0]["pairs"] == 4 and {r["value"] for r in gp if r["axis"] == "model"} == {"gp10", "gp20"}
     # Resumed with another chunk size, chunk [3, 7) starts inside draw 0 and reaches
     # two draws' 20-sample fits where a batch of its size holds one: the same records,

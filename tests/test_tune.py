@@ -4,10 +4,8 @@ import tomllib
 
 import pytest
 
-from arfbl_jax import _config
+import arfbl_jax as aj
 from arfbl_jax._cli import main
-from arfbl_jax._sweep import SweepError
-from arfbl_jax._tune import resolve_tune_spec
 
 SPEC = """
 [tune]
@@ -51,8 +49,8 @@ def test_tune_improves_and_writes_everything(tmp_path):
     assert min(losses) < losses[0]  # the training loss went down
     # The tuned fragment is a valid piece of a simulate configuration.
     fragment = tomllib.loads((tmp_path / "out" / "tuned.toml").read_text())
-    cfg = _config.resolve(fragment)
-    assert cfg["controller"]["k_rho"] == pytest.approx(ev["parameters"]["tuned"]["k_rho"])
+    exp = aj.Experiment.from_dict(fragment)
+    assert exp.controller.k_rho == pytest.approx(ev["parameters"]["tuned"]["k_rho"])
     assert (tmp_path / "out" / "loss.png").read_bytes()[:4] == b"\x89PNG"
 
 
@@ -67,11 +65,14 @@ def test_tune_improves_and_writes_everything(tmp_path):
         ("[tune]\ntest_trajectories = 1\n[grid]\nk_rho = [1.0]\neps = [1.0]\n", "tune.test_trajectories"),
         ("[tune]\nstarts = [{gain = 1.0}]\n[grid]\nk_rho = [1.0]\neps = [1.0]\n", r"tune.starts\[0\]"),
         ("[tune]\nstarts = [{k_rho = -1.0}]\n[grid]\nk_rho = [1.0]\neps = [1.0]\n", r"tune.starts\[0\].k_rho"),
+        ("[tune]\neffort_weight = -1.0\n[grid]\nk_rho = [1.0]\neps = [1.0]\n", "tune.effort_weight"),
+        ("[tune]\nlearning_rate = inf\n[grid]\nk_rho = [1.0]\neps = [1.0]\n", "tune.learning_rate"),
+        ("[grid]\nk_rho = [1.0]\neps = [-1.0]\n", "grid.eps"),
     ],
 )
 def test_bad_tune_specs(text, match):
-    with pytest.raises(SweepError, match=match):
-        resolve_tune_spec(tomllib.loads(text))
+    with pytest.raises(aj.ConfigError, match=match):
+        aj.TuneSpec.from_dict(tomllib.loads(text))
 
 
 @pytest.mark.slow
@@ -82,14 +83,15 @@ def test_tuning_gradient_matches_central_differences():
     import jax.numpy as jnp
     import numpy as np
 
-    from arfbl_jax._tune import _draws, make_cost
+    from arfbl_jax._tune import BatchCost, _costs_and_gradients
 
-    spec = resolve_tune_spec(tomllib.loads(SPEC.replace("t1 = 0.5", "t1 = 1.0")))
-    plant, refs, models = _draws(spec, 0, 3)
-    cost = make_cost(spec, plant, refs, models, law="smooth")
-    loss = jax.jit(lambda x: cost({"k_rho": jnp.exp(x[0]), "eps": jnp.exp(x[1])})[0])
+    spec = aj.TuneSpec.from_dict(tomllib.loads(SPEC.replace("t1 = 0.5", "t1 = 1.0")))
+    cost = BatchCost.make(spec, 0, 3, "smooth")
+    loss = jax.jit(lambda x: jnp.mean(cost({"k_rho": jnp.exp(x[0]), "eps": jnp.exp(x[1])})[0]))
     x = jnp.log(jnp.array([2000.0, 0.3]))
-    grad = np.asarray(jax.jit(jax.jacfwd(loss))(x))
+    costs, per_draw = _costs_and_gradients(cost, ("k_rho", "eps"), x, "forward")  # what tune() steps on
+    grad = np.asarray(per_draw).mean(0)
+    assert float(jnp.mean(costs)) == pytest.approx(float(loss(x)), rel=1e-12)
     h = 1e-4
     fd = np.array([(loss(x.at[i].add(h)) - loss(x.at[i].add(-h))) / (2 * h) for i in range(2)])
     assert np.all(np.abs(grad) > 0)
@@ -126,7 +128,7 @@ def test_descent_takes_steps_with_many_screened_draws_only_if_the_loss_fell(clif
     import jax.numpy as jnp
     import numpy as np
 
-    from arfbl_jax._tune import _descend
+    from arfbl_jax._tune import TuneSettings, _descend
 
     def grad_fn(x):
         u = float(x[0])
@@ -136,7 +138,7 @@ def test_descent_takes_steps_with_many_screened_draws_only_if_the_loss_fell(clif
             grads[:3] = 1e6
         return costs, grads
 
-    t = {"learning_rate": 0.2, "steps": 40, "patience": 40, "max_log_gradient": 10.0, "max_screened_fraction": 0.125}
+    t = TuneSettings(learning_rate=0.2, steps=40, patience=40, max_log_gradient=10.0)
     log, best_x, _ = _descend(t, ["eps"], grad_fn, jnp.zeros(1), 0, False)
     past = [r for r in log if np.log(r["eps"]) > 0.5]
     assert past and all(r["screened"] == 3 for r in past)  # it did step past 0.5

@@ -8,7 +8,6 @@ import pytest
 import xarray as xr
 
 import arfbl_jax as aj
-from arfbl_jax import _config
 from arfbl_jax._cli import main
 
 GOOD = """
@@ -52,31 +51,28 @@ def test_simulate_writes_netcdf(tmp_path, plant, gains):
     np.testing.assert_allclose(ds["q"].values, sol.obs.q, rtol=1e-12)
     assert ds.attrs["metric_ss_rms"] == pytest.approx(float(sol.metrics.ss_rms), rel=1e-12)
     # The stored configuration is complete and loads back to itself.
-    again = _config.resolve(__import__("tomllib").loads(ds.attrs["config"]))
-    assert again == _config.load(tmp_path / "run.toml")
+    again = aj.Experiment.from_dict(__import__("tomllib").loads(ds.attrs["config"]))
+    assert again == aj.Experiment.load(tmp_path / "run.toml")
 
 
-@pytest.mark.parametrize(
-    "text, key",
-    [
-        ("[run]\ncontroler = 'fbl'\n", "run.controler"),
-        ("[gainz]\nkp = 1.0\n", "gainz"),
-        ("[controller]\nk_rho = 'big'\n", "controller.k_rho"),
-        ("[controller]\neps = -0.5\n", "controller.eps"),
-        ("[run]\ncontroller = 'pid'\n", "run.controller"),
-        ("[integrator]\nadaptive = 1\n", "integrator.adaptive"),
-        ("[run]\ne0 = [0.1, 0.2, 0.3]\n", "run.e0"),
-        ("[reference]\nomega = [[1.0, 2.0]]\n", "reference.omega"),
-        ("[integrator]\nsave_dt = 0.0015\n", "save_dt"),
-        ("[model]\ndelta = 1.5\n", "model.delta"),
-    ],
-)
-def test_bad_config_names_key_and_writes_nothing(tmp_path, capsys, text, key):
+def test_bad_config_is_one_line_and_writes_nothing(tmp_path, capsys):
     out = tmp_path / "run.nc"
-    assert main(["simulate", str(_write(tmp_path, text)), "--out", str(out)]) == 2
+    assert main(["simulate", str(_write(tmp_path, "[controller]\neps = -0.5\n")), "--out", str(out)]) == 2
     err = capsys.readouterr().err
-    assert key in err and err.count("\n") == 1
+    assert "controller.eps" in err and err.count("\n") == 1
     assert not out.exists() and list(tmp_path.iterdir()) == [tmp_path / "run.toml"]
+
+
+def test_failed_run_is_written_with_its_status(tmp_path, capsys):
+    out = tmp_path / "run.nc"
+    text = (
+        GOOD.replace("[controller]", "[model]\nkind = 'scaled'\nm1_factor = 0.3\n[controller]") + "[gains]\nkp = 1.0\n"
+    )
+    text = text.replace("t1 = 0.5", "t1 = 0.5\ndivergence_threshold = 0.001")
+    assert main(["simulate", str(_write(tmp_path, text)), "--out", str(out)]) == 3
+    assert "diverged" in capsys.readouterr().out
+    ds = xr.open_dataset(out)
+    assert ds.attrs["metric_status"] == int(aj.Status.DIVERGED) and "diverged" in ds.attrs["status_message"]
 
 
 def test_rfbl_refusal_at_the_command_line(tmp_path, capsys):
@@ -117,13 +113,6 @@ def test_reproduce_writes_claims(tmp_path):
     for png in ("fig2_arfbl_vs_rfbl.png", "fig3_rho.png"):
         assert (tmp_path / png).read_bytes()[:4] == b"\x89PNG"
     assert "| 1 |" in (tmp_path / "claims.md").read_text()
-
-
-def test_example_config_documents_the_defaults():
-    from pathlib import Path
-
-    example = Path(__file__).parent.parent / "sweeps" / "example_run.toml"
-    assert _config.load(example) == _config.resolve({})
 
 
 def test_gp_model_from_config(tmp_path, capsys, plant):

@@ -1,0 +1,425 @@
+"""The typed experiment: one frozen object describes one run completely, and builds
+everything :func:`arfbl_jax.simulate` needs from it.
+
+Sweeps (:class:`arfbl_jax.SweepSpec`) and tuning (:class:`arfbl_jax.TuneSpec`) hold an
+``Experiment`` as their base and vary its :class:`Params`; they build controllers with
+the same :meth:`Experiment.make_controller` and run them with the same
+:meth:`Experiment.simulate`.
+"""
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._bounds import BoundsGrid, RobustBounds, robust_bounds
+from ._controllers import ARFBL, FBL, RFBL, AbstractController, Gains, Switching
+from ._dynamics import FACTOR_NAMES, AbstractModel, RRArm, nominal_model, random_perturbation
+from ._gp import MIN_SAMPLES, GPData, GPFit, GPModel, fit_gp, identification_data
+from ._references import SinusoidReference
+from ._schema import NONNEGATIVE, POSITIVE, ConfigError, Section, at_least, from_dict, read_toml, setting, to_toml
+from ._simulate import RK4, Integrator, Solution, simulate
+
+SOLVERS = {"rk4": RK4, "tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "dopri8": diffrax.Dopri8, "heun": diffrax.Heun}
+Controller = Literal["fbl", "rfbl", "arfbl"]
+
+
+@dataclass(frozen=True)
+class RunSettings(Section):
+    name = "run"
+    controller: Controller = setting("arfbl", "controller of `arfbl-jax simulate`")
+    t1: float = setting(10.0, "horizon T [s]", **POSITIVE)
+    e0: float | tuple[float, ...] = setting(0.0, "initial error q(0) - q^d(0) [rad]: a number, or one per joint")
+    divergence_threshold: float = setting(
+        math.pi,
+        "a run with max ||e|| above it [rad] has status diverged (`inf`: never)",
+        **POSITIVE,
+        infinite=True,
+    )
+
+
+def _arm_field(name, doc):
+    return setting(getattr(RRArm, name), doc, **POSITIVE)
+
+
+@dataclass(frozen=True)
+class PlantSettings(Section):
+    """The true arm; the defaults are the paper's Table I."""
+
+    name = "plant"
+    m1: float = _arm_field("m1", "mass of link 1 [kg]")
+    m2: float = _arm_field("m2", "mass of link 2 [kg]")
+    l1: float = _arm_field("l1", "length of link 1 [m]")
+    l2: float = _arm_field("l2", "length of link 2 [m]")
+    lc1: float = _arm_field("lc1", "joint 1 to the centre of mass of link 1 [m]")
+    lc2: float = _arm_field("lc2", "joint 2 to the centre of mass of link 2 [m]")
+    I1: float = _arm_field("I1", "inertia of link 1 about its centre of mass [kg m^2]")
+    I2: float = _arm_field("I2", "inertia of link 2 about its centre of mass [kg m^2]")
+    gravity: float = setting(9.8, "gravity [m/s^2], along -y", **NONNEGATIVE)
+
+
+def _factor_field(name):
+    return setting(1.0, f"`scaled`: the plant's {name} times this", **POSITIVE)
+
+
+@dataclass(frozen=True)
+class ModelSettings(Section):
+    name = "model"
+    kind: Literal["exact", "nominal", "scaled", "random", "gp"] = setting(
+        "nominal",
+        "the controller's model: the plant itself; `nominal` (masses and inertias x mass_factor, "
+        "lengths x length_factor); `scaled` (each parameter x its factor); `random` (each parameter "
+        "x U[1 - delta, 1 + delta], key `seed`); `gp` (a GP fitted to identification data, `[gp]`)",
+    )
+    mass_factor: float = setting(1.1, "`nominal`: masses and inertias x this", **POSITIVE)
+    length_factor: float = setting(0.95, "`nominal`: lengths and centre-of-mass distances x this", **POSITIVE)
+    seed: int = setting(0, "`random`: the perturbation's key", **NONNEGATIVE)
+    delta: float = setting(0.2, "`random`: half-width of the factors", check=lambda v: 0 <= v < 1, allowed="in [0, 1)")
+    m1_factor: float = _factor_field("m1")
+    m2_factor: float = _factor_field("m2")
+    l1_factor: float = _factor_field("l1")
+    l2_factor: float = _factor_field("l2")
+    lc1_factor: float = _factor_field("lc1")
+    lc2_factor: float = _factor_field("lc2")
+    I1_factor: float = _factor_field("I1")
+    I2_factor: float = _factor_field("I2")
+
+
+@dataclass(frozen=True)
+class GPSettings(Section):
+    """The GP model (`model.kind = "gp"`): data, then a fit with restarts."""
+
+    name = "gp"
+    data_seed: int = setting(0, "key of the generated identification trajectory", **NONNEGATIVE)
+    data_file: str | None = setting(
+        None, "`.npz` (arrays X, y) or `.csv` (q1, q2, qd1, qd2, qdd1, qdd2, tau1, tau2) instead"
+    )
+    n_samples: int = setting(50, "samples of the identification trajectory", **at_least(MIN_SAMPLES))
+    rate: float = setting(1.0, "sampling rate of the identification trajectory [Hz]", **POSITIVE)
+    noise_std: float = setting(0.0, "std of Gaussian noise on the measured torques [N m]", **NONNEGATIVE)
+    fit_seed: int = setting(0, "key of the restarts' initial hyperparameters", **NONNEGATIVE)
+    n_restarts: int = setting(8, "adam runs from random initial hyperparameters; the best is kept", **at_least(1))
+    n_steps: int = setting(300, "adam steps per restart", **at_least(1))
+    learning_rate: float = setting(0.05, "adam's learning rate", **POSITIVE)
+
+
+@dataclass(frozen=True)
+class ReferenceSettings(Section):
+    """The reference of eq. 19, `q^d_i = A sum_k sin(omega_ik t)`."""
+
+    name = "reference"
+    seed: int = setting(0, "key of the random frequencies", **NONNEGATIVE)
+    omega: tuple[tuple[float, ...], ...] | None = setting(
+        None, "the frequencies instead, one list per joint [rad/s]", **POSITIVE
+    )
+    amplitude: float = setting(0.25, "A [rad]", **NONNEGATIVE)
+    n_terms: int = setting(3, "K, sinusoids per joint", **at_least(1))
+    omega_min: float = setting(math.pi, "frequencies drawn from U[omega_min, omega_max] [rad/s]", **POSITIVE)
+    omega_max: float = setting(3 * math.pi, "see omega_min", **POSITIVE)
+
+
+@dataclass(frozen=True)
+class GainsSettings(Section):
+    name = "gains"
+    kp: float = setting(100.0, "K_P = kp I", **POSITIVE)
+    kd: float | None = setting(None, "K_D = kd I; not given: 2 sqrt(kp) (critical damping)", **POSITIVE)
+    p: float = setting(1000.0, "Lyapunov weight: Q solves H^T Q + Q H = -p I", **POSITIVE)
+
+
+@dataclass(frozen=True)
+class ControllerSettings(Section):
+    name = "controller"
+    k_rho: float = setting(1000.0, "ARFBL: growth rate of rho (eqs. 15, 18)", **POSITIVE)
+    eps: float = setting(0.5, "boundary-layer width of w (eq. 12)", **POSITIVE)
+    eps1: float = setting(0.0, "ARFBL: eq. 18's margin on V_dot (0 is eq. 15)", **NONNEGATIVE)
+    margin: float = setting(1e-3, "RFBL: rho of eq. 11 times (1 + margin)", **NONNEGATIVE)
+    velocity_factor: float = setting(1.5, "RFBL: Phi's box |qdot_i| <= this x max_t |qdot^d_i|", **POSITIVE)
+
+
+@dataclass(frozen=True)
+class SwitchingSettings(Section):
+    name = "switching"
+    law: Literal["hard", "smooth"] = setting("hard", "the paper's discontinuous law, or its smoothed version")
+    temperature: float = setting(0.1, "smoothing width relative to the compared quantity's scale", **POSITIVE)
+    vdot_scale: float = setting(1.0, "scale of V_dot for its switch's width", **POSITIVE)
+    kernel: Literal["sigmoid", "smoothstep"] = setting("sigmoid", "shape of the smoothed indicators")
+
+
+@dataclass(frozen=True)
+class IntegratorSettings(Section):
+    name = "integrator"
+    dt: float = setting(1e-3, "step [s] (the initial step when adaptive)", **POSITIVE)
+    save_dt: float = setting(1e-2, "time-series output step [s], a multiple of the 1 ms sample step", **POSITIVE)
+    adaptive: bool = setting(False, "adaptive steps (PID control) instead of fixed ones")
+    solver: Literal["rk4", "tsit5", "dopri5", "dopri8", "heun"] = setting("rk4", "Runge-Kutta method")
+    rtol: float = setting(1e-8, "adaptive: relative tolerance", **POSITIVE)
+    atol: float = setting(1e-10, "adaptive: absolute tolerance", **POSITIVE)
+    max_steps: int = setting(1_000_000, "adaptive: step limit (beyond it: status solver failure)", **POSITIVE)
+
+
+@dataclass(frozen=True)
+class BoundsSettings(Section):
+    """RFBL's a-priori bounds: the resolution of their search (`arfbl_jax.BoundsGrid`)."""
+
+    name = "bounds"
+    q: int = setting(181, "grid points per angle for alpha and M_max", **at_least(2))
+    q_coarse: int = setting(73, "grid points per angle for Phi", **at_least(2))
+    qdot: int = setting(21, "grid points per velocity for Phi", **at_least(2))
+    refine_steps: int = setting(200, "steps of the local search from each grid maximum", **at_least(2))
+
+
+def _as_float(x):
+    return None if x is None else jnp.asarray(x, dtype=float)
+
+
+class Params(eqx.Module):
+    """The values a sweep or a tuner varies between trajectories: traced arrays, so
+    changing them never recompiles.  ``kd = None`` means ``2 sqrt(kp)``; ``amplitude``
+    and ``delta`` act on a sweep's draws (reference amplitude, model perturbation)."""
+
+    k_rho: Float[Array, ""] = eqx.field(converter=_as_float)
+    eps: Float[Array, ""] = eqx.field(converter=_as_float)
+    eps1: Float[Array, ""] = eqx.field(converter=_as_float)
+    kp: Float[Array, ""] = eqx.field(converter=_as_float)
+    kd: Float[Array, ""] | None = eqx.field(converter=_as_float)
+    p: Float[Array, ""] = eqx.field(converter=_as_float)
+    temperature: Float[Array, ""] = eqx.field(converter=_as_float)
+    e0: Float[Array, "*joint"] = eqx.field(converter=_as_float)
+    amplitude: Float[Array, ""] = eqx.field(converter=_as_float)
+    delta: Float[Array, ""] = eqx.field(converter=_as_float)
+
+
+PARAMS = tuple(f.name for f in dataclasses.fields(Params))
+# The setting each of Params' fields defaults to: an axis value passes that setting's check.
+PARAM_SETTINGS = {
+    "k_rho": ("controller", "k_rho"),
+    "eps": ("controller", "eps"),
+    "eps1": ("controller", "eps1"),
+    "kp": ("gains", "kp"),
+    "kd": ("gains", "kd"),
+    "p": ("gains", "p"),
+    "temperature": ("switching", "temperature"),
+    "e0": ("run", "e0"),
+    "amplitude": ("reference", "amplitude"),
+    "delta": ("model", "delta"),
+}
+
+
+@dataclass(frozen=True)
+class Experiment(Section):
+    """One run: plant, model, reference, gains, controller, switching law, integrator
+    and RFBL's bounds search.  Read from TOML with :meth:`load` / :meth:`from_dict`;
+    every value is checked at construction."""
+
+    name = "experiment"
+    run: RunSettings = field(default_factory=RunSettings)
+    plant: PlantSettings = field(default_factory=PlantSettings)
+    model: ModelSettings = field(default_factory=ModelSettings)
+    gp: GPSettings = field(default_factory=GPSettings)
+    reference: ReferenceSettings = field(default_factory=ReferenceSettings)
+    gains: GainsSettings = field(default_factory=GainsSettings)
+    controller: ControllerSettings = field(default_factory=ControllerSettings)
+    switching: SwitchingSettings = field(default_factory=SwitchingSettings)
+    integrator: IntegratorSettings = field(default_factory=IntegratorSettings)
+    bounds: BoundsSettings = field(default_factory=BoundsSettings)
+
+    def __post_init__(self):
+        super().__post_init__()
+        ref, run, integ = self.reference, self.run, self.integrator
+        if ref.omega_max < ref.omega_min:
+            raise ConfigError("reference.omega_max: must be >= reference.omega_min")
+        if ref.omega is not None and (len(ref.omega) != 2 or len({len(w) for w in ref.omega}) != 1 or not ref.omega[0]):
+            raise ConfigError(
+                f"reference.omega: expected 2 lists of one length (one per joint), got {[list(w) for w in ref.omega]}"
+            )
+        if isinstance(run.e0, tuple) and len(run.e0) != 2:
+            raise ConfigError(f"run.e0: expected a number or 2 values (one per joint), got {list(run.e0)}")
+        if integ.adaptive and integ.solver == "rk4":
+            raise ConfigError(
+                "integrator.solver: rk4 has no error estimate; use tsit5, dopri5 or dopri8 with adaptive = true"
+            )
+        try:
+            self.make_integrator()
+        except ValueError as err:
+            raise ConfigError(f"integrator: {err}") from None
+        r = run.t1 / integ.save_dt
+        if abs(r - round(r)) > 1e-9 * r:
+            raise ConfigError(f"run.t1 = {run.t1} must be a whole multiple of integrator.save_dt = {integ.save_dt}")
+
+    @classmethod
+    def from_dict(cls, raw: dict) -> "Experiment":
+        return from_dict(cls, raw)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Experiment":
+        """Read a run configuration (TOML)."""
+        return cls.from_dict(read_toml(path))
+
+    def to_toml(self) -> str:
+        return to_toml(self)
+
+    def check_param(self, name: str, value, where: str) -> None:
+        """Raise ``ConfigError`` (naming ``where``) unless ``value`` is a valid value of
+        the :class:`Params` field ``name``: the check of the setting it stands for."""
+        section, key = PARAM_SETTINGS[name]
+        try:
+            dataclasses.replace(getattr(self, section), **{key: value})
+        except ConfigError as err:
+            raise ConfigError(f"{where}: {str(err).split(': ', 1)[1]}") from None
+
+    # -- what the settings build -------------------------------------------------
+
+    def make_plant(self) -> RRArm:
+        return RRArm(**dataclasses.asdict(self.plant))
+
+    def make_model(self, plant: RRArm) -> AbstractModel:
+        """The controller's model of ``plant`` (``[model]``; ``gp`` fits one)."""
+        m = self.model
+        if m.kind == "exact":
+            return plant
+        if m.kind == "nominal":
+            return nominal_model(plant, mass_factor=m.mass_factor, length_factor=m.length_factor)
+        if m.kind == "scaled":
+            return plant.scaled(**{k: getattr(m, f"{k}_factor") for k in FACTOR_NAMES})
+        if m.kind == "gp":
+            return self.make_gp(plant)[0]
+        return random_perturbation(jax.random.key(m.seed), plant, m.delta)
+
+    def make_gp(self, plant: RRArm) -> tuple[GPModel, GPData, GPFit]:
+        """``[gp]``: data from ``data_file`` or generated from ``data_seed`` (a
+        reference-type trajectory of this experiment's amplitude and ``n_terms``),
+        hyperparameters fitted with restarts from ``fit_seed``."""
+        g, r = self.gp, self.reference
+        if g.data_file is not None:
+            try:
+                data = GPData.load(g.data_file)
+            except ValueError as err:
+                raise ConfigError(f"gp.data_file: {err}") from None
+        else:
+            data = identification_data(
+                jax.random.key(g.data_seed),
+                plant,
+                n_samples=g.n_samples,
+                rate=g.rate,
+                amplitude=r.amplitude,
+                n_terms=r.n_terms,
+                noise_std=g.noise_std,
+            )
+        fit = _fit_gp(data, jax.random.key(g.fit_seed), g.n_restarts, g.n_steps, g.learning_rate)
+        return GPModel.from_fit(data, fit), data, fit
+
+    def make_reference(self) -> SinusoidReference:
+        r = self.reference
+        if r.omega is not None:
+            return SinusoidReference(jnp.asarray(r.omega, dtype=float), r.amplitude)
+        return SinusoidReference.random(
+            jax.random.key(r.seed),
+            n_terms=r.n_terms,
+            amplitude=r.amplitude,
+            omega_min=r.omega_min,
+            omega_max=r.omega_max,
+        )
+
+    def make_integrator(self) -> Integrator:
+        i = self.integrator
+        return Integrator(
+            dt=i.dt,
+            save_dt=i.save_dt,
+            adaptive=i.adaptive,
+            solver=SOLVERS[i.solver](),
+            rtol=i.rtol,
+            atol=i.atol,
+            max_steps=i.max_steps,
+        )
+
+    def make_params(self, **overrides) -> Params:
+        """The settings' values of :class:`Params`, with ``overrides``."""
+        c, g = self.controller, self.gains
+        values = dict(
+            k_rho=c.k_rho,
+            eps=c.eps,
+            eps1=c.eps1,
+            kp=g.kp,
+            kd=g.kd,
+            p=g.p,
+            temperature=self.switching.temperature,
+            e0=self.run.e0,
+            amplitude=self.reference.amplitude,
+            delta=self.model.delta,
+        )
+        return Params(**{**values, **overrides})
+
+    def make_bounds(self, plant: AbstractModel, model: AbstractModel, reference: SinusoidReference) -> RobustBounds:
+        """RFBL's bounds for this experiment's horizon, velocity box and search grid."""
+        b = self.bounds
+        grid = BoundsGrid(q=b.q, q_coarse=b.q_coarse, qdot=b.qdot, refine_steps=b.refine_steps)
+        return robust_bounds(
+            plant, model, reference, t1=self.run.t1, velocity_factor=self.controller.velocity_factor, grid=grid
+        )
+
+    def make_controller(
+        self,
+        model: AbstractModel,
+        params: Params | None = None,
+        *,
+        kind: Controller | None = None,
+        bounds: RobustBounds | None = None,
+    ) -> AbstractController:
+        """The controller ``kind`` (default ``run.controller``) with ``model`` and the
+        values of ``params`` (default: the settings'); RFBL needs ``bounds``."""
+        p = self.make_params() if params is None else params
+        kind = kind or self.run.controller
+        kd = 2 * jnp.sqrt(p.kp) if p.kd is None else p.kd
+        gains = Gains(jnp.full(2, p.kp), jnp.full(2, kd), p.p)
+        s = self.switching
+        switching = Switching(s.law, p.temperature, s.vdot_scale, s.kernel)
+        if kind == "fbl":
+            return FBL(model, gains)
+        if kind == "rfbl":
+            if bounds is None:
+                raise ValueError("make_controller: RFBL needs its bounds (make_bounds)")
+            return RFBL(model, gains, bounds, eps=p.eps, margin=self.controller.margin, switching=switching)
+        return ARFBL(model, gains, k_rho=p.k_rho, eps=p.eps, eps1=p.eps1, switching=switching)
+
+    def simulate(
+        self,
+        plant: AbstractModel,
+        controller: AbstractController,
+        reference: SinusoidReference,
+        params: Params | None = None,
+        *,
+        throw: bool = True,
+    ) -> Solution:
+        """:func:`arfbl_jax.simulate` with this experiment's ``e0`` (from ``params``),
+        horizon, integrator and divergence threshold."""
+        p = self.make_params() if params is None else params
+        return simulate(
+            plant,
+            controller,
+            reference,
+            e0=p.e0,
+            t1=self.run.t1,
+            integrator=self.make_integrator(),
+            divergence_threshold=self.run.divergence_threshold,
+            throw=throw,
+        )
+
+    def build(self) -> tuple[RRArm, AbstractController, SinusoidReference]:
+        """The plant, controller (``run.controller``) and reference of this run."""
+        plant = self.make_plant()
+        model = self.make_model(plant)
+        reference = self.make_reference()
+        bounds = self.make_bounds(plant, model, reference) if self.run.controller == "rfbl" else None
+        return plant, self.make_controller(model, bounds=bounds), reference
+
+
+@eqx.filter_jit
+def _fit_gp(data, key, n_restarts, n_steps, learning_rate):
+    return fit_gp(data, key=key, n_restarts=n_restarts, n_steps=n_steps, learning_rate=learning_rate)

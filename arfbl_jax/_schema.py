@@ -1,0 +1,227 @@
+"""Typed settings: frozen dataclasses whose fields carry their default, allowed range
+and documentation.  TOML is read once into them (:func:`from_dict`); after that no
+code touches a dict.  The same fields generate ``docs/config.md``
+(:func:`config_markdown`).
+"""
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from typing import Any, ClassVar, Literal
+
+
+class ConfigError(ValueError):
+    """A setting is missing, unknown, of the wrong type or out of range."""
+
+
+def setting(default, doc: str, *, check=None, allowed: str = "", infinite: bool = False):
+    """A field of a settings section: its default, what it means, and the predicate
+    ``check`` its value must pass (described by ``allowed``)."""
+    return dataclasses.field(
+        default=default, metadata={"doc": doc, "check": check, "allowed": allowed, "infinite": infinite}
+    )
+
+
+POSITIVE = {"check": lambda v: v > 0, "allowed": "> 0"}
+NONNEGATIVE = {"check": lambda v: v >= 0, "allowed": ">= 0"}
+
+
+def at_least(n):
+    return {"check": lambda v: v >= n, "allowed": f">= {n}"}
+
+
+class Section:
+    """Base of a frozen settings section: converts and range-checks every field at
+    construction, naming the key (``section.key``) in the error."""
+
+    name: ClassVar[str]
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            key = f"{self.name}.{f.name}"
+            value = getattr(self, f.name)
+            if dataclasses.is_dataclass(f.type):
+                if not isinstance(value, f.type):
+                    raise ConfigError(f"{key}: expected {f.type.__name__}, got {type(value).__name__}")
+                continue
+            value = convert(key, value, f.type)
+            object.__setattr__(self, f.name, value)
+            if value is None or "check" not in f.metadata:
+                continue
+            for v in _leaves(value):
+                if isinstance(v, float) and not math.isfinite(v) and not (f.metadata["infinite"] and v == math.inf):
+                    raise ConfigError(f"{key}: must be finite, got {value!r}")
+            check = f.metadata["check"]
+            if check is not None and not all(check(v) for v in _leaves(value)):
+                raise ConfigError(f"{key}: must be {f.metadata['allowed']}, got {value!r}")
+
+
+def _leaves(value):
+    if isinstance(value, tuple):
+        for v in value:
+            yield from _leaves(v)
+    else:
+        yield value
+
+
+def convert(key: str, value, tp):
+    """``value`` (as TOML or Python gives it) as type ``tp``; ``ConfigError`` if it is not one."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        for a in args:
+            if a is not type(None):
+                try:
+                    return convert(key, value, a)
+                except ConfigError:
+                    pass
+        raise ConfigError(f"{key}: expected {describe(tp)}, got {value!r}")
+    if origin is Literal:
+        if value not in args:
+            raise ConfigError(f"{key}: must be one of {', '.join(map(str, args))}, got {value!r}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{key}: expected {describe(tp)}, got {value!r}")
+        return tuple(convert(f"{key}[{i}]", v, args[0]) for i, v in enumerate(value))
+    if tp is float and isinstance(value, int | float) and not isinstance(value, bool):
+        return float(value)
+    if tp in (int, str, bool) and isinstance(value, tp) and (tp is bool or not isinstance(value, bool)):
+        return value
+    raise ConfigError(f"{key}: expected {describe(tp)}, got {value!r}")
+
+
+def describe(tp) -> str:
+    """A type as the documentation names it."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(describe(a) for a in args if a is not type(None))
+    if origin is Literal:
+        return " \\| ".join(f'"{a}"' for a in args)
+    if origin is tuple:
+        return f"list of ({describe(args[0])})"
+    return {float: "number", int: "integer", str: "string", bool: "true/false"}[tp]
+
+
+def from_dict(cls, raw, where: str = ""):
+    """An instance of the settings class ``cls`` from a (TOML) table: unknown keys
+    refused, nested sections read recursively, every value converted and checked."""
+    label = where or cls.__name__
+    if not isinstance(raw, dict):
+        raise ConfigError(f"[{label}] must be a table")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for key in raw:
+        if key not in fields:
+            kind = "section" if all(dataclasses.is_dataclass(f.type) for f in fields.values()) else "key"
+            raise ConfigError(f"unknown {kind} {_join(where, key)}; allowed: {', '.join(fields)}")
+    values = {}
+    for key, value in raw.items():
+        tp = fields[key].type
+        values[key] = from_dict(tp, value, _join(where, key)) if dataclasses.is_dataclass(tp) else value
+    return cls(**values)
+
+
+def _join(where, key):
+    return f"{where}.{key}" if where else key
+
+
+def read_toml(path) -> dict:
+    """A TOML file as a dict; a missing file or bad TOML raises ``ConfigError`` naming it."""
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"file not found: {path}") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path} is a folder, not a TOML file") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: invalid TOML: {err}") from None
+
+
+def to_toml(obj, where: str = "") -> str:
+    """Settings as TOML text that :func:`from_dict` reads back to an equal object
+    (``None`` values are left out)."""
+    lines, tables = [], []
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            tables.append(to_toml(value, _join(where, f.name)))
+        elif value is not None:
+            lines.append(f"{f.name} = {_toml_value(value)}")
+    head = [f"[{where}]", *lines, ""] if lines or not tables else []
+    return "\n".join(head) + "".join(tables)
+
+
+def _toml_value(v):
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    if isinstance(v, float) and math.isinf(v):
+        return "inf" if v > 0 else "-inf"
+    return repr(v)
+
+
+def section_markdown(cls, where: str) -> list[str]:
+    """The documentation table of one settings section, from its fields."""
+    lines = [f"### `[{where}]`", "", "| key | type | default | allowed | meaning |", "|---|---|---|---|---|"]
+    for f in dataclasses.fields(cls):
+        default = "(none)" if f.default is None else _toml_value(f.default)
+        allowed = f.metadata.get("allowed", "")
+        lines.append(f"| `{f.name}` | {describe(f.type)} | `{default}` | {allowed} | {f.metadata['doc']} |")
+    return [*lines, ""]
+
+
+def sections(cls, where: str = "") -> list[tuple[str, Any]]:
+    """``(name, section class)`` of every leaf section of ``cls``, depth first."""
+    out = []
+    for f in dataclasses.fields(cls):
+        if dataclasses.is_dataclass(f.type) and all(
+            dataclasses.is_dataclass(g.type) for g in dataclasses.fields(f.type)
+        ):
+            out += sections(f.type, _join(where, f.name))
+        elif dataclasses.is_dataclass(f.type):
+            out.append((_join(where, f.name), f.type))
+    return out
+
+
+def config_markdown() -> str:
+    """``docs/config.md``: every key of every file the command line reads."""
+    from ._experiment import Experiment
+    from ._sweep import SweepSpec
+    from ._tune import TuneSpec
+
+    parts = [
+        "# Configuration reference",
+        "",
+        "Generated from the settings classes (`python -m arfbl_jax._schema > docs/config.md`;",
+        "a test keeps it current). Every key is optional. An unknown key, a wrong type or a",
+        "value out of range is refused with a message naming the key.",
+        "",
+    ]
+    for title, cls, prefix, intro in (
+        (
+            "`arfbl-jax simulate CONFIG.toml`: one run",
+            Experiment,
+            "",
+            "The sections of a run (`arfbl_jax.Experiment`).",
+        ),
+        ("`arfbl-jax sweep SPEC.toml`", SweepSpec, "", SweepSpec.__doc__.split("\n\n")[0]),
+        ("`arfbl-jax tune SPEC.toml`", TuneSpec, "", TuneSpec.__doc__.split("\n\n")[0]),
+    ):
+        parts += [f"## {title}", "", " ".join(intro.split()), ""]
+        for where, section in sections(cls, prefix):
+            parts += section_markdown(section, where)
+        parts += [line for line in getattr(cls, "schema_notes", "").strip().splitlines()] + [""]
+    return "\n".join(parts).rstrip() + "\n"
+
+
+if __name__ == "__main__":
+    print(config_markdown(), end="")

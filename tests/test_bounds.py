@@ -1,0 +1,68 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import arfbl_jax as aj
+from arfbl_jax._bounds import _search
+
+pytestmark = pytest.mark.usefixtures("strict_promotion")
+
+
+def test_robust_bounds_against_brute_force(plant, model, reference):
+    b = aj.robust_bounds(plant, model, reference)
+    q2 = np.linspace(-np.pi, np.pi, 4001)
+    alpha, m_inv = 0.0, 0.0
+    for x in q2:
+        q = jnp.array([0.0, x])
+        Minv = np.linalg.inv(np.asarray(plant.M(q)))
+        alpha = max(alpha, np.linalg.norm(np.eye(2) - Minv @ np.asarray(model.M(q)), 2))
+        m_inv = max(m_inv, np.linalg.norm(Minv, 2))
+    assert float(b.alpha) == pytest.approx(alpha, rel=1e-6)
+    assert float(b.M_max) == pytest.approx(m_inv, rel=1e-6)
+    # Phi: the bound must dominate every random sample in its box.
+    ts = jnp.linspace(0, 10, 10001)
+    _, v, a = jax.vmap(reference)(ts)
+    vmax = 1.5 * np.abs(np.asarray(v)).max(0)
+    assert float(b.Q_M) == pytest.approx(np.linalg.norm(np.asarray(a), axis=1).max())
+    key_q, key_v = jax.random.split(jax.random.key(0))
+    qs = jax.random.uniform(key_q, (100_000, 2), minval=-np.pi, maxval=np.pi)
+    vs = jax.random.uniform(key_v, (100_000, 2), minval=-1, maxval=1) * vmax
+    errs = jax.vmap(lambda q, v: jnp.linalg.norm(model.n(q, v) - plant.n(q, v)))(qs, vs)
+    assert float(errs.max()) <= float(b.Phi) * (1 + 1e-9)
+    assert float(errs.max()) >= 0.97 * float(b.Phi)
+
+
+def test_rfbl_refuses_alpha_at_least_one(plant, reference, gains):
+    with pytest.raises(ValueError, match="alpha"):
+        aj.RobustBounds(alpha=1.0, M_max=1.0, Phi=1.0, Q_M=1.0)
+    bad = plant.scaled(m1=3.0, m2=3.0, I1=3.0, I2=3.0)  # M_hat = 3 M: alpha = 2
+    with pytest.raises(ValueError, match="alpha"):
+        aj.robust_bounds(plant, bad, reference)
+
+
+def test_the_search_compiles_once(plant, model, reference):
+    grid = aj.BoundsGrid(q=31, q_coarse=9, qdot=3)
+    aj.robust_bounds(plant, model, reference, grid=grid)
+    before = _search._cached._cache_size()
+    other = aj.SinusoidReference.random(jax.random.key(5))
+    aj.robust_bounds(plant, plant.scaled(m1=1.2, I2=0.9), other, grid=grid, velocity_factor=2.0)
+    assert _search._cached._cache_size() == before  # new values, no new program
+
+
+def test_infeasible_bounds_under_jit_give_a_status(plant, reference, gains):
+    bad = plant.scaled(m1=3.0, m2=3.0, I1=3.0, I2=3.0)
+    grid = aj.BoundsGrid(q=31, q_coarse=9, qdot=3)
+
+    def run(model):
+        bounds = aj.robust_bounds(plant, model, reference, t1=0.1, grid=grid)
+        return aj.simulate(plant, aj.RFBL(model, gains, bounds), reference, t1=0.1, throw=False)
+
+    sol = jax.jit(run)(bad)
+    assert int(sol.status) == aj.Status.INFEASIBLE
+    with pytest.raises(Exception, match="alpha >= 1"):
+        jax.jit(
+            lambda m: aj.simulate(
+                plant, aj.RFBL(m, gains, aj.robust_bounds(plant, m, reference, t1=0.1, grid=grid)), reference, t1=0.1
+            )
+        )(bad)

@@ -1,0 +1,81 @@
+import dataclasses
+import tomllib
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import arfbl_jax as aj
+from arfbl_jax._schema import config_markdown
+
+ROOT = Path(__file__).parent.parent
+
+
+@pytest.mark.parametrize(
+    "text, key",
+    [
+        ("[run]\ncontroler = 'fbl'\n", "run.controler"),
+        ("[gainz]\nkp = 1.0\n", "gainz"),
+        ("[controller]\nk_rho = 'big'\n", "controller.k_rho"),
+        ("[controller]\neps = -0.5\n", "controller.eps"),
+        ("[run]\ncontroller = 'pid'\n", "run.controller"),
+        ("[run]\ndivergence_threshold = nan\n", "run.divergence_threshold"),
+        ("[integrator]\nadaptive = 1\n", "integrator.adaptive"),
+        ("[integrator]\nadaptive = true\n", "integrator.solver"),
+        ("[run]\ne0 = [0.1, 0.2, 0.3]\n", "run.e0"),
+        ("[reference]\nomega = [[1.0, 2.0]]\n", "reference.omega"),
+        ("[reference]\nomega = [[1.0, -2.0], [1.0, 2.0]]\n", "reference.omega"),
+        ("[integrator]\nsave_dt = 0.0015\n", "save_dt"),
+        ("[model]\ndelta = 1.5\n", "model.delta"),
+        ("[bounds]\nq = 1\n", "bounds.q"),
+        ("gains = 3\n", "[gains]"),
+    ],
+)
+def test_bad_settings_name_the_key(text, key):
+    with pytest.raises(aj.ConfigError, match=key.replace("[", r"\[").replace("]", r"\]")):
+        aj.Experiment.from_dict(tomllib.loads(text))
+
+
+def test_settings_are_checked_at_construction_too():
+    with pytest.raises(aj.ConfigError, match="gains.kp"):
+        aj.Experiment(gains=dataclasses.replace(aj.Experiment().gains, kp=-1.0))
+    assert aj.Experiment().gains == aj.Experiment.from_dict({"gains": {"kp": 100}}).gains  # 100 -> 100.0
+
+
+def test_toml_round_trip():
+    exp = aj.Experiment.from_dict(
+        tomllib.loads(
+            "[run]\ne0 = [0.01, -0.02]\ndivergence_threshold = inf\n[reference]\nomega = [[3.5, 5.0], [4.0, 6.0]]\n"
+        )
+    )
+    assert aj.Experiment.from_dict(tomllib.loads(exp.to_toml())) == exp
+    assert exp.run.e0 == (0.01, -0.02) and exp.run.divergence_threshold == float("inf")
+
+
+def test_example_config_documents_the_defaults():
+    assert aj.Experiment.load(ROOT / "sweeps" / "example_run.toml") == aj.Experiment()
+
+
+def test_config_reference_is_current():
+    # docs/config.md is generated from the settings classes.
+    assert (ROOT / "docs" / "config.md").read_text() == config_markdown()
+
+
+def test_controller_factory(plant, model):
+    exp = aj.Experiment()
+    ctrl = exp.make_controller(model, exp.make_params(kp=49.0))
+    # kd not given: critical damping, 2 sqrt(kp), also when kp comes from Params.
+    np.testing.assert_allclose(ctrl.gains.kd, [14.0, 14.0])
+    assert isinstance(ctrl, aj.ARFBL) and float(ctrl.k_rho) == 1000.0
+    assert isinstance(exp.make_controller(model, kind="fbl"), aj.FBL)
+    with pytest.raises(ValueError, match="bounds"):
+        exp.make_controller(model, kind="rfbl")
+    fixed_kd = aj.Experiment.from_dict({"gains": {"kd": 30.0}})
+    np.testing.assert_allclose(fixed_kd.make_controller(model, fixed_kd.make_params(kp=49.0)).gains.kd, [30.0, 30.0])
+
+
+def test_params_are_traced_values():
+    p = aj.Experiment().make_params(e0=(0.1, 0.2))
+    assert all(isinstance(x, jnp.ndarray) and x.dtype == jnp.float64 for x in (p.k_rho, p.e0))
+    assert p.kd is None
