@@ -12,7 +12,7 @@ from ._bounds import RobustBounds as RobustBounds
 from ._bounds import robust_bounds as robust_bounds
 from ._claims import CLAIMS as CLAIMS
 from ._claims import Claim as Claim
-from ._claims import decide as decide_claim
+from ._claims import decide_claim as decide_claim
 from ._controllers import ARFBL as ARFBL
 from ._controllers import FBL as FBL
 from ._controllers import RFBL as RFBL

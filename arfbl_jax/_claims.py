@@ -103,7 +103,7 @@ CLAIMS = (
 BY_NUMBER = {c.number: c for c in CLAIMS}
 
 
-def decide(number: int, arfbl: Metrics, partner: Metrics | None, eps, **context) -> dict:
+def decide_claim(number: int, arfbl: Metrics, partner: Metrics | None, eps, **context) -> dict:
     """Claim ``number`` on single runs: ``{"claim", "holds", "evidence"}`` as plain
     Python values (``context``, e.g. seeds, is added to the evidence)."""
     holds, evidence = BY_NUMBER[number].decide(arfbl, partner, eps)

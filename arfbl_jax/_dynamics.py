@@ -68,7 +68,7 @@ FACTOR_NAMES = ("m1", "m2", "l1", "l2", "lc1", "lc2", "I1", "I2")
 
 
 class RRArm(AbstractModel):
-    """RR planar arm in the vertical plane (paper Table I; experiments.md).
+    """RR planar arm in the vertical plane (paper Table I; docs/conventions.md).
 
     ``q1`` is measured from the horizontal, ``q2`` relative to link 1, gravity acts
     along ``-y``; ``I_i`` is about the centre of mass.  Every parameter is an array
@@ -158,7 +158,7 @@ class RRArm(AbstractModel):
 
 
 def nominal_model(arm: RRArm, *, mass_factor: float = 1.1, length_factor: float = 0.95) -> RRArm:
-    """The default perturbed nominal model of experiment 1 (experiments.md): masses and
+    """The default perturbed nominal model of experiment 1 (docs/conventions.md): masses and
     inertias times 1.1, lengths and centre-of-mass distances times 0.95."""
     m, ell = mass_factor, length_factor
     return arm.scaled(m1=m, m2=m, I1=m, I2=m, l1=ell, l2=ell, lc1=ell, lc2=ell)

@@ -82,7 +82,7 @@ def identification_data(
 ) -> GPData:
     """One reference-type trajectory (its own random frequencies) sampled at
     ``t_k = k / rate``, ``k = 0..n_samples-1``; torques from the plant's inverse
-    dynamics, plus optional Gaussian noise (experiments.md, experiment 2)."""
+    dynamics, plus optional Gaussian noise (docs/conventions.md, experiment 2)."""
     k_ref, k_noise = jax.random.split(key)
     ref = SinusoidReference.random(k_ref, n_terms=n_terms, amplitude=amplitude)
     ts = jnp.arange(n_samples, dtype=float) / rate

@@ -12,7 +12,7 @@ import jax
 import numpy as np
 from matplotlib.figure import Figure
 
-from ._claims import BY_NUMBER, EQ18_EPS1, decide
+from ._claims import BY_NUMBER, EQ18_EPS1, decide_claim
 from ._experiment import Experiment
 from ._gp import model_quality
 from ._io import metrics_dict, save_figure, write_text
@@ -72,14 +72,14 @@ def claims_experiment1(exp) -> list[dict]:
     eps = exp["experiment"].controller.eps
     a, r = exp["runs"]["ARFBL"].metrics, exp["runs"]["RFBL"].metrics
     eq18 = exp["runs"]["ARFBL_eps1"].metrics
-    return [decide(1, a, r, eps), decide(2, a, r, eps), decide(7, eq18, None, eps)]
+    return [decide_claim(1, a, r, eps), decide_claim(2, a, r, eps), decide_claim(7, eq18, None, eps)]
 
 
 def claims_experiment2(exp) -> list[dict]:
     g = exp["experiment"].gp
     eps = exp["experiment"].controller.eps
     a, f = exp["runs"]["ARFBL"].metrics, exp["runs"]["FBL"].metrics
-    return [decide(n, a, f, eps, data_seed=g.data_seed, fit_seed=g.fit_seed) for n in (3, 4, 5, 6)]
+    return [decide_claim(n, a, f, eps, data_seed=g.data_seed, fit_seed=g.fit_seed) for n in (3, 4, 5, 6)]
 
 
 def _fmt(v):

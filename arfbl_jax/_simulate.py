@@ -98,7 +98,7 @@ def closed_loop(
 ) -> tuple[State, Observation]:
     """Vector field of the closed loop, and what is observed at ``(t, y)``.
 
-    ``V_dot = 2 xi^T Q xidot`` uses the plant's actual acceleration (experiments.md).
+    ``V_dot = 2 xi^T Q xidot`` uses the plant's actual acceleration (docs/conventions.md).
     """
     q, qdot, rho_state = y
     q_des, qdot_des, qdd_des = reference(t)
@@ -215,7 +215,7 @@ class Integrator(eqx.Module):
     Fixed step (default): the explicit Runge--Kutta tableau of ``solver`` (a diffrax
     ``AbstractERK``; default classical RK4) with step ``dt``.  Adaptive: ``adaptive=True`` uses ``solver`` (default
     ``Tsit5``) under a PID controller with ``rtol``/``atol``.  Metrics are taken on
-    the grid ``sample_dt`` (1 ms, experiments.md); the time series on ``save_dt``.
+    the grid ``sample_dt`` (1 ms); the time series on ``save_dt``.
     The hard switching law stalls adaptive solvers (it is a sliding mode): use a fixed
     step or the smoothed law with them.
     """

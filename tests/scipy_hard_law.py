@@ -1,5 +1,5 @@
 """An independent reference for the paper's hard ARFBL law: NumPy dynamics written
-from experiments.md and SciPy ``solve_ivp`` integrating the closed loop as the switched
+from docs/conventions.md and SciPy ``solve_ivp`` integrating the closed loop as the switched
 system it is (rho frozen / growing / sliding on V_dot = -eps1), with switching times
 found by events.  Nothing here reuses the package's vector field."""
 

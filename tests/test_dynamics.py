@@ -37,7 +37,7 @@ def test_Mdot_minus_2C_skew_symmetric(plant):
 
 
 def test_equations_of_motion_match_lagrangian(plant):
-    """M, C, g of experiments.md against the Euler-Lagrange equations of an
+    """M, C, g of docs/conventions.md against the Euler-Lagrange equations of an
     independently written Lagrangian (centre-of-mass kinematics)."""
     p = plant
 

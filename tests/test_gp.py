@@ -81,7 +81,7 @@ def test_gp_model_in_the_closed_loop_vmaps_and_differentiates(gp, plant, referen
     _, _, m = gp
     # With this model the fast mode of the smoothed law is resolved by the 1 ms step
     # from temperature ~0.3 (at 0.1 central differences of different steps disagree
-    # in sign: the discrete loop chatters); see docs/notation.md.
+    # in sign: the discrete loop chatters); see docs/conventions.md.
     ctrl = aj.ARFBL(m, gains, k_rho=500.0, switching=aj.Switching("smooth", 0.3))
     cost = lambda k: (
         aj.simulate(plant, eqx.tree_at(lambda c: c.k_rho, ctrl, k), reference, t1=0.5, e0=0.05).metrics.ss_rms

@@ -10,7 +10,7 @@ import arfbl_jax as aj
 pytestmark = pytest.mark.usefixtures("strict_promotion")
 
 # Temperature 0.1 is resolved by the 1 ms RK4 step; far sharper and the discrete
-# map chatters, its derivative is then meaningless (see docs/notation.md).
+# map chatters, its derivative is then meaningless (see docs/conventions.md).
 SMOOTH = aj.Switching("smooth", 0.1)
 
 
@@ -23,7 +23,7 @@ def test_fbl_with_exact_model_tracks(plant, reference, gains):
 
 
 def test_metrics_match_definitions(plant, model, reference, gains):
-    """The streamed metrics against the definitions of experiments.md applied to the
+    """The streamed metrics against the definitions of docs/conventions.md applied to the
     full 1 ms record."""
     integ = aj.Integrator(save_dt=1e-3)
     ctrl = aj.ARFBL(model, gains)
