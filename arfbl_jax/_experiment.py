@@ -24,7 +24,18 @@ from ._controllers import ARFBL, FBL, RFBL, AbstractController, Gains, Switching
 from ._dynamics import FACTOR_NAMES, AbstractModel, RRArm, nominal_model, random_perturbation
 from ._gp import MIN_SAMPLES, GPData, GPFit, GPModel, fit_gp, identification_data
 from ._references import SinusoidReference
-from ._schema import NONNEGATIVE, POSITIVE, ConfigError, Section, at_least, from_dict, read_toml, setting, to_toml
+from ._schema import (
+    NONNEGATIVE,
+    POSITIVE,
+    ConfigError,
+    Section,
+    at_least,
+    from_dict,
+    half_open,
+    read_toml,
+    setting,
+    to_toml,
+)
 from ._simulate import RK4, Integrator, Solution, simulate
 
 SOLVERS = {"rk4": RK4, "tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "dopri8": diffrax.Dopri8, "heun": diffrax.Heun}
@@ -81,7 +92,7 @@ class ModelSettings(Section):
     mass_factor: float = setting(1.1, "`nominal`: masses and inertias x this", **POSITIVE)
     length_factor: float = setting(0.95, "`nominal`: lengths and centre-of-mass distances x this", **POSITIVE)
     seed: int = setting(0, "`random`: the perturbation's key", **NONNEGATIVE)
-    delta: float = setting(0.2, "`random`: half-width of the factors", check=lambda v: 0 <= v < 1, allowed="in [0, 1)")
+    delta: float = setting(0.2, "`random`: half-width of the factors", **half_open(0, 1))
     m1_factor: float = _factor_field("m1")
     m2_factor: float = _factor_field("m2")
     l1_factor: float = _factor_field("l1")

@@ -32,6 +32,10 @@ def at_least(n):
     return {"check": lambda v: v >= n, "allowed": f">= {n}"}
 
 
+def half_open(lo, hi):
+    return {"check": lambda v: lo <= v < hi, "allowed": f"in [{lo}, {hi})"}
+
+
 class Section:
     """Base of a frozen settings section: converts and range-checks every field at
     construction, naming the key (``section.key``) in the error."""
@@ -175,20 +179,21 @@ def section_markdown(cls, where: str) -> list[str]:
     for f in dataclasses.fields(cls):
         default = "(none)" if f.default is None else _toml_value(f.default)
         allowed = f.metadata.get("allowed", "")
-        lines.append(f"| `{f.name}` | {describe(f.type)} | `{default}` | {allowed} | {f.metadata['doc']} |")
+        doc = f.metadata["doc"].replace("|", "\\|")
+        lines.append(f"| `{f.name}` | {describe(f.type)} | `{default}` | {allowed} | {doc} |")
     return [*lines, ""]
 
 
-def sections(cls, where: str = "") -> list[tuple[str, Any]]:
-    """``(name, section class)`` of every leaf section of ``cls``, depth first."""
+def sections(cls) -> list[tuple[str, Any]]:
+    """``(name, section class)`` of the sections of ``cls`` that are its own (a nested
+    run is documented once, on its own)."""
     out = []
     for f in dataclasses.fields(cls):
-        if dataclasses.is_dataclass(f.type) and all(
+        nested_run = dataclasses.is_dataclass(f.type) and all(
             dataclasses.is_dataclass(g.type) for g in dataclasses.fields(f.type)
-        ):
-            out += sections(f.type, _join(where, f.name))
-        elif dataclasses.is_dataclass(f.type):
-            out.append((_join(where, f.name), f.type))
+        )
+        if dataclasses.is_dataclass(f.type) and not nested_run:
+            out.append((f.name, f.type))
     return out
 
 
@@ -206,18 +211,14 @@ def config_markdown() -> str:
         "value out of range is refused with a message naming the key.",
         "",
     ]
-    for title, cls, prefix, intro in (
-        (
-            "`arfbl-jax simulate CONFIG.toml`: one run",
-            Experiment,
-            "",
-            "The sections of a run (`arfbl_jax.Experiment`).",
-        ),
-        ("`arfbl-jax sweep SPEC.toml`", SweepSpec, "", SweepSpec.__doc__.split("\n\n")[0]),
-        ("`arfbl-jax tune SPEC.toml`", TuneSpec, "", TuneSpec.__doc__.split("\n\n")[0]),
+    base = "`[base.*]` holds a run's sections (`[base.controller]`, `[base.gains]`, ...), as above."
+    for title, cls, intro in (
+        ("`arfbl-jax simulate CONFIG.toml`: one run", Experiment, "The sections of a run (`arfbl_jax.Experiment`)."),
+        ("`arfbl-jax sweep SPEC.toml`", SweepSpec, SweepSpec.__doc__.split("\n\n")[0] + " " + base),
+        ("`arfbl-jax tune SPEC.toml`", TuneSpec, TuneSpec.__doc__.split("\n\n")[0] + " " + base),
     ):
         parts += [f"## {title}", "", " ".join(intro.split()), ""]
-        for where, section in sections(cls, prefix):
+        for where, section in sections(cls):
             parts += section_markdown(section, where)
         parts += [line for line in getattr(cls, "schema_notes", "").strip().splitlines()] + [""]
     return "\n".join(parts).rstrip() + "\n"

@@ -41,7 +41,7 @@ from ._experiment import PARAMS, Controller, Experiment, Params
 from ._gp import MIN_SAMPLES, GPModel, fit_gp, identification_data
 from ._io import METRICS, atomic_write
 from ._references import SinusoidReference
-from ._schema import NONNEGATIVE, ConfigError, Section, at_least, convert, from_dict, read_toml, setting
+from ._schema import NONNEGATIVE, ConfigError, Section, at_least, convert, from_dict, half_open, read_toml, setting
 
 
 class SweepError(ValueError):
@@ -65,10 +65,7 @@ class SweepSettings(Section):
     )
     random_reference: bool = setting(True, "a random reference per draw (else the base reference for all)")
     perturbation_delta: float = setting(
-        0.0,
-        "per draw, each model parameter x U[1 - delta, 1 + delta] (the `delta` axis)",
-        check=lambda v: 0 <= v < 1,
-        allowed="in [0, 1)",
+        0.0, "per draw, each model parameter x U[1 - delta, 1 + delta] (the `delta` axis)", **half_open(0, 1)
     )
 
 

@@ -26,7 +26,18 @@ from matplotlib.figure import Figure
 
 from ._experiment import Experiment
 from ._io import save_figure, write_text
-from ._schema import NONNEGATIVE, POSITIVE, ConfigError, Section, at_least, convert, from_dict, read_toml, setting
+from ._schema import (
+    NONNEGATIVE,
+    POSITIVE,
+    ConfigError,
+    Section,
+    at_least,
+    convert,
+    from_dict,
+    half_open,
+    read_toml,
+    setting,
+)
 from ._sweep import Axis, SweepSettings, SweepSpec, open_sweep, run_sweep
 
 BOX = {  # name: (lower, upper) of the search box; all positive, optimised in log space
@@ -64,7 +75,7 @@ class TuneSettings(Section):
     effort_weight: float = setting(0.0, "cost weight of mean ||tau||^2", **NONNEGATIVE)
     tv_weight: float = setting(0.0, "cost weight of tau's total variation per second", **NONNEGATIVE)
     perturbation_delta: float = setting(
-        0.2, "each draw's model: parameters x U[1 - delta, 1 + delta]", check=lambda v: 0 <= v < 1, allowed="in [0, 1)"
+        0.2, "each draw's model: parameters x U[1 - delta, 1 + delta]", **half_open(0, 1)
     )
     mode: Literal["forward", "reverse"] = setting("forward", "forward (jacfwd, per-draw gradients) or reverse mode")
     max_log_gradient: float = setting(
@@ -75,8 +86,7 @@ class TuneSettings(Section):
     max_screened_fraction: float = setting(
         0.125,
         "more screened draws than this fraction: the step is undone (unless the loss is the lowest yet)",
-        check=lambda v: 0 <= v < 0.5,
-        allowed="in [0, 0.5)",
+        **half_open(0, 0.5),
     )
 
 
