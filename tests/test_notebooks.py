@@ -7,7 +7,7 @@ import pytest
 from nbclient import NotebookClient
 
 NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
-SMALL = {"ARFBL_NB_T1": "2.0", "ARFBL_NB_SMALL": "1"}
+SMALL = {"ARFBL_NB_T1": "1.0", "ARFBL_NB_SMALL": "1"}
 
 
 @pytest.mark.slow

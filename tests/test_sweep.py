@@ -221,7 +221,7 @@ def test_rfbl_in_a_sweep_is_the_single_run(tmp_path):
 
 GP_SPEC = """
 [sweep]
-trajectories = 8
+trajectories = 12
 chunk_size = 8
 seed = 3
 controllers = ["arfbl", "fbl"]
@@ -246,10 +246,10 @@ def test_gp_data_size_axis(tmp_path):
     ds = aj.open_sweep(tmp_path / "s")
     n, nmll = ds["gp_samples"].values, ds["gp_nmll"].values
     # i = 4 r + 2 m + c: controller c, size m, draw r.
-    np.testing.assert_array_equal(n, [10, 10, 20, 20] * 2)
-    assert list(ds["model"].values.astype(str)) == ["gp"] * 8
+    np.testing.assert_array_equal(n, [10, 10, 20, 20] * 3)
+    assert list(ds["model"].values.astype(str)) == ["gp"] * 12
     np.testing.assert_array_equal(nmll[0::2], nmll[1::2])  # FBL and ARFBL share the fit
-    assert len(set(nmll[0::2].tolist())) == 4  # each (draw, size) its own
+    assert len(set(nmll[0::2].tolist())) == 6  # each (draw, size) its own
     # Draw 1, 20 samples, FBL (trajectory 7) rebuilt with the public API.
     plant = spec.base.make_plant()
     key = jax.random.fold_in(jax.random.key(3), 1)
@@ -261,15 +261,16 @@ def test_gp_data_size_axis(tmp_path):
     assert float(jnp.sum(fit.nmll)) == pytest.approx(nmll[7], rel=1e-10)
     assert float(sol.metrics.ss_rms) == pytest.approx(ds["ss_rms"].values[7], rel=1e-8)
     gp = aj.claim_rows(ds, "fbl")
-    assert gp[0]["pairs"] == 4 and {r["value"] for r in gp if r["axis"] == "model"} == {"gp10", "gp20"}
-    # Resumed with another chunk size, chunk [3, 7) starts inside draw 0 and reaches
-    # two draws' 20-sample fits where a batch of its size holds one: the same records,
-    # up to rounding (GP programs of other batch sizes round differently, and the hard
-    # law's switching amplifies it: 2e-10 relative in TV measured; a wrongly gathered
-    # fit would be another GP, off by far more).
-    aj.run_sweep(spec, tmp_path / "r", trajectories=3, chunk_size=3, progress=False)
-    aj.run_sweep(spec, tmp_path / "r", chunk_size=4, progress=False)
+    assert gp[0]["pairs"] == 6 and {r["value"] for r in gp if r["axis"] == "model"} == {"gp10", "gp20"}
+    # Resumed with another chunk size (batches of 2 per variant, as above), chunk [3, 9)
+    # starts inside draw 0 and reaches three draws' fits where a batch holds two: the
+    # same records, up to rounding (GP programs of other batch sizes round differently,
+    # and the hard law's switching amplifies it: 2e-10 relative in TV measured; a
+    # wrongly gathered fit would be another GP, off by far more).
+    aj.run_sweep(spec, tmp_path / "r", trajectories=3, chunk_size=6, progress=False)
+    aj.run_sweep(spec, tmp_path / "r", chunk_size=6, progress=False)
+    assert sorted(p.name for p in (tmp_path / "r" / "chunks").glob("*.nc"))[1] == "000000003-000000009.nc"
     resumed = aj.open_sweep(tmp_path / "r")
-    np.testing.assert_array_equal(resumed["trajectory"].values, np.arange(8))
+    np.testing.assert_array_equal(resumed["trajectory"].values, np.arange(12))
     for k in ("ss_rms", "gp_nmll", "tv_per_s"):
         np.testing.assert_allclose(resumed[k].values, ds[k].values, rtol=1e-8)

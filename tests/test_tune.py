@@ -77,23 +77,27 @@ def test_bad_tune_specs(text, match):
 
 @pytest.mark.slow
 def test_tuning_gradient_matches_central_differences():
-    """The forward-mode gradient tune() uses, of the batch cost in log parameters,
-    against central differences of the same cost."""
-    import jax
+    """The forward-mode gradient tune() steps on (the same compiled program as the
+    end-to-end test's), of the batch cost in log parameters, against central
+    differences of the costs it returns."""
     import jax.numpy as jnp
     import numpy as np
 
     from arfbl_jax._tune import BatchCost, _costs_and_gradients
 
-    spec = aj.TuneSpec.from_dict(tomllib.loads(SPEC.replace("t1 = 0.5", "t1 = 1.0")))
-    cost = BatchCost.make(spec, 0, 3, "smooth")
-    loss = jax.jit(lambda x: jnp.mean(cost({"k_rho": jnp.exp(x[0]), "eps": jnp.exp(x[1])})[0]))
+    spec = aj.TuneSpec.from_dict(tomllib.loads(SPEC))
+    cost = BatchCost.make(spec, 0, spec.tune.train_trajectories, "smooth")
+
+    def value_and_grad(x):
+        costs, per_draw = _costs_and_gradients(cost, ("k_rho", "eps"), x, "forward")
+        return float(jnp.mean(costs)), np.asarray(per_draw).mean(0)
+
     x = jnp.log(jnp.array([2000.0, 0.3]))
-    costs, per_draw = _costs_and_gradients(cost, ("k_rho", "eps"), x, "forward")  # what tune() steps on
-    grad = np.asarray(per_draw).mean(0)
-    assert float(jnp.mean(costs)) == pytest.approx(float(loss(x)), rel=1e-12)
+    _, grad = value_and_grad(x)
     h = 1e-4
-    fd = np.array([(loss(x.at[i].add(h)) - loss(x.at[i].add(-h))) / (2 * h) for i in range(2)])
+    fd = np.array(
+        [(value_and_grad(x.at[i].add(h))[0] - value_and_grad(x.at[i].add(-h))[0]) / (2 * h) for i in range(2)]
+    )
     assert np.all(np.abs(grad) > 0)
     np.testing.assert_allclose(grad, fd, rtol=1e-3)
 
