@@ -11,13 +11,12 @@ pytestmark = pytest.mark.usefixtures("strict_promotion")
 
 def test_robust_bounds_against_brute_force(plant, model, reference):
     b = aj.robust_bounds(plant, model, reference)
+    # NumPy's inverses and spectral norms on a grid 20x finer than the search's.
     q2 = np.linspace(-np.pi, np.pi, 4001)
-    alpha, m_inv = 0.0, 0.0
-    for x in q2:
-        q = jnp.array([0.0, x])
-        Minv = np.linalg.inv(np.asarray(plant.M(q)))
-        alpha = max(alpha, np.linalg.norm(np.eye(2) - Minv @ np.asarray(model.M(q)), 2))
-        m_inv = max(m_inv, np.linalg.norm(Minv, 2))
+    qs = jnp.stack([jnp.zeros(q2.size), jnp.asarray(q2)], -1)
+    M_inv = np.linalg.inv(np.asarray(jax.vmap(plant.M)(qs)))
+    alpha = np.linalg.norm(np.eye(2) - M_inv @ np.asarray(jax.vmap(model.M)(qs)), 2, axis=(1, 2)).max()
+    m_inv = np.linalg.norm(M_inv, 2, axis=(1, 2)).max()
     assert float(b.alpha) == pytest.approx(alpha, rel=1e-6)
     assert float(b.M_max) == pytest.approx(m_inv, rel=1e-6)
     # Phi: the bound must dominate every random sample in its box.

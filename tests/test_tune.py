@@ -10,7 +10,7 @@ from arfbl_jax._cli import main
 SPEC = """
 [tune]
 train_trajectories = 3
-check_trajectories = 5
+check_trajectories = 4  # as many as test_trajectories: one compiled hard-law batch serves both
 test_trajectories = 4
 steps = 5
 learning_rate = 0.3
@@ -39,9 +39,9 @@ def test_tune_improves_and_writes_everything(tmp_path):
     with open(tmp_path / "out" / "loss.csv") as f:
         losses = [float(row["loss"]) for row in csv.DictReader(f)]
     # Two starts of at most 5 steps on 3 draws, then each start's result with the hard
-    # law on 5 draws (the 3, then 2 more).
+    # law on 4 draws (the 3, then 1 more).
     assert ev["grid_trajectories"] == 4 * 3 and len(losses) <= 2 * 5
-    assert ev["tune_trajectories"] == 3 * len(losses) + 2 * 5
+    assert ev["tune_trajectories"] == 3 * len(losses) + 2 * 4
     starts = ev["starts"]
     assert [s["start"] for s in starts] == [0, 1]
     chosen = min(starts, key=lambda s: s["hard_cost"])
