@@ -297,7 +297,8 @@ def simulate(
     ts = jnp.arange(n_samples // per_save + 1, dtype=float) * integrator.save_dt
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in y1]))
     metrics = acc.finish(n_ss, n_samples + 1, t1, obs.rho[-1])
-    status = jnp.where(finite, status, Status.NONFINITE)
+    # A failed solver's state is often non-finite too: the failure is the better name.
+    status = jnp.where((status == Status.SUCCESS) & ~finite, Status.NONFINITE, status)
     diverged = (status == Status.SUCCESS) & ~(metrics.max_e <= divergence_threshold)
     status = jnp.where(diverged, Status.DIVERGED, status)
     status = jnp.where(controller.feasible(), status, Status.INFEASIBLE)

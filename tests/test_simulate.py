@@ -121,3 +121,14 @@ def test_integrator_rejects_incommensurate_grids():
         aj.Integrator(save_dt=1.5e-3)
     with pytest.raises(ValueError, match="dt"):
         aj.Integrator(dt=-1e-3)
+
+
+def test_status_names_what_went_wrong(plant, model, reference, gains):
+    ctrl = aj.ARFBL(model, gains, switching=SMOOTH)
+    run = jax.jit(lambda threshold: aj.simulate(plant, ctrl, reference, t1=0.05, divergence_threshold=threshold))
+    assert int(run(1.0).status) == aj.Status.SUCCESS
+    with pytest.raises(Exception, match="diverged"):  # the threshold is traced: the same program raises
+        run(1e-12)
+    exhausted = aj.Integrator(adaptive=True, max_steps=4)
+    sol = jax.jit(lambda c: aj.simulate(plant, c, reference, t1=0.05, integrator=exhausted, throw=False))(ctrl)
+    assert int(sol.status) == aj.Status.SOLVER_FAILURE  # not labelled non-finite
