@@ -167,7 +167,8 @@ class SwitchingSettings(Section):
 class IntegratorSettings(Section):
     name = "integrator"
     dt: float = setting(1e-3, "step [s] (the initial step when adaptive)", **POSITIVE)
-    save_dt: float = setting(1e-2, "time-series output step [s], a multiple of the 1 ms sample step", **POSITIVE)
+    sample_dt: float = setting(1e-3, "sample step of the metrics [s], a multiple of dt", **POSITIVE)
+    save_dt: float = setting(1e-2, "time-series output step [s], a multiple of sample_dt", **POSITIVE)
     adaptive: bool = setting(False, "adaptive steps (PID control) instead of fixed ones")
     solver: Literal["rk4", "tsit5", "dopri5", "dopri8", "heun"] = setting("rk4", "Runge-Kutta method")
     rtol: float = setting(1e-8, "adaptive: relative tolerance", **POSITIVE)
@@ -342,6 +343,7 @@ class Experiment(Section):
         i = self.integrator
         return Integrator(
             dt=i.dt,
+            sample_dt=i.sample_dt,
             save_dt=i.save_dt,
             adaptive=i.adaptive,
             solver=SOLVERS[i.solver](),

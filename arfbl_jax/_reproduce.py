@@ -30,8 +30,8 @@ def _replace(exp: Experiment, **sections) -> Experiment:
 
 
 def _run(exp: Experiment, plant, controller, reference):
-    # A 1 ms save grid: the figures show every sample the claims are decided on.
-    exp = _replace(exp, integrator={"save_dt": 1e-3})
+    # Saved on the sample grid: the figures show every sample the claims are decided on.
+    exp = _replace(exp, integrator={"save_dt": exp.integrator.sample_dt})
     return jax.tree.map(np.asarray, _simulate(exp, plant, controller, reference))
 
 

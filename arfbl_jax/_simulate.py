@@ -321,6 +321,9 @@ def _erk_step(tableau, field, t, y, f0, dt):
     return combine(tableau.b_sol, ks)
 
 
+UNROLLED_SUBSTEPS = 4  # fixed steps per sample up to which the steps are unrolled
+
+
 def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
     tableau = (integ.solver or RK4()).tableau
     substeps = _ratio("sample_dt", integ.sample_dt, "dt", integ.dt)
@@ -334,9 +337,16 @@ def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
         t = k.astype(float) * integ.sample_dt
         f0, obs = closed_loop(t, y, *args)
         y = _erk_step(tableau, field, t, y, f0, integ.dt)
-        for j in range(1, substeps):
+
+        def substep(j, y):
             tj = t + j * integ.dt
-            y = _erk_step(tableau, field, tj, y, field(tj, y), integ.dt)
+            return _erk_step(tableau, field, tj, y, field(tj, y), integ.dt)
+
+        if substeps <= UNROLLED_SUBSTEPS:
+            for j in range(1, substeps):
+                y = substep(j, y)
+        else:  # a loop: compile time and memory do not grow with sample_dt / dt
+            y = jax.lax.fori_loop(1, substeps, lambda j, y: substep(j.astype(float), y), y)
         return (k + 1, y, acc.update(obs, k, marks)), obs
 
     # Checkpointed: reverse-mode AD keeps one carry per save block and recomputes the

@@ -79,3 +79,10 @@ def test_params_are_traced_values():
     p = aj.Experiment().make_params(e0=(0.1, 0.2))
     assert all(isinstance(x, jnp.ndarray) and x.dtype == jnp.float64 for x in (p.k_rho, p.e0))
     assert p.kd is None
+
+
+def test_sample_step_from_toml():
+    exp = aj.Experiment.from_dict({"integrator": {"dt": 5e-4, "sample_dt": 2e-3, "save_dt": 2e-2}})
+    assert exp.make_integrator().sample_dt == 2e-3 and exp.make_integrator().dt == 5e-4
+    with pytest.raises(aj.ConfigError, match="sample_dt"):
+        aj.Experiment.from_dict({"integrator": {"dt": 3e-4}})  # 1 ms is no whole number of steps

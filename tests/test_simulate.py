@@ -132,3 +132,21 @@ def test_status_names_what_went_wrong(plant, model, reference, gains):
     exhausted = aj.Integrator(adaptive=True, max_steps=4)
     sol = jax.jit(lambda c: aj.simulate(plant, c, reference, t1=0.05, integrator=exhausted, throw=False))(ctrl)
     assert int(sol.status) == aj.Status.SOLVER_FAILURE  # not labelled non-finite
+
+
+def test_fine_steps_run_in_a_loop(plant, model, reference, gains, monkeypatch):
+    """Beyond a few RK4 steps per sample the steps are a loop: the program does not grow
+    with sample_dt / dt, and it computes what the unrolled steps compute."""
+    ctrl = aj.ARFBL(model, gains, switching=SMOOTH)
+
+    def run(dt):
+        return lambda c: aj.simulate(plant, c, reference, t1=0.05, integrator=aj.Integrator(dt=dt), throw=False)
+
+    def program_size(dt):
+        return len(str(jax.make_jaxpr(run(dt))(ctrl)))
+
+    assert program_size(1e-3 / 100) < 1.01 * program_size(1e-3 / 8)  # a loop
+    unrolled = jax.jit(run(5e-4))(ctrl)  # 2 steps per sample
+    monkeypatch.setattr(aj._simulate, "UNROLLED_SUBSTEPS", 1)
+    looped = jax.jit(run(5e-4))(ctrl)
+    assert_tree_allclose(looped.obs, unrolled.obs)
