@@ -48,6 +48,7 @@ class RunSettings(Section):
     controller: Controller = setting("arfbl", "controller of `arfbl-jax simulate`")
     t1: float = setting(10.0, "horizon T [s]", **POSITIVE)
     e0: float | tuple[float, ...] = setting(0.0, "initial error q(0) - q^d(0) [rad]: a number, or one per joint")
+    rho0: float = setting(0.0, "ARFBL's rho(0) [rad/s^2]", **NONNEGATIVE)
     divergence_threshold: float = setting(
         math.pi,
         "a run with max ||e|| above it [rad] has status diverged (`inf`: never)",
@@ -419,6 +420,7 @@ class Experiment(Section):
             reference,
             e0=p.e0,
             t1=self.run.t1,
+            rho0=self.run.rho0,
             integrator=self.make_integrator(),
             divergence_threshold=self.run.divergence_threshold,
             throw=throw,

@@ -12,7 +12,7 @@ from jaxtyping import Array, Float, Int
 
 from ._controllers import AbstractController
 from ._dynamics import AbstractModel
-from ._misc import dot, materialised, matvec, safe_norm
+from ._misc import check_range, dot, materialised, matvec, safe_norm
 from ._references import SinusoidReference
 
 
@@ -257,11 +257,12 @@ def simulate(
     e0: Float[Array, "*joint"] | float = 0.0,
     t1: float = 10.0,
     integrator: Integrator = Integrator(),
+    rho0: float | Float[Array, ""] = 0.0,
     divergence_threshold: float | Float[Array, ""] = math.inf,
     throw: bool = True,
 ) -> Solution:
     """Simulate the closed loop from ``q(0) = q^d(0) + e0``, ``qdot(0) = qdot^d(0)``,
-    ``rho(0) = 0`` over ``[0, t1]``.
+    ``rho(0) = rho0`` (ARFBL's adaptive state; unused by FBL and RFBL) over ``[0, t1]``.
 
     Pure and jittable; ``jax.vmap`` over plants, controllers, references or ``e0``
     batches it.  ``t1`` and ``integrator`` fix array shapes and are static.
@@ -282,7 +283,8 @@ def simulate(
     marks = (k_ss, math.ceil(0.75 * n_samples - 1e-9))
 
     q_des0, qdot_des0, _ = reference(jnp.asarray(0.0))
-    y0 = (q_des0 + e0, qdot_des0, jnp.zeros(()))
+    check_range("rho0", rho0, lambda v: v >= 0, ">= 0")
+    y0 = (q_des0 + e0, qdot_des0, jnp.asarray(rho0, dtype=float))
     Q = controller.gains.Q()
     args = (plant, controller, reference, Q)
 

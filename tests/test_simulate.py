@@ -150,3 +150,11 @@ def test_fine_steps_run_in_a_loop(plant, model, reference, gains, monkeypatch):
     monkeypatch.setattr(aj._simulate, "UNROLLED_SUBSTEPS", 1)
     looped = jax.jit(run(5e-4))(ctrl)
     assert_tree_allclose(looped.obs, unrolled.obs)
+
+
+def test_initial_rho(plant, model, reference, gains):
+    sol = jax.jit(lambda r0: aj.simulate(plant, aj.ARFBL(model, gains), reference, t1=0.1, rho0=r0))(5.0)
+    rho = np.asarray(sol.obs.rho)
+    assert rho[0] == 5.0 and np.all(np.diff(rho) >= 0)  # eq. 15 never decreases rho
+    with pytest.raises(ValueError, match="rho0"):
+        aj.simulate(plant, aj.ARFBL(model, gains), reference, t1=0.1, rho0=-1.0)
