@@ -278,6 +278,12 @@ class Experiment(Section):
     def to_toml(self) -> str:
         return to_toml(self)
 
+    def replace(self, **sections: dict) -> "Experiment":
+        """This experiment with some keys of some sections replaced:
+        ``exp.replace(run={"t1": 2.0}, switching={"law": "hard"})``."""
+        new = {k: dataclasses.replace(getattr(self, k), **v) for k, v in sections.items()}
+        return dataclasses.replace(self, **new)
+
     def check_param(self, name: str, value, where: str) -> None:
         """Raise ``ConfigError`` (naming ``where``) unless ``value`` is a valid value of
         the :class:`Params` field ``name``: the check of the setting it stands for."""

@@ -2,7 +2,6 @@
 figures like the paper's and the claims (:mod:`arfbl_jax._claims`) decided with
 numbers."""
 
-import dataclasses
 import json
 import time
 from pathlib import Path
@@ -23,22 +22,16 @@ def _simulate(exp: Experiment, plant, controller, reference):
     return exp.simulate(plant, controller, reference, throw=False)
 
 
-def _replace(exp: Experiment, **sections) -> Experiment:
-    """``exp`` with some keys of some sections replaced: ``_replace(exp, run={"t1": 2.0})``."""
-    new = {k: dataclasses.replace(getattr(exp, k), **v) for k, v in sections.items()}
-    return dataclasses.replace(exp, **new)
-
-
 def _run(exp: Experiment, plant, controller, reference):
     # Saved on the sample grid: the figures show every sample the claims are decided on.
-    exp = _replace(exp, integrator={"save_dt": exp.integrator.sample_dt})
+    exp = exp.replace(integrator={"save_dt": exp.integrator.sample_dt})
     return jax.tree.map(np.asarray, _simulate(exp, plant, controller, reference))
 
 
 def experiment1(exp: Experiment | None = None) -> dict:
     """Experiment 1 (perturbed nominal model): ARFBL vs RFBL (and FBL for context),
     and ARFBL with eq. 18 (``eps1 = 0.1``), all on the hard law."""
-    base = _replace(exp or Experiment(), switching={"law": "hard"}, model={"kind": "nominal"})
+    base = (exp or Experiment()).replace(switching={"law": "hard"}, model={"kind": "nominal"})
     runs, bounds = {}, None
     for name, kind, eps1 in (
         ("ARFBL", "arfbl", None),
@@ -46,7 +39,7 @@ def experiment1(exp: Experiment | None = None) -> dict:
         ("FBL", "fbl", None),
         ("ARFBL_eps1", "arfbl", EQ18_EPS1),
     ):
-        e = _replace(base, run={"controller": kind}, controller={} if eps1 is None else {"eps1": eps1})
+        e = base.replace(run={"controller": kind}, controller={} if eps1 is None else {"eps1": eps1})
         plant, controller, reference = e.build()
         bounds = controller.bounds if kind == "rfbl" else bounds
         runs[name] = _run(e, plant, controller, reference)
@@ -56,7 +49,7 @@ def experiment1(exp: Experiment | None = None) -> dict:
 def experiment2(exp: Experiment | None = None) -> dict:
     """Experiment 2 (GP model from 50 samples): FBL vs ARFBL (``k_rho = 500``), hard
     law.  The GP is fitted once and shared by both controllers."""
-    base = _replace(exp or Experiment(), switching={"law": "hard"}, model={"kind": "gp"}, controller={"k_rho": 500.0})
+    base = (exp or Experiment()).replace(switching={"law": "hard"}, model={"kind": "gp"}, controller={"k_rho": 500.0})
     plant = base.make_plant()
     model, data, fit = base.make_gp(plant)
     reference = base.make_reference()

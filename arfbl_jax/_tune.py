@@ -168,9 +168,7 @@ search box: """
 
     def draws(self, seed: int, grid=(), law: str | None = None, trajectories: int = 1) -> SweepSpec:
         """The ARFBL sweep whose draws this tuning trains, checks and tests on."""
-        base = self.base
-        if law is not None:
-            base = dataclasses.replace(base, switching=dataclasses.replace(base.switching, law=law))
+        base = self.base if law is None else self.base.replace(switching={"law": law})
         sweep = SweepSettings(
             trajectories=trajectories,
             chunk_size=min(trajectories, 4096),
@@ -201,7 +199,7 @@ class BatchCost(eqx.Module):
     of ARFBL with given parameter values, on fixed draws, with the switching law
     ``law`` smoothed as ``[tune]`` says; and each draw's status."""
 
-    spec: TuneSpec = eqx.field(static=True)
+    tune: TuneSettings = eqx.field(static=True)
     experiment: Experiment = eqx.field(static=True)
     plant: eqx.Module
     refs: eqx.Module
@@ -212,10 +210,8 @@ class BatchCost(eqx.Module):
         sampler = spec.draws(seed).sampler()
         _, refs, models = jax.vmap(sampler.draw)(jnp.arange(n))
         t = spec.tune
-        switching = dataclasses.replace(
-            spec.base.switching, law=law, temperature=t.temperature, vdot_scale=t.vdot_scale, kernel=t.kernel
-        )
-        return cls(spec, dataclasses.replace(spec.base, switching=switching), sampler.plant, refs, models)
+        switching = {"law": law, "temperature": t.temperature, "vdot_scale": t.vdot_scale, "kernel": t.kernel}
+        return cls(t, spec.base.replace(switching=switching), sampler.plant, refs, models)
 
     def __call__(self, values: dict):
         exp = self.experiment
@@ -224,7 +220,7 @@ class BatchCost(eqx.Module):
             params = exp.make_params(**values)
             sol = exp.simulate(self.plant, exp.make_controller(model, params, kind="arfbl"), ref, params, throw=False)
             m = sol.metrics
-            return trajectory_cost(self.spec.tune, m.mean_e2, m.mean_tau2, m.tv_per_s), sol.status
+            return trajectory_cost(self.tune, m.mean_e2, m.mean_tau2, m.tv_per_s), sol.status
 
         return jax.vmap(one)(self.refs, self.models)
 
@@ -375,8 +371,7 @@ def grid_search(spec: TuneSpec, store, *, progress=False) -> dict:
     Grid trajectory ``i`` is grid point ``i % G`` on training draw ``i // G``, the same
     draws the gradient tuning uses."""
     t = spec.tune
-    sweep = spec.draws(t.seed, spec.grid, law="hard")
-    n = sweep.n_grid * t.train_trajectories
+    n = math.prod(len(a.values) for a in spec.grid) * t.train_trajectories
     sweep = spec.draws(t.seed, spec.grid, law="hard", trajectories=n)
     run_sweep(sweep, store, progress=progress)
     ds = open_sweep(store)
