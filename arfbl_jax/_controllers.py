@@ -3,7 +3,7 @@
 """
 
 import abc
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import equinox as eqx
 import jax
@@ -105,6 +105,17 @@ class Gains(eqx.Module):
         return jnp.max(jnp.sqrt(self.kp**2 + self.kd**2))
 
 
+class Surfaces(NamedTuple):
+    """How the closed loop at ``(t, x)`` responds to the robust term's size rho: the
+    terms that locate the hard law's sliding surfaces (all affine in rho)."""
+
+    vdot_slope: Float[Array, ""]  # dV_dot / d rho
+    z_rate: Float[Array, ""]  # d||z||/dt
+    z_rate_slope: Float[Array, ""]  # d(d||z||/dt) / d rho
+    vdot_rate: Float[Array, ""]  # dV_dot/dt along the flow at fixed rho
+    z_rate_rate: Float[Array, ""]  # d(d||z||/dt)/dt along the flow at fixed rho
+
+
 class AbstractController(eqx.Module):
     """``tau = M_hat(q) (qdd^d + K_P e + K_D edot + w) + n_hat(q, qdot)`` (eq. 14).
 
@@ -125,8 +136,14 @@ class AbstractController(eqx.Module):
         """The robust term added to the auxiliary control (eq. 13)."""
 
     @abc.abstractmethod
-    def rho_dot(self, V_dot, z_norm) -> Float[Array, ""]:
-        """Time derivative of the adaptive state."""
+    def rho_dot(self, rho_state, V_dot, z_norm, surfaces: "Surfaces | None" = None) -> Float[Array, ""]:
+        """Time derivative of the adaptive state; ``surfaces`` is given when
+        :attr:`uses_surfaces` is true (else None)."""
+
+    @property
+    def uses_surfaces(self) -> bool:
+        """Whether :meth:`rho_dot` needs the :class:`Surfaces` terms."""
+        return False
 
     @abc.abstractmethod
     def feasible(self) -> Bool[Array, ""]:
@@ -145,7 +162,7 @@ class FBL(AbstractController):
     def w(self, rho, z, z_norm):
         return jnp.zeros_like(z)
 
-    def rho_dot(self, V_dot, z_norm):
+    def rho_dot(self, rho_state, V_dot, z_norm, surfaces=None):
         return jnp.zeros_like(V_dot)
 
     def feasible(self):
@@ -185,7 +202,7 @@ class RFBL(AbstractController):
     def w(self, rho, z, z_norm):
         return _boundary_layer(self.switching, self.eps, rho, z, z_norm)
 
-    def rho_dot(self, V_dot, z_norm):
+    def rho_dot(self, rho_state, V_dot, z_norm, surfaces=None):
         return jnp.zeros_like(V_dot)
 
     def feasible(self):
@@ -198,6 +215,30 @@ class ARFBL(AbstractController):
         rho_dot = k_rho  if  V_dot >= -eps1  and  ||z|| >= eps,  else 0
 
     which is eq. 18, and eq. 15 when ``eps1 = 0``.
+
+    With the hard law this right-hand side is discontinuous, and its (Filippov)
+    solution slides: rho grows no faster than ``k_rho`` and no more than it must to
+    keep the state out of the growth region ``{||z|| > eps, V_dot > -eps1}``, on the
+    face ``V_dot = -eps1`` or on the face ``||z|| = eps``.  ``sliding`` says how a
+    fixed step treats this:
+
+    - ``"equivalent"`` (default): each face has a residual, affine in rho
+      (:class:`Surfaces`): ``r_V = V_dot + eps1`` and ``r_z = d||z||/dt + (||z|| - eps)
+      / (4 relaxation)`` (a reaching law onto ``||z|| = eps``, critically damped with
+      rho's relaxation).  With slope ``s = dr/d rho < 0``, the rate
+      ``-(dr/dt + r / relaxation) / s`` (``dr/dt`` along the flow at fixed rho)
+      drives the residual to 0 as ``exp(-t / relaxation)``; ``rho_dot = clip(min(rate_V,
+      rate_z), 0, k_rho)``, with ``rate_z = 0`` inside the layer.  Below a face this is
+      ``k_rho``, above it 0, and on it the sliding rate, so rho follows the Filippov
+      solution without the stage quanta of the pointwise law.  A face whose slope is
+      not negative falls back to its indicator.  ``relaxation`` is best at half the
+      step (:class:`arfbl_jax.Experiment`'s default).  It costs one linearisation of
+      the closed loop per evaluation, about twice the pointwise law's time.
+    - ``"pointwise"``: the indicators evaluated at every stage, as a naive
+      implementation (and a sampled-data controller) does; at a 1 ms step rho then grows
+      in quanta of ``k_rho dt / 6`` and overshoots the sliding solution.
+
+    The smoothed law (``switching.law = "smooth"``) ignores ``sliding``.
     """
 
     model: AbstractModel
@@ -206,11 +247,16 @@ class ARFBL(AbstractController):
     eps: Float[Array, ""] = eqx.field(default=0.5, converter=jnp.asarray)
     eps1: Float[Array, ""] = eqx.field(default=0.0, converter=jnp.asarray)
     switching: Switching = Switching()
+    sliding: Literal["equivalent", "pointwise"] = eqx.field(default="equivalent", static=True)
+    relaxation: Float[Array, ""] = eqx.field(default=5e-4, converter=jnp.asarray)
 
     def __check_init__(self):
         check_range("k_rho", self.k_rho, lambda v: v > 0, "> 0")
         check_range("eps", self.eps, lambda v: v > 0, "> 0")
         check_range("eps1", self.eps1, lambda v: v >= 0, ">= 0")
+        check_range("relaxation", self.relaxation, lambda v: v > 0, "> 0")
+        if self.sliding not in ("equivalent", "pointwise"):
+            raise ValueError(f"sliding must be 'equivalent' or 'pointwise', got {self.sliding!r}")
 
     def rho(self, rho_state, xi_norm):
         return rho_state
@@ -221,7 +267,25 @@ class ARFBL(AbstractController):
     def feasible(self):
         return jnp.asarray(True)
 
-    def rho_dot(self, V_dot, z_norm):
+    @property
+    def uses_surfaces(self) -> bool:
+        return self.switching.law == "hard" and self.sliding == "equivalent"
+
+    def rho_dot(self, rho_state, V_dot, z_norm, surfaces=None):
         s = self.switching
-        grow = s.indicator(V_dot + self.eps1, s.vdot_scale) * s.indicator(z_norm - self.eps, self.eps)
-        return self.k_rho * grow
+        outside = s.indicator(z_norm - self.eps, self.eps)
+        below = s.indicator(V_dot + self.eps1, s.vdot_scale)
+        if not self.uses_surfaces:
+            return self.k_rho * below * outside
+        tau = self.relaxation
+
+        def rate_to(residual, rate, slope, fallback):
+            descends = slope < 0
+            safe = jnp.where(descends, slope, -1.0)
+            return jnp.where(descends, -(rate + residual / tau) / safe, self.k_rho * fallback)
+
+        rate_v = rate_to(V_dot + self.eps1, surfaces.vdot_rate, surfaces.vdot_slope, below)
+        reach = surfaces.z_rate + (z_norm - self.eps) / (4 * tau)
+        reach_rate = surfaces.z_rate_rate + surfaces.z_rate / (4 * tau)
+        rate_z = jnp.where(outside > 0, rate_to(reach, reach_rate, surfaces.z_rate_slope, outside), 0.0)
+        return jnp.clip(jnp.minimum(rate_v, rate_z), 0.0, self.k_rho)

@@ -162,6 +162,14 @@ class SwitchingSettings(Section):
     temperature: float = setting(0.1, "smoothing width relative to the compared quantity's scale", **POSITIVE)
     vdot_scale: float = setting(1.0, "scale of V_dot for its switch's width", **POSITIVE)
     kernel: Literal["sigmoid", "smoothstep"] = setting("sigmoid", "shape of the smoothed indicators")
+    sliding: Literal["equivalent", "pointwise"] = setting(
+        "equivalent",
+        "ARFBL's hard law at a fixed step: rho follows its sliding surfaces (`equivalent`), or the "
+        "indicators are evaluated at every stage (`pointwise`)",
+    )
+    relaxation: float | None = setting(
+        None, "`equivalent`: rho's time constant toward a surface [s]; not given: integrator.dt / 2", **POSITIVE
+    )
 
 
 @dataclass(frozen=True)
@@ -406,7 +414,17 @@ class Experiment(Section):
             if bounds is None:
                 raise ValueError("make_controller: RFBL needs its bounds (make_bounds)")
             return RFBL(model, gains, bounds, eps=p.eps, margin=self.controller.margin, switching=switching)
-        return ARFBL(model, gains, k_rho=p.k_rho, eps=p.eps, eps1=p.eps1, switching=switching)
+        relaxation = s.relaxation or self.integrator.dt / 2
+        return ARFBL(
+            model,
+            gains,
+            k_rho=p.k_rho,
+            eps=p.eps,
+            eps1=p.eps1,
+            switching=switching,
+            sliding=s.sliding,
+            relaxation=relaxation,
+        )
 
     def simulate(
         self,

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from ._controllers import AbstractController
+from ._controllers import AbstractController, Surfaces
 from ._dynamics import AbstractModel
 from ._misc import check_range, dot, materialised, matvec, safe_norm
 from ._references import SinusoidReference
@@ -88,19 +88,9 @@ def _tracking_errors_jvp(primals, tangents):
     return tuple(materialised(q_des - q, qdot_des - qdot, qdd_des)), (dq_des - dq, dqdot_des - dqdot, dqdd_des)
 
 
-def closed_loop(
-    t,
-    y: State,
-    plant: AbstractModel,
-    controller: AbstractController,
-    reference: SinusoidReference,
-    Q: Float[Array, "2*joint 2*joint"],
-) -> tuple[State, Observation]:
-    """Vector field of the closed loop, and what is observed at ``(t, y)``.
-
-    ``V_dot = 2 xi^T Q xidot`` uses the plant's actual acceleration (docs/conventions.md).
-    """
-    q, qdot, rho_state = y
+def _evaluate(t, q, qdot, rho_state, plant, controller, reference, Q):
+    """The plant's acceleration, what is observed at ``(t, q, qdot, rho_state)``, and
+    ``d||z||/dt``."""
     q_des, qdot_des, qdd_des = reference(t)
     e, edot, qdd_des = _tracking_errors(q_des, qdot_des, qdd_des, q, qdot)
     n = e.shape[0]
@@ -116,9 +106,37 @@ def closed_loop(
     qdd = plant.forward_dynamics(q, qdot, tau)
     r = qdd_des - qdd  # xidot = [edot; r]
     V_dot = 2 * (dot(e, matvec(Q11, edot) + matvec(Q12, r)) + dot(edot, matvec(Q21, edot) + matvec(Q22, r)))
-    rho_dot = controller.rho_dot(V_dot, z_norm)
-    obs = Observation(q, q_des, e, edot, tau, rho, z_norm, V_dot)
-    return (qdot, qdd, rho_dot), obs
+    z_rate = dot(z, matvec(Q21, edot) + matvec(Q22, r)) / jnp.where(z_norm > 0, z_norm, 1.0)
+    return qdd, Observation(q, q_des, e, edot, tau, rho, z_norm, V_dot), z_rate
+
+
+def closed_loop(
+    t,
+    y: State,
+    plant: AbstractModel,
+    controller: AbstractController,
+    reference: SinusoidReference,
+    Q: Float[Array, "2*joint 2*joint"],
+) -> tuple[State, Observation]:
+    """Vector field of the closed loop, and what is observed at ``(t, y)``.
+
+    ``V_dot = 2 xi^T Q xidot`` uses the plant's actual acceleration (docs/conventions.md).
+    A controller that :attr:`~arfbl_jax.ARFBL.uses_surfaces` also gets their
+    derivatives with respect to rho, from one forward-mode pass through the few
+    quantities that depend on it.
+    """
+    q, qdot, rho_state = y
+    t = jnp.asarray(t, dtype=float)
+    args = (plant, controller, reference, Q)
+    if not controller.uses_surfaces:
+        qdd, obs, _ = _evaluate(t, q, qdot, rho_state, *args)
+        return (qdot, qdd, controller.rho_dot(rho_state, obs.V_dot, obs.z_norm)), obs
+    (qdd, obs, z_rate), linear = jax.linearize(lambda *x: _evaluate(*x, *args), t, q, qdot, rho_state)
+    zero, one = jnp.zeros_like(t), jnp.ones_like(t)
+    _, d_obs, d_z_rate = linear(zero, jnp.zeros_like(q), jnp.zeros_like(qdot), one)
+    _, f_obs, f_z_rate = linear(one, qdot, qdd, zero)
+    surfaces = Surfaces(d_obs.V_dot, z_rate, d_z_rate, f_obs.V_dot, f_z_rate)
+    return (qdot, qdd, controller.rho_dot(rho_state, obs.V_dot, obs.z_norm, surfaces)), obs
 
 
 def _metric(doc: str, unit: str):

@@ -1,11 +1,14 @@
 """Throughput of the ARFBL experiment-1 closed loop (T = 10 s, dt = 1 ms, float64,
-classical RK4, the paper's hard switching law), against baselines of the same
-equations run in the same process:
+classical RK4, the paper's hard switching law evaluated pointwise), against baselines
+of the same equations run in the same process:
 
 - ``jax_scan``: a bare ``jax.lax.scan`` RK4 over a hand-fused structure-of-arrays
   vector field (no metrics, no outputs);
 - ``numpy_batched``: the same structure-of-arrays RK4 in NumPy over the batch;
 - ``scipy_loop``: SciPy ``solve_ivp`` (RK45, rtol 1e-6, atol 1e-9) per trajectory.
+
+``arfbl_jax_sliding`` is the package's default treatment of the hard law (rho follows
+its sliding faces, one linearisation per evaluation), timed beside them.
 
 Figures are simulated seconds per wall-clock second; compile time is excluded and
 reported separately.  The last line printed is one JSON object.
@@ -228,7 +231,8 @@ def main():
     batches = [1, 64] if args.quick else [1, 256, 4096]
     plant, model = aj.RRArm(), aj.nominal_model(aj.RRArm())
     gains = aj.Gains.default()
-    ctrl = aj.ARFBL(model, gains, k_rho=K_RHO, eps=EPS)
+    ctrl = aj.ARFBL(model, gains, k_rho=K_RHO, eps=EPS, sliding="pointwise")
+    sliding = aj.ARFBL(model, gains, k_rho=K_RHO, eps=EPS)
     Q = np.asarray(gains.Q())
     P, Ph = _params(plant), _params(model)
     n_steps = round(T1 / DT)
@@ -237,6 +241,7 @@ def main():
     results = {}
 
     sim = jax.jit(jax.vmap(lambda r: aj.simulate(plant, ctrl, r, t1=T1)))
+    sim_sliding = jax.jit(jax.vmap(lambda r: aj.simulate(plant, sliding, r, t1=T1).metrics))
 
     def scan(omega, y0):
         f = lambda t, y: soa_field(jnp, t, y, P, Ph, omega, 0.25, Q)
@@ -257,10 +262,12 @@ def main():
         scan_args = (jnp.asarray(omega), tuple(map(jnp.asarray, y0)))
         sol, c_sim, t_sim = _timed(sim, refs)
         y_scan, c_scan, t_scan = _timed(scan, *scan_args)
-        more = _best_interleaved([(sim, (refs,)), (scan, scan_args)], args.repeat - 1)
-        t_sim, t_scan = min(t_sim, more[0]), min(t_scan, more[1])
+        _, c_sl, t_sl = _timed(sim_sliding, refs)
+        more = _best_interleaved([(sim, (refs,)), (scan, scan_args), (sim_sliding, (refs,))], args.repeat - 1)
+        t_sim, t_scan, t_sl = min(t_sim, more[0]), min(t_scan, more[1]), min(t_sl, more[2])
         row["arfbl_jax"] = (c_sim, t_sim)
         row["jax_scan"] = (c_scan, t_scan)
+        row["arfbl_jax_sliding"] = (c_sl, t_sl)
         gap = float(np.max(np.abs(np.asarray(sol.obs.q[:, -1, 0]) - np.asarray(y_scan[0]))))
         assert gap < 1e-9, f"package and bare scan disagree by {gap}"
         if B <= 256 or not args.quick:

@@ -58,7 +58,13 @@ def test_smoothstep_kernel_has_compact_support():
 
 @pytest.mark.parametrize(
     "kwargs, field",
-    [({"k_rho": -1.0}, "k_rho"), ({"eps": 0.0}, "eps"), ({"eps1": -0.1}, "eps1")],
+    [
+        ({"k_rho": -1.0}, "k_rho"),
+        ({"eps": 0.0}, "eps"),
+        ({"eps1": -0.1}, "eps1"),
+        ({"relaxation": 0.0}, "relaxation"),
+        ({"sliding": "exact"}, "sliding"),
+    ],
 )
 def test_arfbl_rejects_out_of_range(model, gains, kwargs, field):
     with pytest.raises(ValueError, match=field):
@@ -70,3 +76,38 @@ def test_switching_rejects_bad_values():
         aj.Switching("fuzzy")
     with pytest.raises(ValueError, match="temperature"):
         aj.Switching("smooth", 0.0)
+
+
+def test_equivalent_rate_follows_the_sliding_faces(model, gains):
+    ctrl = aj.ARFBL(model, gains, k_rho=1000.0, eps=0.5, relaxation=1e-3)
+    f = lambda V_dot, z_norm, **terms: float(
+        ctrl.rho_dot(
+            0.0,
+            jnp.asarray(V_dot),
+            jnp.asarray(z_norm),
+            aj.Surfaces(
+                **{
+                    "vdot_slope": -2.0,
+                    "z_rate": 0.0,
+                    "z_rate_slope": -1.0,
+                    "vdot_rate": 0.0,
+                    "z_rate_rate": 0.0,
+                    **terms,
+                }
+            ),
+        )
+    )
+    assert ctrl.uses_surfaces
+    assert f(5.0, 0.7) == 1000.0  # far below the V face, outside the layer: k_rho
+    assert f(-5.0, 0.7) == 0.0  # above it: frozen
+    assert f(5.0, 0.3, z_rate=50.0) == 0.0  # inside the layer: frozen, whatever z does
+    # On the V face, rho grows at the rate that keeps V_dot there: -vdot_rate / slope.
+    assert f(0.0, 0.7, vdot_rate=4.0) == pytest.approx(2.0)
+    assert f(0.0, 0.7, vdot_rate=-4.0) == 0.0  # V_dot leaving downward: no growth
+    # On the face ||z|| = eps with V_dot > 0: the rate that keeps d||z||/dt at 0.
+    assert f(5.0, 0.5, z_rate_rate=3.0) == pytest.approx(3.0)
+    # A face whose slope is not negative falls back to its indicator.
+    assert f(1e-3, 0.7, vdot_slope=0.5) == 1000.0
+    # The pointwise law and the smoothed law read the indicators only.
+    assert not aj.ARFBL(model, gains, sliding="pointwise").uses_surfaces
+    assert not aj.ARFBL(model, gains, switching=aj.Switching("smooth")).uses_surfaces

@@ -1,5 +1,8 @@
 """The package's ARFBL against an independent SciPy simulation of the hard law."""
 
+import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy_hard_law import HardARFBL
@@ -9,6 +12,7 @@ import arfbl_jax as aj
 pytestmark = pytest.mark.usefixtures("strict_promotion")
 
 T1 = 1.0
+TS = np.arange(0, int(T1 / 1e-2) + 1) * 1e-2
 
 
 def _params(arm):
@@ -16,48 +20,67 @@ def _params(arm):
     return {**{k: float(getattr(arm, k)) for k in names}, "g": float(arm.gravity)}
 
 
-@pytest.fixture(scope="module")
-def case(plant, reference, gains):
-    # Model masses and inertias halved: rho must grow to ~66 through growing and
-    # sliding phases, which exercises every mode of the hard law.
-    model = plant.scaled(m1=0.5, m2=0.5, I1=0.5, I2=0.5)
-    ref = HardARFBL(
-        _params(plant),
-        _params(model),
-        reference.omega,
-        float(reference.amplitude),
-        100.0,
-        20.0,
-        gains.Q(),
-        1000.0,
-        0.5,
-        0.0,
+def _cases(plant, reference):
+    # Model masses and inertias halved: rho grows to ~66 through growing and sliding
+    # phases on both faces.  The nominal model with e0 = 0.1: rho grows for 0.65 ms
+    # only, less than one step.  A perturbed Monte-Carlo draw with its own reference.
+    k_model, k_ref = jax.random.split(jax.random.key(100))
+    return {
+        "halved": (plant.scaled(m1=0.5, m2=0.5, I1=0.5, I2=0.5), reference, 0.0),
+        "nominal-e0": (aj.nominal_model(plant), reference, 0.1),
+        "draw": (aj.random_perturbation(k_model, plant, 0.2), aj.SinusoidReference.random(k_ref), 0.0),
+    }
+
+
+@pytest.fixture(scope="module", params=["halved", "nominal-e0", "draw"])
+def case(request, plant, reference, gains):
+    model, ref, e0 = _cases(plant, reference)[request.param]
+    law = HardARFBL(
+        _params(plant), _params(model), ref.omega, float(ref.amplitude), 100.0, 20.0, gains.Q(), 1000.0, 0.5, 0.0
     )
-    ts = np.arange(0, int(T1 / 1e-2) + 1) * 1e-2
-    qd0, vd0, _ = ref.ref(0.0)
-    x, rho, segments = ref.simulate(np.concatenate([qd0, vd0]), T1, ts)
-    return model, ts, x, rho, segments
+    qd0, vd0, _ = law.ref(0.0)
+    x, rho, segments = law.simulate(np.concatenate([qd0 + e0, vd0]), T1, TS)
+    return model, ref, e0, x, rho, segments, request.param
 
 
-def test_fixed_step_hard_law_matches_scipy(plant, reference, gains, case):
-    model, ts, x, rho, segments = case
-    assert segments > 3 and np.all(np.isfinite(x))
-    assert rho[-1] > 30  # the adaptation really happened
-    sol = aj.simulate(plant, aj.ARFBL(model, gains), reference, t1=T1)
-    np.testing.assert_allclose(sol.ts, ts, atol=1e-12)
-    assert np.max(np.abs(np.asarray(sol.obs.q) - x[:, :2])) < 1e-3
-    assert np.max(np.abs(np.asarray(sol.obs.rho) - rho)) < 0.02 * rho[-1]
+@eqx.filter_jit
+def _simulate(plant, controller, reference, e0):
+    return aj.simulate(plant, controller, reference, e0=e0, t1=T1)
 
 
-def test_smoothed_law_converges_to_scipy_hard_law(plant, reference, gains, case):
-    model, ts, x, rho, _ = case
+def _errors(plant, controller, case):
+    model, ref, e0, x, rho, *_ = case
+    sol = _simulate(plant, controller, ref, jnp.asarray(e0))  # an array: one compilation
+    np.testing.assert_allclose(sol.ts, TS, atol=1e-12)
+    q_err = np.max(np.abs(np.asarray(sol.obs.q) - x[:, :2]))
+    return q_err, abs(float(sol.obs.rho[-1]) / rho[-1] - 1)
+
+
+def test_fixed_step_hard_law_matches_scipy(plant, gains, case):
+    model, *_, x, rho, segments, _ = case
+    assert segments >= 3 and np.all(np.isfinite(x))  # grows, then stops: at least 3 segments
+    assert rho[-1] > 0.5  # the adaptation really happened
+    equivalent = _errors(plant, aj.ARFBL(model, gains), case)
+    pointwise = _errors(plant, aj.ARFBL(model, gains, sliding="pointwise"), case)
+    print("q error, rho(T) relative error: equivalent", equivalent, "pointwise", pointwise)
+    # The sliding treatment at 1 ms: within 2e-4 rad and 1 % of rho(T).
+    assert equivalent[0] < 2e-4 and equivalent[1] < 0.01
+    # The pointwise law stays within 1e-3 rad; its rho(T) is off by 4-53 % here.
+    assert pointwise[0] < 1e-3
+    assert equivalent[1] < pointwise[1]
+
+
+def test_smoothed_law_converges_to_scipy_hard_law(plant, gains, case):
+    model, ref, e0, x, rho, _, name = case
+    if name != "halved":
+        pytest.skip("one case shows the convergence")
     errors = []
     for temperature in (0.3, 0.1, 0.03):
         ctrl = aj.ARFBL(model, gains, switching=aj.Switching("smooth", temperature))
         sol = aj.simulate(
             plant,
             ctrl,
-            reference,
+            ref,
             t1=T1,
             integrator=aj.Integrator(adaptive=True, rtol=1e-7, atol=1e-9),
         )

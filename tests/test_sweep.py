@@ -27,6 +27,10 @@ eps = {uniform = [0.3, 0.7]}
 
 [base.run]
 t1 = 0.3
+
+# These tests check the store, not the law: the pointwise hard law compiles faster.
+[base.switching]
+sliding = "pointwise"
 """
 
 
@@ -79,7 +83,8 @@ def test_layout_and_pairing(reference_run):
     ref = aj.SinusoidReference(aj.SinusoidReference.random(k_ref).omega, 0.25)
     plant = aj.RRArm()
     model = aj.random_perturbation(k_model, plant, 0.2)
-    sol = aj.simulate(plant, aj.ARFBL(model, aj.Gains.default(), k_rho=2000.0, eps=float(ds["eps"][i])), ref, t1=0.3)
+    ctrl = aj.ARFBL(model, aj.Gains.default(), k_rho=2000.0, eps=float(ds["eps"][i]), sliding="pointwise")
+    sol = aj.simulate(plant, ctrl, ref, t1=0.3)
     assert float(ds["ss_rms"][i]) == pytest.approx(float(sol.metrics.ss_rms), rel=1e-10)
 
 
