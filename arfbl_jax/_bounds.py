@@ -69,6 +69,21 @@ def _refine(f, x0, lo, hi, steps, lr=1e-2):
     return jnp.maximum(f(x), f(x0))
 
 
+def _refine_in_time(f, ts, qdd_des, t1, iterations=8):
+    """``sqrt(max_t f)``: the 1 ms grid's best point, then Newton's method on ``f'``
+    within the grid's neighbours, which bracket the maximum of the smooth ``f``."""
+    t0 = ts[jnp.argmax(jnp.sum(qdd_des**2, -1))]
+    lo, hi = jnp.maximum(t0 - 1e-3, 0.0), jnp.minimum(t0 + 1e-3, t1)
+    df = jax.grad(f)
+    d2f = jax.grad(df)
+
+    def newton(_, t):
+        return jnp.clip(t - df(t) / jnp.where(d2f(t) < 0, d2f(t), -1.0), lo, hi)
+
+    t = jax.lax.fori_loop(0, iterations, newton, t0)
+    return jnp.sqrt(jnp.maximum(f(t), f(t0)))
+
+
 def robust_bounds(
     plant: AbstractModel,
     model: AbstractModel,
@@ -81,7 +96,8 @@ def robust_bounds(
     """``alpha = max_q ||I - M^-1 M_hat||_2``, ``M_max = max_q ||M^-1||_2``,
     ``Phi = max ||n_hat - n||`` over ``q in [-pi, pi]^2`` and
     ``|qdot_i| <= velocity_factor * max_t |qdot^d_i(t)|``, and
-    ``Q_M = max_t ||qddot^d(t)||`` on a 1 ms grid over ``[0, t1]``.
+    ``Q_M = max_t ||qddot^d(t)||`` over ``[0, t1]``; each is a grid maximum refined by a
+    local search.
 
     Compiled once per model type, ``t1`` and ``grid``: the plant, model, reference and
     ``velocity_factor`` are traced (it vmaps over them).  For :class:`RRArm` plants and
@@ -98,7 +114,7 @@ def robust_bounds(
 def _search(plant, model, reference, t1, velocity_factor, grid) -> RobustBounds:
     ts = jnp.linspace(0.0, t1, int(round(t1 / 1e-3)) + 1)
     _, qdot_des, qdd_des = jax.vmap(reference)(ts)
-    Q_M = jnp.max(jnp.linalg.norm(qdd_des, axis=-1))
+    Q_M = _refine_in_time(lambda t: jnp.linalg.norm(reference(t)[2]) ** 2, ts, qdd_des, t1)
     v_max = velocity_factor * jnp.max(jnp.abs(qdot_des), axis=0)
 
     angles = jnp.linspace(-jnp.pi, jnp.pi, grid.q)

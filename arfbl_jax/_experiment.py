@@ -117,9 +117,11 @@ class GPSettings(Section):
     rate: float = setting(1.0, "sampling rate of the identification trajectory [Hz]", **POSITIVE)
     noise_std: float = setting(0.0, "std of Gaussian noise on the measured torques [N m]", **NONNEGATIVE)
     fit_seed: int = setting(0, "key of the restarts' initial hyperparameters", **NONNEGATIVE)
-    n_restarts: int = setting(8, "adam runs from random initial hyperparameters; the best is kept", **at_least(1))
-    n_steps: int = setting(300, "adam steps per restart", **at_least(1))
-    learning_rate: float = setting(0.05, "adam's learning rate", **POSITIVE)
+    n_restarts: int = setting(
+        8, "L-BFGS runs, from the data's scales then random hyperparameters; the best is kept", **at_least(1)
+    )
+    max_iters: int = setting(300, "L-BFGS iterations per restart at most", **at_least(1))
+    gtol: float = setting(1e-5, "a restart stops when ||d NMLL / d log(hyperparameters)|| is below this", **POSITIVE)
 
 
 @dataclass(frozen=True)
@@ -339,7 +341,7 @@ class Experiment(Section):
                 n_terms=r.n_terms,
                 noise_std=g.noise_std,
             )
-        fit = _fit_gp(data, jax.random.key(g.fit_seed), g.n_restarts, g.n_steps, g.learning_rate)
+        fit = _fit_gp(data, jax.random.key(g.fit_seed), g.n_restarts, g.max_iters, g.gtol)
         return GPModel.from_fit(data, fit), data, fit
 
     def make_reference(self) -> SinusoidReference:
@@ -460,5 +462,5 @@ class Experiment(Section):
 
 
 @eqx.filter_jit
-def _fit_gp(data, key, n_restarts, n_steps, learning_rate):
-    return fit_gp(data, key=key, n_restarts=n_restarts, n_steps=n_steps, learning_rate=learning_rate)
+def _fit_gp(data, key, n_restarts, max_iters, gtol):
+    return fit_gp(data, key=key, n_restarts=n_restarts, max_iters=max_iters, gtol=gtol)

@@ -13,9 +13,10 @@ import equinox as eqx
 import gpjax as gpx
 import jax
 import jax.numpy as jnp
+import jax.scipy.linalg
 import numpy as np
 import optax
-from jaxtyping import Array, Float, PRNGKeyArray
+from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from ._dynamics import AbstractModel, RRArm
 from ._misc import solve
@@ -93,62 +94,83 @@ def identification_data(
 
 
 class GPFit(eqx.Module):
-    """Fitted hyperparameters per joint GP (best of the restarts)."""
+    """Fitted hyperparameters per joint GP (best of the restarts), with how the best
+    restart's L-BFGS run ended."""
 
     lengthscale: Float[Array, "joint 6"]
     variance: Float[Array, " joint"]
     noise_std: Float[Array, " joint"]
     nmll: Float[Array, " joint"]  # final negative log marginal likelihood of the best
     restart_nmll: Float[Array, "joint restart"]
+    grad_norm: Float[Array, " joint"]  # ||d NMLL / d log(hyperparameters)|| at the best
+    iterations: Int[Array, " joint"]  # L-BFGS iterations of the best restart
+
+
+JITTER = 1e-6  # GPJax's default, added to the kernel matrix's diagonal (a noise floor)
 
 
 def _gp_model(lengthscale, variance, noise_std):
     kernel = gpx.kernels.RBF(lengthscale=lengthscale, variance=variance)
-    prior = gpx.gps.Prior(mean_function=gpx.mean_functions.Zero(), kernel=kernel)
+    prior = gpx.gps.Prior(mean_function=gpx.mean_functions.Zero(), kernel=kernel, jitter=JITTER)
     return prior * gpx.likelihoods.Gaussian(obs_stddev=noise_std)
 
 
-def _hyper(model):
-    val = gpx.parameters.val
-    k = model.prior.kernel
-    return val(k.lengthscale), val(k.variance), val(model.likelihood.obs_stddev)
+def _nmll(log_hyper, X, y):
+    """The negative log marginal likelihood of the model of :func:`_gp_model` (equal to
+    GPJax's ``conjugate_mll``, tests/test_gp.py) as a function of ``log(lengthscale_1..6,
+    variance, noise_std)``, written out: GPJax's takes about 9 ms per value and
+    gradient at 50 samples, this a small fraction of that."""
+    h = jnp.exp(log_hyper)
+    d = (X[:, None, :] - X[None, :, :]) / h[:6]
+    sigma = h[6] * jnp.exp(-0.5 * jnp.sum(d**2, -1)) + (h[7] ** 2 + JITTER) * jnp.eye(X.shape[0])
+    L = jnp.linalg.cholesky(sigma)
+    a = jax.scipy.linalg.solve_triangular(L, y, lower=True)
+    return 0.5 * jnp.dot(a, a) + jnp.sum(jnp.log(jnp.diag(L))) + 0.5 * X.shape[0] * math.log(2 * math.pi)
 
 
-def _fit_one(X, y, key, n_restarts, n_steps, learning_rate):
-    """One joint's GP: ``n_restarts`` adam runs on the NMLL from random initial
-    hyperparameters (vmapped), the best kept."""
-    data = gpx.Dataset(X=X, y=y[:, None])
+def _lbfgs(loss, x0, max_iters, gtol):
+    """Minimise ``loss`` from ``x0`` with optax's L-BFGS (zoom line search) until the
+    gradient norm is below ``gtol`` or ``max_iters`` iterations."""
+    optim = optax.lbfgs()
+    value_and_grad = optax.value_and_grad_from_state(loss)
+
+    def step(carry):
+        x, state = carry
+        value, grad = value_and_grad(x, state=state)
+        updates, state = optim.update(grad, state, x, value=value, grad=grad, value_fn=loss)
+        return optax.apply_updates(x, updates), state
+
+    def going(carry):
+        count = optax.tree_utils.tree_get(carry[1], "count")
+        grad = optax.tree_utils.tree_get(carry[1], "grad")
+        return (count == 0) | ((count < max_iters) & (optax.tree_utils.tree_norm(grad) >= gtol))
+
+    x, state = jax.lax.while_loop(going, step, (x0, optim.init(x0)))
+    value, grad = jax.value_and_grad(loss)(x)
+    return x, value, optax.tree_utils.tree_norm(grad), optax.tree_utils.tree_get(state, "count")
+
+
+def _fit_one(X, y, key, n_restarts, max_iters, gtol):
+    """One joint's GP: L-BFGS on the NMLL in log hyperparameters from ``n_restarts``
+    random starts, the best kept."""
     x_scale = jnp.maximum(jnp.std(X, 0), 1e-3)
     y_power = jnp.mean(y**2)
-    k_ell, k_var, k_noise = jax.random.split(key, 3)
-    # Lengthscales log-uniform in [0.3, 10] input stds, variance around mean(y^2),
-    # noise std log-uniform in [1e-3, 0.3] of rms(y): the restarts span both the
-    # "signal" and the "all noise" basins of the likelihood.
-    log_u = lambda k, shape, lo, hi: jnp.exp(jax.random.uniform(k, shape, minval=math.log(lo), maxval=math.log(hi)))
-    ell0 = log_u(k_ell, (n_restarts, 6), 0.3, 10.0) * x_scale
-    var0 = log_u(k_var, (n_restarts,), 0.3, 3.0) * y_power
-    noise0 = log_u(k_noise, (n_restarts,), 1e-3, 0.3) * jnp.sqrt(y_power)
-    optim = optax.adam(learning_rate)
-    loss = lambda model: -gpx.objectives.conjugate_mll(model, data)
-
-    def run(ell, var, noise):
-        model = _gp_model(ell, var, noise)
-        params, static = eqx.partition(model, eqx.is_inexact_array)
-
-        def step(carry, _):
-            params, state = carry
-            value, grads = jax.value_and_grad(lambda p: loss(eqx.combine(p, static)))(params)
-            updates, state = optim.update(grads, state, params)
-            return (optax.apply_updates(params, updates), state), value
-
-        (params, _), _ = jax.lax.scan(step, (params, optim.init(params)), length=n_steps)
-        model = eqx.combine(params, static)
-        final = loss(model)
-        return (*_hyper(model), jnp.where(jnp.isfinite(final), final, jnp.inf))
-
-    ell, var, noise, nmll = jax.vmap(run)(ell0, var0, noise0)
+    # The first start is the data's scales: lengthscales = input stds, variance =
+    # mean(y^2), noise std = 1 % of rms(y).  The others draw lengthscales log-uniform in
+    # [0.1, 10] input stds, the variance in [0.3, 3] mean(y^2) and the noise std in
+    # [1e-6, 0.3] rms(y): they span the "interpolating", "signal" and "all noise" basins.
+    log_scale = jnp.concatenate([jnp.log(x_scale), jnp.log(y_power)[None], 0.5 * jnp.log(y_power)[None]])
+    lo = jnp.log(jnp.array([0.1] * 6 + [0.3, 1e-6]))
+    hi = jnp.log(jnp.array([10.0] * 6 + [3.0, 0.3]))
+    x0 = log_scale + jax.random.uniform(key, (n_restarts, 8), minval=lo, maxval=hi)
+    x0 = x0.at[0].set(log_scale + jnp.log(jnp.array([1.0] * 7 + [0.01])))
+    # lax.map, not vmap: batched while loops of this line search hang XLA's CPU
+    # runtime (jax 0.10.2) from about 20 batch members on.
+    x, nmll, grad_norm, count = jax.lax.map(lambda x0: _lbfgs(lambda x: _nmll(x, X, y), x0, max_iters, gtol), x0)
+    nmll = jnp.where(jnp.isfinite(nmll), nmll, jnp.inf)
     best = jnp.argmin(nmll)
-    return ell[best], var[best], noise[best], nmll[best], nmll
+    h = jnp.exp(x[best])
+    return h[:6], h[6], h[7], nmll[best], nmll, grad_norm[best], count[best]
 
 
 def fit_gp(
@@ -156,16 +178,22 @@ def fit_gp(
     *,
     key: PRNGKeyArray,
     n_restarts: int = 8,
-    n_steps: int = 300,
-    learning_rate: float = 0.05,
+    max_iters: int = 300,
+    gtol: float = 1e-5,
 ) -> GPFit:
-    """Maximise each joint GP's log marginal likelihood with optax (adam) from
-    ``n_restarts`` random initial hyperparameters and keep the best.  Pure: vmap it
-    over data sets and keys for sweeps over data."""
+    """Maximise each joint GP's log marginal likelihood with L-BFGS (optax) from
+    ``n_restarts`` initial hyperparameters and keep the best.  Each run stops when the
+    gradient of the NMLL with respect to the log hyperparameters has norm below
+    ``gtol``, or after ``max_iters`` iterations; ``GPFit.grad_norm`` says which.  The
+    best runs converge in 40-130 iterations; runs from poor starts (near-singular
+    kernel matrices) are the ones that meet ``max_iters``.
+
+    Pure and jittable.  Over many data sets use ``jax.lax.map``, not ``vmap`` (see
+    ``_fit_one``)."""
     keys = jax.random.split(key, data.y.shape[1])
-    fit = jax.vmap(_fit_one, in_axes=(None, 1, 0, None, None, None))
-    ell, var, noise, nmll, all_nmll = fit(data.X, data.y, keys, n_restarts, n_steps, learning_rate)
-    return GPFit(ell, var, noise, nmll, all_nmll)
+    fit = lambda yk: _fit_one(data.X, yk[0], yk[1], n_restarts, max_iters, gtol)
+    ell, var, noise, nmll, all_nmll, grad_norm, count = jax.lax.map(fit, (data.y.T, keys))
+    return GPFit(ell, var, noise, nmll, all_nmll, grad_norm, count)
 
 
 class GPModel(AbstractModel):
@@ -236,6 +264,24 @@ def _factor(x, X, inv_ell):
     ``n``: shape (joint, sample)."""
     d = (x[None, None, :] - X[None, :, :]) * inv_ell[:, None, :]
     return jnp.exp(-0.5 * jnp.sum(d**2, -1))
+
+
+def fit_diagnostics(data: GPData, fit: GPFit, model: "GPModel") -> dict:
+    """Per joint: the condition number of ``Sigma = variance K + (noise_std^2 + jitter)
+    I`` and the relative residual ``||Sigma alpha - y|| / ||y||`` of the representer
+    weights ``alpha`` the model uses (a measured error of the Cholesky solve)."""
+    X, y = np.asarray(data.X), np.asarray(data.y)
+    out = {"condition_number": [], "weights_relative_residual": []}
+    for j in range(y.shape[1]):
+        d = (X[:, None, :] - X[None, :, :]) / np.asarray(fit.lengthscale[j])
+        var = float(fit.variance[j])
+        sigma = var * np.exp(-0.5 * np.sum(d**2, -1)) + (float(fit.noise_std[j]) ** 2 + JITTER) * np.eye(len(X))
+        alpha = np.asarray(model.weights[j]) / var
+        out["condition_number"].append(float(np.linalg.cond(sigma)))
+        out["weights_relative_residual"].append(
+            float(np.linalg.norm(sigma @ alpha - y[:, j]) / np.linalg.norm(y[:, j]))
+        )
+    return out
 
 
 def model_quality(model: GPModel, plant: RRArm, key: PRNGKeyArray, *, n_refs=4, t1=10.0, dt=0.01) -> dict:

@@ -13,7 +13,7 @@ from matplotlib.figure import Figure
 
 from ._claims import BY_NUMBER, EQ18_EPS1, decide_claim
 from ._experiment import Experiment
-from ._gp import model_quality
+from ._gp import fit_diagnostics, model_quality
 from ._io import metrics_dict, save_figure, write_text
 
 
@@ -58,6 +58,7 @@ def experiment2(exp: Experiment | None = None) -> dict:
         for name, kind in (("FBL", "fbl"), ("ARFBL", "arfbl"))
     }
     quality = model_quality(model, plant, jax.random.key(base.gp.data_seed + 10_000))
+    quality.update(fit_diagnostics(data, fit, model))
     return {"experiment": base, "runs": runs, "fit": fit, "data": data, "quality": quality}
 
 
@@ -120,15 +121,19 @@ def _gp_markdown(exp2) -> str:
         "## Experiment 2: the GP model",
         "",
         f"Data: {exp2['data'].X.shape[0]} samples (data_seed = {g.data_seed}, noise_std = {g.noise_std}); "
-        f"fit: {g.n_restarts} restarts x {g.n_steps} adam steps (fit_seed = {g.fit_seed}).",
+        f"fit: {g.n_restarts} L-BFGS restarts, to a gradient norm of {g.gtol:g} or {g.max_iters} iterations "
+        f"(fit_seed = {g.fit_seed}).",
         "",
-        "| joint | lengthscales (q1, q2, qd1, qd2, qdd1, qdd2) | variance | noise std | NMLL (best) | NMLL of the restarts |",
-        "|---|---|---|---|---|---|",
+        "| joint | lengthscales (q1, q2, qd1, qd2, qdd1, qdd2) | variance | noise std | NMLL (best) "
+        "| gradient norm, iterations | NMLL of the restarts |",
+        "|---|---|---|---|---|---|---|",
     ]
     for j in range(fit.nmll.shape[0]):
         lines.append(
             f"| {j + 1} | {_fmt([float(x) for x in fit.lengthscale[j]])} | {float(fit.variance[j]):.4g} | "
-            f"{float(fit.noise_std[j]):.3g} | {float(fit.nmll[j]):.4g} | {_fmt([float(x) for x in fit.restart_nmll[j]])} |"
+            f"{float(fit.noise_std[j]):.3g} | {float(fit.nmll[j]):.4g} | "
+            f"{float(fit.grad_norm[j]):.1e}, {int(fit.iterations[j])} | "
+            f"{_fmt([float(x) for x in fit.restart_nmll[j]])} |"
         )
     lines += ["", f"Model quality on {q['n_states']} held-out states along 4 fresh references:", ""]
     lines += [f"- {k}: {_fmt(v)}" for k, v in q.items() if k != "n_states"]

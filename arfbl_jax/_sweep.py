@@ -283,7 +283,7 @@ class Sampler(eqx.Module):
             n_terms=ref.n_terms,
             noise_std=gp.noise_std,
         )
-        fit = fit_gp(data, key=k_fit, n_restarts=gp.n_restarts, n_steps=gp.n_steps, learning_rate=gp.learning_rate)
+        fit = fit_gp(data, key=k_fit, n_restarts=gp.n_restarts, max_iters=gp.max_iters, gtol=gp.gtol)
         return GPModel.from_fit(data, fit), jnp.sum(fit.nmll)
 
     def trajectory(self, kind, params, ref, model, bounds) -> dict:
@@ -302,8 +302,8 @@ class Sampler(eqx.Module):
 
 @eqx.filter_jit
 def _fit_chunk(sampler: Sampler, idx, n_samples: int):
-    # lax.map in batches: a fit's memory is O(restarts x n^2).
-    return jax.lax.map(lambda i: sampler.gp(i, n_samples), idx, batch_size=32)
+    # One draw after another: vmapped L-BFGS loops hang XLA's CPU runtime (_gp._fit_one).
+    return jax.lax.map(lambda i: sampler.gp(i, n_samples), idx)
 
 
 @eqx.filter_jit

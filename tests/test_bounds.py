@@ -23,7 +23,13 @@ def test_robust_bounds_against_brute_force(plant, model, reference):
     ts = jnp.linspace(0, 10, 10001)
     _, v, a = jax.vmap(reference)(ts)
     vmax = 1.5 * np.abs(np.asarray(v)).max(0)
-    assert float(b.Q_M) == pytest.approx(np.linalg.norm(np.asarray(a), axis=1).max())
+    # Q_M: the maximum of ||qdd^d||, refined beyond the 1 ms grid (its maximum is
+    # found again on a 0.1 us grid around the 1 ms grid's best point).
+    norms = np.linalg.norm(np.asarray(a), axis=1)
+    fine = jnp.linspace(ts[norms.argmax()] - 1e-3, ts[norms.argmax()] + 1e-3, 20001)
+    fine_max = np.linalg.norm(np.asarray(jax.vmap(reference)(fine)[2]), axis=1).max()
+    assert fine_max > norms.max()
+    assert float(b.Q_M) == pytest.approx(fine_max, rel=1e-12)
     key_q, key_v = jax.random.split(jax.random.key(0))
     qs = jax.random.uniform(key_q, (100_000, 2), minval=-np.pi, maxval=np.pi)
     vs = jax.random.uniform(key_v, (100_000, 2), minval=-1, maxval=1) * vmax

@@ -125,7 +125,7 @@ def test_gp_model_from_config(tmp_path, capsys, plant):
     np.savez(tmp_path / "data.npz", X=np.asarray(data.X), y=np.asarray(data.y))
     text = (
         "[run]\nt1 = 0.2\n[model]\nkind = 'gp'\n"
-        f"[gp]\ndata_file = '{tmp_path / 'data.npz'}'\nn_restarts = 2\nn_steps = 50\n"
+        f"[gp]\ndata_file = '{tmp_path / 'data.npz'}'\nn_restarts = 2\nmax_iters = 50\n"
     )
     out = tmp_path / "run.nc"
     assert main(["simulate", str(_write(tmp_path, text)), "--out", str(out)]) == 0

@@ -1,3 +1,5 @@
+import warnings
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -12,7 +14,7 @@ import arfbl_jax as aj
 @pytest.fixture(scope="module")
 def gp(plant):
     data = aj.identification_data(jax.random.key(0), plant)
-    fit = eqx.filter_jit(aj.fit_gp)(data, key=jax.random.key(1), n_restarts=4, n_steps=200)
+    fit = eqx.filter_jit(aj.fit_gp)(data, key=jax.random.key(1), n_restarts=4)
     return data, fit, aj.GPModel.from_fit(data, fit)
 
 
@@ -49,13 +51,18 @@ def test_components_are_the_torque_model_at_fixed_points(gp):
     _, _, m = gp
     q, v, u = jnp.array([0.3, -0.2]), jnp.array([0.7, -1.1]), jnp.array([2.0, -3.0])
     zero = jnp.zeros(2)
+    # Each component is a sum over the samples of weight x kernel factors, computed in
+    # another order: rounding is relative to sum |weights| (the weights of an optimal
+    # fit are large and cancel), not to the result.
+    tol = dict(rtol=0, atol=1e-14 * float(jnp.abs(m.weights).sum()))
     g = m.tau_hat(q, zero, zero)
-    np.testing.assert_allclose(m.g(q), g, rtol=1e-12)
-    np.testing.assert_allclose(m.n(q, v), m.tau_hat(q, v, zero), rtol=1e-12)
+    np.testing.assert_allclose(m.g(q), g, **tol)
+    np.testing.assert_allclose(m.n(q, v), m.tau_hat(q, v, zero), **tol)
     for j in range(2):
         e = zero.at[j].set(1.0)
-        np.testing.assert_allclose(m.M(q)[:, j], m.tau_hat(q, zero, e) - g, rtol=1e-10, atol=1e-10)
-    np.testing.assert_allclose(m.inverse_dynamics(q, v, u), m.M(q) @ u + m.n(q, v), rtol=1e-12)
+        np.testing.assert_allclose(m.M(q)[:, j], m.tau_hat(q, zero, e) - g, **tol)
+    np.testing.assert_allclose(m.inverse_dynamics(q, v, u), m.M(q) @ u + m.n(q, v), **tol)
+    print("sum |weights| =", float(jnp.abs(m.weights).sum()))
 
 
 def test_fit_is_good_and_restarts_matter(gp, plant):
@@ -68,13 +75,54 @@ def test_fit_is_good_and_restarts_matter(gp, plant):
     assert q["M_positive_definite_fraction"] > 0.99
 
 
-def test_fit_vmaps_over_data_sets(plant):
+def test_fit_maps_over_data_sets(plant):
     keys = jax.random.split(jax.random.key(5), 3)
     datas = jax.vmap(lambda k: aj.identification_data(k, plant, n_samples=20))(keys)
-    fits = eqx.filter_jit(eqx.filter_vmap(lambda d, k: aj.fit_gp(d, key=k, n_restarts=2, n_steps=50)))(datas, keys)
+    fits = eqx.filter_jit(lambda ds, ks: jax.lax.map(lambda dk: aj.fit_gp(dk[0], key=dk[1], n_restarts=2), (ds, ks)))(
+        datas, keys
+    )
     assert fits.nmll.shape == (3, 2)
-    one = eqx.filter_jit(aj.fit_gp)(jax.tree.map(lambda x: x[1], datas), key=keys[1], n_restarts=2, n_steps=50)
+    one = eqx.filter_jit(aj.fit_gp)(jax.tree.map(lambda x: x[1], datas), key=keys[1], n_restarts=2)
     np.testing.assert_allclose(fits.nmll[1], one.nmll, rtol=1e-8)
+
+
+def test_nmll_is_gpjax_conjugate_mll(plant):
+    """The fit's own NMLL is GPJax's for the same model (kernel, likelihood, jitter)."""
+    import gpjax as gpx
+
+    from arfbl_jax._gp import _gp_model, _nmll
+
+    data = aj.identification_data(jax.random.key(2), plant, n_samples=30)
+    for log_h in jax.random.normal(jax.random.key(3), (4, 8)):
+        h = jnp.exp(log_h)
+        ref = -gpx.objectives.conjugate_mll(_gp_model(h[:6], h[6], h[7]), gpx.Dataset(X=data.X, y=data.y[:, :1]))
+        assert float(_nmll(log_h, data.X, data.y[:, 0])) == pytest.approx(float(ref), rel=1e-9, abs=1e-9)
+
+
+@pytest.mark.slow
+def test_fit_reaches_scikit_learns_optimum_on_20_data_sets(plant):
+    """Same kernel (ARD RBF x variance + noise, GPJax's 1e-6 jitter as scikit-learn's
+    alpha), independent optimiser: on 20 experiment-2 data sets (50 samples) our
+    L-BFGS fit converges and its NMLL is at most scikit-learn's L-BFGS-B optimum
+    (9 starts, wide bounds) plus 1e-3 per sample."""
+    keys = jax.random.split(jax.random.key(11), 20)
+    datas = jax.vmap(lambda k: aj.identification_data(k, plant))(keys)
+    fits = jax.jit(lambda ds, ks: jax.lax.map(lambda dk: aj.fit_gp(dk[0], key=dk[1]), (ds, ks)))(datas, keys)
+    assert np.all(np.asarray(fits.grad_norm) < 1e-5)  # every best restart converged (gtol)
+    gaps = []
+    for i in range(20):
+        X, Y = np.asarray(datas.X[i]), np.asarray(datas.y[i])
+        for j in range(2):
+            kernel = ConstantKernel(float(np.mean(Y[:, j] ** 2)), (1e-8, 1e8)) * RBF(
+                np.std(X, 0), (1e-5, 1e5)
+            ) + WhiteKernel(1e-2, (1e-12, 1e4))
+            sk = GaussianProcessRegressor(kernel, alpha=1e-6, n_restarts_optimizer=8, random_state=i)
+            with warnings.catch_warnings():  # lengthscales at their bound: irrelevant inputs
+                warnings.simplefilter("ignore")
+                sk.fit(X, Y[:, j])
+            gaps.append(float(fits.nmll[i, j]) + sk.log_marginal_likelihood_value_)
+    print("NMLL ours - scikit-learn's, per data set and joint:", np.round(gaps, 3))
+    assert max(gaps) <= 1e-3 * 50
 
 
 def test_gp_model_in_the_closed_loop_vmaps_and_differentiates(gp, plant, reference, gains):

@@ -238,7 +238,9 @@ t1 = 0.3
 
 [base.gp]
 n_restarts = 2
-n_steps = 40
+
+[base.switching]
+sliding = "pointwise"
 """
 
 
@@ -261,10 +263,13 @@ def test_gp_data_size_axis(tmp_path):
     ref = aj.SinusoidReference.random(jax.random.split(jax.random.fold_in(key, 1))[0])
     k_data, k_fit = jax.random.split(jax.random.fold_in(key, 2))
     data = aj.identification_data(k_data, plant, n_samples=20)
-    fit = aj.fit_gp(data, key=k_fit, n_restarts=2, n_steps=40)
+    fit = aj.fit_gp(data, key=k_fit, n_restarts=2)
     sol = aj.simulate(plant, aj.FBL(aj.GPModel.from_fit(data, fit), aj.Gains.default()), ref, t1=0.3)
-    assert float(jnp.sum(fit.nmll)) == pytest.approx(nmll[7], rel=1e-10)
-    assert float(sol.metrics.ss_rms) == pytest.approx(ds["ss_rms"].values[7], rel=1e-8)
+    # Another compiled program rounds differently, and L-BFGS carries that along its
+    # path until it stops at the gradient tolerance (1e-5): equal to that tolerance.
+    assert np.all(np.asarray(fit.grad_norm) < 1e-5)
+    assert float(jnp.sum(fit.nmll)) == pytest.approx(nmll[7], rel=1e-9)
+    assert float(sol.metrics.ss_rms) == pytest.approx(ds["ss_rms"].values[7], rel=1e-5)
     gp = aj.claim_rows(ds, "fbl")
     assert gp[0]["pairs"] == 6 and {r["value"] for r in gp if r["axis"] == "model"} == {"gp10", "gp20"}
     # Resumed with another chunk size (batches of 2 per variant, as above), chunk [3, 9)
