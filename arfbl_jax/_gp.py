@@ -115,15 +115,19 @@ def _gp_model(lengthscale, variance, noise_std):
     return prior * gpx.likelihoods.Gaussian(obs_stddev=noise_std)
 
 
+def _sigma(X, lengthscale, variance, noise_std):
+    """``variance K(X, X) + (noise_std^2 + jitter) I``: the matrix the fit factors."""
+    d = (X[:, None, :] - X[None, :, :]) / lengthscale
+    return variance * jnp.exp(-0.5 * jnp.sum(d**2, -1)) + (noise_std**2 + JITTER) * jnp.eye(X.shape[0])
+
+
 def _nmll(log_hyper, X, y):
     """The negative log marginal likelihood of the model of :func:`_gp_model` (equal to
     GPJax's ``conjugate_mll``, tests/test_gp.py) as a function of ``log(lengthscale_1..6,
     variance, noise_std)``, written out: GPJax's takes about 9 ms per value and
     gradient at 50 samples, this a small fraction of that."""
     h = jnp.exp(log_hyper)
-    d = (X[:, None, :] - X[None, :, :]) / h[:6]
-    sigma = h[6] * jnp.exp(-0.5 * jnp.sum(d**2, -1)) + (h[7] ** 2 + JITTER) * jnp.eye(X.shape[0])
-    L = jnp.linalg.cholesky(sigma)
+    L = jnp.linalg.cholesky(_sigma(X, h[:6], h[6], h[7]))
     a = jax.scipy.linalg.solve_triangular(L, y, lower=True)
     return 0.5 * jnp.dot(a, a) + jnp.sum(jnp.log(jnp.diag(L))) + 0.5 * X.shape[0] * math.log(2 * math.pi)
 
@@ -152,7 +156,7 @@ def _lbfgs(loss, x0, max_iters, gtol):
 
 def _fit_one(X, y, key, n_restarts, max_iters, gtol):
     """One joint's GP: L-BFGS on the NMLL in log hyperparameters from ``n_restarts``
-    random starts, the best kept."""
+    starts, the best kept."""
     x_scale = jnp.maximum(jnp.std(X, 0), 1e-3)
     y_power = jnp.mean(y**2)
     # The first start is the data's scales: lengthscales = input stds, variance =
@@ -270,13 +274,11 @@ def fit_diagnostics(data: GPData, fit: GPFit, model: "GPModel") -> dict:
     """Per joint: the condition number of ``Sigma = variance K + (noise_std^2 + jitter)
     I`` and the relative residual ``||Sigma alpha - y|| / ||y||`` of the representer
     weights ``alpha`` the model uses (a measured error of the Cholesky solve)."""
-    X, y = np.asarray(data.X), np.asarray(data.y)
+    y = np.asarray(data.y)
     out = {"condition_number": [], "weights_relative_residual": []}
     for j in range(y.shape[1]):
-        d = (X[:, None, :] - X[None, :, :]) / np.asarray(fit.lengthscale[j])
-        var = float(fit.variance[j])
-        sigma = var * np.exp(-0.5 * np.sum(d**2, -1)) + (float(fit.noise_std[j]) ** 2 + JITTER) * np.eye(len(X))
-        alpha = np.asarray(model.weights[j]) / var
+        sigma = np.asarray(_sigma(data.X, fit.lengthscale[j], fit.variance[j], fit.noise_std[j]))
+        alpha = np.asarray(model.weights[j] / fit.variance[j])
         out["condition_number"].append(float(np.linalg.cond(sigma)))
         out["weights_relative_residual"].append(
             float(np.linalg.norm(sigma @ alpha - y[:, j]) / np.linalg.norm(y[:, j]))
