@@ -3,14 +3,13 @@ store."""
 
 import csv
 import io
-from pathlib import Path
 
 import numpy as np
 import xarray as xr
 from matplotlib.figure import Figure
 
 from ._claims import CLAIMS
-from ._io import METRICS, save_figure, write_text
+from ._io import METRICS, check_writable, save_figure, write_text
 from ._simulate import Metrics, Status
 from ._sweep import open_sweep, stored_spec
 
@@ -62,14 +61,15 @@ def summarise(ds: xr.Dataset) -> list[dict]:
     return rows
 
 
-def _pairs(ds, partner):
+def _pairs(ds, partner, gp_only=False):
     """Positions ``(a, b)`` of the ARFBL trajectories and their partners of controller
-    ``partner`` on the same draw, grid point and model, both with status 0; and the
-    number of pairs with a failed member."""
+    ``partner`` on the same draw, grid point and model (GP models only if
+    ``gp_only``), both with status 0; and the number of pairs with a failed member."""
     keys = np.stack([ds["draw"].values, ds["grid_point"].values, ds["gp_samples"].values], -1)
     ctrl = ds["controller"].values.astype(str)
+    arfbl = (ctrl == "arfbl") & ((ds["model"].values.astype(str) == "gp") | (not gp_only))
     where = {tuple(k): i for i, k in enumerate(keys) if ctrl[i] == partner}
-    a = np.array([i for i, k in enumerate(keys) if ctrl[i] == "arfbl" and tuple(k) in where], dtype=int)
+    a = np.array([i for i, k in enumerate(keys) if arfbl[i] and tuple(k) in where], dtype=int)
     b = np.array([where[tuple(keys[i])] for i in a], dtype=int)
     ok = (ds["status"].values[a] == Status.SUCCESS) & (ds["status"].values[b] == Status.SUCCESS)
     return a[ok], b[ok], int((~ok).sum())
@@ -87,12 +87,11 @@ def claim_rows(ds: xr.Dataset, partner: str) -> list[dict] | None:
     spec = stored_spec(ds)
     if "arfbl" not in spec.sweep.controllers or partner not in spec.sweep.controllers:
         return None
-    a, b, excluded = _pairs(ds, partner)
-    gp = ds["model"].values.astype(str)[a] == "gp"
-    if partner == "fbl":
-        if not gp.any():
-            return None
-        a, b = a[gp], b[gp]
+    if partner == "fbl" and "gp" not in spec.sweep.models:
+        return None
+    a, b, excluded = _pairs(ds, partner, gp_only=partner == "fbl")
+    if a.size == 0:
+        return [{"axis": "all", "value": "", "pairs": 0, "excluded_pairs": excluded}]
     eps = ds["eps"].values[a] if "eps" in ds else np.full(a.size, spec.base.controller.eps)
     decided = [(c, *c.decide(_metrics(ds, a), _metrics(ds, b), eps)) for c in CLAIMS if c.partner == partner]
     lab = labels(ds)[a]
@@ -120,6 +119,8 @@ def _claims_markdown(rows, partner) -> str:
     title = "ARFBL vs RFBL, same reference and model" if partner == "rfbl" else "FBL and ARFBL with the same fitted GP"
     lines = [f"## Claims {claims[0].number}-{claims[-1].number} on paired draws ({title})", ""]
     lines += [f"- claim {c.number}: {c.statement}" for c in claims] + [""]
+    if rows[0]["pairs"] == 0:
+        return "\n".join(lines) + f"\nNo pair to decide them on: in all {rows[0]['excluded_pairs']} a member failed.\n"
     cols = [k for k in rows[0] if k.startswith("claim")]
     lines += ["| axis | value | pairs | " + " | ".join(cols) + " |", "|---|---|---|" + "---|" * len(cols)]
     for r in rows:
@@ -209,8 +210,8 @@ def _heatmap(ds, a, b) -> Figure:
 def report(store, out) -> list[dict]:
     """Write ``summary.md``, ``summary.csv``, ``distributions.png`` (and a heatmap of
     median ss_rms over the first two grid axes) for the sweep in ``store``."""
-    out = Path(out)
     ds = open_sweep(store)
+    out = check_writable(out, folder=True)
     rows = summarise(ds)
     text = _summary_markdown(rows, ds)
     for partner in ("rfbl", "fbl"):

@@ -26,6 +26,8 @@ def setting(default, doc: str, *, check=None, allowed: str = "", infinite: bool 
 
 POSITIVE = {"check": lambda v: v > 0, "allowed": "> 0"}
 NONNEGATIVE = {"check": lambda v: v >= 0, "allowed": ">= 0"}
+# A key for jax.random.key, with room for the offsets added to it (seed + 1, ...).
+SEED = {"check": lambda v: 0 <= v < 2**62, "allowed": "in [0, 2^62)"}
 
 
 def at_least(n):
@@ -143,6 +145,8 @@ def read_toml(path) -> dict:
         raise ConfigError(f"{path} is a folder, not a TOML file") from None
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{path}: invalid TOML: {err}") from None
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {err.start}: {err.reason}); TOML must be UTF-8") from None
 
 
 def to_toml(obj, where: str = "") -> str:

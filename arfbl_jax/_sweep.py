@@ -1,4 +1,4 @@
-"""Monte-Carlo and parameter sweeps: chunked ``vmap`` over trajectories, streamed to
+"""Monte-Carlo and parameter sweeps: batched ``vmap`` over trajectories, streamed to
 an on-disk store that survives interruption.
 
 Trajectory ``i`` is defined by its index alone (:meth:`SweepSpec.split`): its static
@@ -8,22 +8,30 @@ variant (controller kind x model: the base model, or a GP per draw with each of
 whose randomness is ``fold_in(key(seed), r)``.  So every controller and model sees the
 same references, perturbations and GP data sets (paired comparisons; the GP data of
 draw ``r`` are one identification trajectory, so data sets of different sizes are
-nested; it is fitted once for all the draw's controllers), and a trajectory's numbers
-do not depend on the chunk size or on how often the sweep was interrupted (with GP
-models, and across device counts, they agree to the last bits, about 1e-13 relative,
-not bit for bit: XLA compiles programs of other batch sizes, or partitioned ones,
-differently).
+nested; it is fitted once for all the draw's controllers).
+
+Every compiled program runs ``sweep.batch`` trajectories of one variant, whatever the
+chunk, so a trajectory's numbers do not depend on the chunk size, on how often the
+sweep was interrupted, or on its neighbours in the batch: bit for bit, on one machine
+and device count.  Other batch sizes and device counts compile differently and agree
+only to the last bits (about 1e-13 relative), which the hard law's chattering can
+amplify; ``batch`` is therefore part of the spec a store is checked against.
 
 The store is a folder: ``spec.json`` (the spec and its hash, written first) and
-``chunks/*.nc``, one netCDF file per finished chunk, each written to a temporary name
-and renamed, so a killed sweep leaves only whole chunks behind.  Every chunk carries
-the layout as coordinates: ``variant``, ``grid_point`` and ``draw`` of each trajectory.
+``chunks/FIRST-END.CHECKSUM.nc``, one netCDF file per finished range of trajectories,
+written to a temporary name and renamed, so a killed sweep leaves only whole chunks
+behind.  The checksum (SHA-256 of the file) is verified on resume (a damaged chunk is
+simulated again) and on :func:`open_sweep` (refused).  Every chunk carries the layout
+as coordinates: ``variant``, ``grid_point`` and ``draw`` of each trajectory.
 """
 
+import bisect
+import contextlib
 import dataclasses
 import hashlib
 import json
 import math
+import re
 import sys
 import time
 from dataclasses import dataclass, field
@@ -39,9 +47,21 @@ import xarray as xr
 from ._dynamics import AbstractModel, RRArm, random_perturbation
 from ._experiment import PARAMS, Controller, Experiment, Params
 from ._gp import MIN_SAMPLES, GPModel, fit_gp, identification_data
-from ._io import METRICS, atomic_write
+from ._io import METRICS, atomic_write, to_netcdf
 from ._references import SinusoidReference
-from ._schema import NONNEGATIVE, ConfigError, Section, at_least, convert, from_dict, half_open, read_toml, setting
+from ._schema import (
+    SEED,
+    ConfigError,
+    Section,
+    at_least,
+    convert,
+    from_dict,
+    half_open,
+    read_toml,
+    setting,
+)
+
+MAX_TRAJECTORIES = 10**9
 
 
 class SweepError(ValueError):
@@ -52,10 +72,19 @@ class SweepError(ValueError):
 class SweepSettings(Section):
     name = "sweep"
     trajectories: int = setting(
-        1000, "trajectories in the sweep (the command line's --trajectories overrides it)", **at_least(1)
+        1000,
+        "trajectories in the sweep (the command line's --trajectories overrides it)",
+        check=lambda v: 1 <= v <= MAX_TRAJECTORIES,
+        allowed=f"in [1, {MAX_TRAJECTORIES:.0e}]",
     )
-    chunk_size: int = setting(4096, "trajectories per chunk (one compiled batch, one file)", **at_least(1))
-    seed: int = setting(0, "draw r's randomness is fold_in(key(seed), r)", **NONNEGATIVE)
+    chunk_size: int = setting(4096, "trajectories per chunk (one file); does not change any number", **at_least(1))
+    batch: int = setting(
+        1024,
+        "trajectories per compiled program, of one variant (a chunk's last is padded; so is a GP "
+        "fit's). A trajectory's numbers depend on it in the last bits: part of the store's identity",
+        **at_least(1),
+    )
+    seed: int = setting(0, "draw r's randomness is fold_in(key(seed), r)", **SEED)
     controllers: tuple[Controller, ...] = setting(("arfbl",), "controllers run on every draw")
     models: tuple[Literal["base", "gp"], ...] = setting(
         ("base",), "`base`: the base model (perturbed per draw if perturbation_delta > 0); `gp`: a GP fitted per draw"
@@ -152,8 +181,9 @@ in the order of their names, axis n from `fold_in(key, 1000 + n)` of the draw's 
             raise ConfigError(
                 "sweep.perturbation_delta: model perturbations need an analytic model, not base.model.kind = gp"
             )
-        if "gp" in sw.models and base.gp.data_file is not None:
-            raise ConfigError("sweep.models = gp draws a data set per draw: base.gp.data_file cannot be used")
+        for key in ("data_file", "model_file"):
+            if "gp" in sw.models and getattr(base.gp, key) is not None:
+                raise ConfigError(f"sweep.models = gp draws a data set per draw: base.gp.{key} cannot be used")
         if "gp" in sw.models and not sw.gp_samples:
             object.__setattr__(self, "sweep", dataclasses.replace(sw, gp_samples=(base.gp.n_samples,)))
 
@@ -308,13 +338,13 @@ def _fit_chunk(sampler: Sampler, idx, n_samples: int):
 
 @eqx.filter_jit
 def _run_chunk(sampler: Sampler, variant: tuple, idx, gp):
-    """Records of trajectories ``idx`` of ``variant``; ``gp = (fitted, pos)``: their GP
-    models are ``fitted[pos]`` (fitted once per draw for all its controllers)."""
+    """Records of trajectories ``idx`` of ``variant``; ``gp = (models, nmll)``: their GP
+    models, one per trajectory (fitted once per draw for all its controllers)."""
     kind, model_kind, n_samples = variant
     params, ref, model = jax.vmap(sampler.draw)(idx)
     nmll = jnp.full(idx.shape, jnp.nan)
     if model_kind == "gp":
-        model, nmll = jax.tree.map(lambda a: a[gp[1]], gp[0])
+        model, nmll = gp
     bounds = None
     if kind == "rfbl":  # the search grids are large: batches of 16 keep memory at O(grid)
         make = lambda mr: sampler.spec.base.make_bounds(sampler.plant, *mr)
@@ -323,34 +353,39 @@ def _run_chunk(sampler: Sampler, variant: tuple, idx, gp):
     return {**rec, "gp_samples": jnp.full(idx.shape, n_samples), "gp_nmll": nmll}
 
 
-def _run(sampler: Sampler, indices: np.ndarray, batch: int) -> dict:
+def _run(sampler: Sampler, indices: np.ndarray) -> dict:
     """Records of the trajectories ``indices`` (any order), as NumPy arrays.  Each
-    variant's batch is padded (with repeats, dropped after) to ``batch`` rounded up to
-    the device count, so every chunk reuses one compiled program."""
+    variant's trajectories run in programs of ``sweep.batch`` (rounded up to the device
+    count; the last one padded with repeats, dropped after), so that every program has
+    one shape whatever the chunk: a trajectory's numbers do not depend on the chunk it
+    is in, bit for bit (XLA compiles other batch sizes differently, in the last bits)."""
     spec = sampler.spec
     devices = jax.local_devices()
     sharding = jax.sharding.NamedSharding(
         jax.sharding.Mesh(np.array(devices), ("batch",)), jax.sharding.PartitionSpec("batch")
     )
-    n_dev = len(devices)
-    size = -(-batch // n_dev) * n_dev
+    size = -(-spec.sweep.batch // len(devices)) * len(devices)
     n_var = len(spec.variants)
     s = indices % n_var
 
-    def put(a):
-        # The batch axis is sharded over the local devices (XLA partitions the vmapped
-        # program).  Only the GP fits can outgrow ``size``: a chunk not starting at a
-        # draw boundary (a resume with another chunk size) touches up to ``batch + 1``
-        # draws.
-        n = max(size, -(-a.size // n_dev) * n_dev)
-        return jax.device_put(jnp.asarray(np.concatenate([a, np.repeat(a[-1:], n - a.size)])), sharding)
+    def batches(f, a, extra=None):
+        # f(batch of a, the same rows of extra), one batch of ``size`` (sharded over the
+        # local devices) after another, results concatenated.
+        out = []
+        for b in range(0, a.size, size):
+            part = a[b : b + size]
+            pad = lambda x: np.concatenate([x, np.repeat(x[-1:], size - x.shape[0], 0)])
+            rows = jax.tree.map(lambda x: pad(np.asarray(x)[b : b + size]), extra)
+            res = f(jax.device_put(jnp.asarray(pad(part)), sharding), rows)
+            out.append(jax.tree.map(lambda x: np.asarray(x)[: part.size], res))
+        return jax.tree.map(lambda *x: np.concatenate(x), *out)
 
     fitted = {}  # gp_samples -> (draws j = i // n_var, their fits)
     for n in {n for _, m, n in spec.variants if m == "gp"}:
         ks = [k for k, (_, m, nk) in enumerate(spec.variants) if m == "gp" and nk == n]
         j = np.unique(indices[np.isin(s, ks)] // n_var)
         if j.size:  # a fit depends on the draw and grid point of j only
-            fitted[n] = (j, _fit_chunk(sampler, put(j * n_var + ks[0]), n))
+            fitted[n] = (j, batches(lambda i, _: _fit_chunk(sampler, i, n), j * n_var + ks[0]))
     parts = []
     for k, variant in enumerate(spec.variants):
         idx = indices[s == k]
@@ -359,8 +394,8 @@ def _run(sampler: Sampler, indices: np.ndarray, batch: int) -> dict:
         gp = None
         if variant[1] == "gp":
             j, fits = fitted[variant[2]]
-            gp = (fits, put(np.searchsorted(j, idx // n_var)))
-        rec = jax.tree.map(lambda a: np.asarray(a)[: idx.size], _run_chunk(sampler, variant, put(idx), gp))
+            gp = jax.tree.map(lambda a: a[np.searchsorted(j, idx // n_var)], fits)
+        rec = batches(lambda i, g: _run_chunk(sampler, variant, i, g), idx, gp)
         rec.update(index=idx, controller=np.full(idx.size, variant[0]), model=np.full(idx.size, variant[1]))
         parts.append(rec)
     out = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
@@ -389,15 +424,57 @@ def _chunk_dataset(rec: dict, spec: SweepSpec) -> xr.Dataset:
     return ds
 
 
-def _done_indices(store: Path) -> np.ndarray:
-    chunks = sorted((store / "chunks").glob("*.nc"))
-    ranges = [tuple(int(x) for x in p.stem.split("-")) for p in chunks]
-    if not ranges:
-        return np.zeros(0, dtype=np.int64)
-    return np.concatenate([np.arange(a, b) for a, b in ranges])
+_CHUNK = re.compile(r"(\d+)-(\d+)\.([0-9a-f]{16})\.nc")
+
+
+def _checksum(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+def _chunks(store: Path) -> list[tuple[int, int, Path]]:
+    """The chunk files of ``store`` as ``(first, end, path)``, sorted.  A chunk is named
+    ``FIRST-END.CHECKSUM.nc`` (trajectories ``FIRST..END-1``, the first 16 hex digits
+    of its SHA-256); another file, or two chunks that overlap, raise ``SweepError``."""
+    out = []
+    for p in (store / "chunks").iterdir():
+        if p.name.startswith(".") and p.name.endswith(".tmp"):
+            continue  # being written, or left by a killed writer
+        m = _CHUNK.fullmatch(p.name)
+        if not m or int(m[1]) >= int(m[2]):
+            raise SweepError(f"{p}: not a chunk of this store (chunks are named FIRST-END.CHECKSUM.nc); remove it")
+        out.append((int(m[1]), int(m[2]), p))
+    out.sort()
+    for (_, b0, p0), (a1, _, p1) in zip(out, out[1:]):
+        if a1 < b0:
+            raise SweepError(
+                f"{store}: chunks {p0.name} and {p1.name} hold the same trajectories (from {a1}): "
+                "two writers with different chunk sizes, or a copy; remove one of them"
+            )
+    return out
+
+
+def _damaged(chunks) -> list[Path]:
+    """The chunks whose content is not what was written (checksum)."""
+    return [p for _, _, p in chunks if _checksum(p) != _CHUNK.fullmatch(p.name)[3]]
+
+
+def _read_meta(path: Path) -> dict:
+    try:
+        meta = json.loads(path.read_text())
+        if not (isinstance(meta, dict) and isinstance(meta.get("hash"), str) and isinstance(meta.get("spec"), dict)):
+            raise ValueError("expected an object with 'hash' and 'spec'")
+        return meta
+    except (ValueError, UnicodeDecodeError) as err:
+        raise SweepError(f"{path}: not a sweep store's spec ({err})") from None
 
 
 def _open_store(store: Path, spec: SweepSpec) -> None:
+    """Create the store, or check that it is this spec's.  ``spec.json`` is written
+    before ``chunks/``: a store killed in between is a store with no chunks."""
     meta = {"hash": spec.hash(), "spec": dataclasses.asdict(spec)}
     path = store / "spec.json"
     if jax.process_index() > 0:  # process 0 creates the store
@@ -405,83 +482,115 @@ def _open_store(store: Path, spec: SweepSpec) -> None:
         while not path.exists() and time.time() < deadline:
             time.sleep(0.5)
     if path.exists():
-        old = json.loads(path.read_text())
+        old = _read_meta(path)
         if old["hash"] != meta["hash"]:
             raise SweepError(
                 f"{store} was started with a different spec (hash {old['hash']}, this spec {meta['hash']}); "
                 "use a new store, or the original spec"
             )
-        return
-    if store.exists() and (not store.is_dir() or any(store.iterdir())):
-        raise SweepError(f"{store} exists and is not a sweep store")
-    (store / "chunks").mkdir(parents=True, exist_ok=True)
-    atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(meta, indent=1)))
+        if old["spec"]["sweep"]["trajectories"] < spec.sweep.trajectories:  # extended: complete means all of them
+            atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(meta, indent=1)))
+    else:
+        entries = list(store.iterdir()) if store.is_dir() else []
+        killed = [p for p in entries if p.name.startswith(".spec.json.") and p.name.endswith(".tmp")]
+        if store.exists() and (not store.is_dir() or len(entries) > len(killed)):
+            raise SweepError(f"{store} exists and is not a sweep store")
+        for p in killed:  # a creation killed before its rename
+            p.unlink(missing_ok=True)
+        atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(meta, indent=1)))
+    (store / "chunks").mkdir(exist_ok=True)
+
+
+def _missing(a: int, b: int, done: list[tuple[int, int]]) -> np.ndarray:
+    """The indices in ``[a, b)`` outside the sorted, disjoint ranges ``done``."""
+    todo = np.ones(b - a, bool)
+    for d0, d1 in done[max(bisect.bisect_right(done, (a, a)) - 1, 0) :]:
+        if d0 >= b:
+            break
+        todo[max(d0, a) - a : max(min(d1, b) - a, 0)] = False
+    return np.arange(a, b)[todo]
 
 
 def run_sweep(
     spec: SweepSpec, store, *, trajectories: int | None = None, chunk_size: int | None = None, progress=True
 ) -> dict:
-    """Run (or resume) the sweep into ``store``; returns counts.
+    """Run (or resume) the sweep into ``store``; returns counts.  Chunks whose checksum
+    does not match (damaged) are simulated again.
 
+    Chunks are the ranges ``[c * chunk_size, (c + 1) * chunk_size)`` less what is done.
     Under ``jax.distributed`` (``jax.process_count() > 1``), process ``k`` of ``n``
-    takes the trajectories of the chunks ``c = i // chunk_size`` with ``c % n == k``;
-    all processes write to the same store (a shared file system), each its own files.
+    takes the chunks with ``c % n == k``; all processes write to the same store (a
+    shared file system), each its own files.
     """
     store = Path(store)
     if trajectories is not None:
-        if trajectories < 1:
-            raise ConfigError(f"--trajectories must be >= 1, got {trajectories}")
-        spec = dataclasses.replace(spec, sweep=dataclasses.replace(spec.sweep, trajectories=trajectories))
+        try:
+            sw = dataclasses.replace(spec.sweep, trajectories=trajectories)
+        except ConfigError as err:
+            raise ConfigError(f"--trajectories: {str(err).split(': ', 1)[1]}") from None
+        spec = dataclasses.replace(spec, sweep=sw)
     chunk = chunk_size or spec.sweep.chunk_size
     _open_store(store, spec)
     n = spec.sweep.trajectories
-    for stale in (store / "chunks").glob(".*.tmp"):  # left by a killed writer
-        stale.unlink()
-    done = _done_indices(store)
-    todo = np.setdiff1d(np.arange(n), done)
+    for stale in (store / "chunks").glob(".*.tmp"):  # a write is renamed within seconds: older ones were killed
+        with contextlib.suppress(FileNotFoundError):  # renamed meanwhile by another writer
+            if time.time() - stale.stat().st_mtime > 60:
+                stale.unlink()
+    chunks = _chunks(store)
+    damaged = _damaged(chunks)
+    for p in damaged:
+        print(f"{p}: damaged (checksum does not match); simulating it again", file=sys.stderr)
+        p.unlink()
+    done = [(a, b) for a, b, p in chunks if p not in damaged]
+    n_done = sum(max(min(b, n) - a, 0) for a, b in done)
     k, n_proc = jax.process_index(), jax.process_count()
-    todo = todo[(todo // chunk) % n_proc == k]
     sampler = spec.sampler()
-    batch = -(-chunk // len(spec.variants))
-    start, finished = time.perf_counter(), 0
-    for a in range(0, todo.size, chunk):
-        idx = todo[a : a + chunk]
+    start, finished, n_todo = time.perf_counter(), 0, n - n_done
+    for c in range(k * chunk, n, n_proc * chunk):
+        idx = _missing(c, min(c + chunk, n), done)
         # A chunk is a contiguous index range: split at gaps so names stay ranges.
-        for part in np.split(idx, np.nonzero(np.diff(idx) != 1)[0] + 1):
-            ds = _chunk_dataset(_run(sampler, part, batch), spec)
+        for part in np.split(idx, np.nonzero(np.diff(idx) != 1)[0] + 1) if idx.size else ():
+            ds = _chunk_dataset(_run(sampler, part), spec)
             name = store / "chunks" / f"{part[0]:09d}-{part[-1] + 1:09d}.nc"
-            atomic_write(name, lambda tmp, ds=ds: ds.to_netcdf(tmp, engine="netcdf4"))
+            named = lambda tmp, name=name: name.with_suffix(f".{_checksum(tmp)}.nc")
+            atomic_write(name, lambda tmp, ds=ds, name=name: to_netcdf(ds, tmp, name), name=named)
         finished += idx.size
-        if progress:
+        if progress and idx.size:
             rate = finished / (time.perf_counter() - start)
-            eta = (todo.size - finished) / rate
             print(
-                f"\r{done.size + finished}/{n} trajectories  {rate:.0f} traj/s  ETA {eta:.0f} s",
+                f"\r{n_done + finished}/{n} trajectories  {rate:.0f} traj/s  ETA {(n_todo - finished) / rate:.0f} s",
                 end="",
                 file=sys.stderr,
                 flush=True,
             )
-    if progress and todo.size:
+    if progress and finished:
         print(file=sys.stderr)
-    return {"trajectories": n, "already_done": int(done.size), "simulated": int(todo.size)}
+    return {"trajectories": n, "already_done": int(n_done), "simulated": int(finished)}
 
 
 def open_sweep(store) -> xr.Dataset:
     """A sweep store as one ``xarray.Dataset`` along ``trajectory`` (the finished
-    trajectories; ``attrs['complete']`` says whether all are there)."""
+    trajectories; ``attrs['complete']`` says whether all are there).  Every chunk's
+    checksum is verified: a damaged store raises ``SweepError`` naming the chunks."""
     store = Path(store)
     meta_path = store / "spec.json"
     if not meta_path.exists():
         raise SweepError(f"{store} is not a sweep store (no spec.json)")
-    meta = json.loads(meta_path.read_text())
-    chunks = sorted((store / "chunks").glob("*.nc"))
+    meta = _read_meta(meta_path)
+    chunks = _chunks(store) if (store / "chunks").is_dir() else []
     if not chunks:
         raise SweepError(f"{store} holds no finished trajectories yet")
+    damaged = _damaged(chunks)
+    if damaged:
+        raise SweepError(
+            f"{store}: damaged chunks (checksum does not match): {', '.join(p.name for p in damaged)}; "
+            "`arfbl-jax sweep` with the store's spec simulates them again"
+        )
     parts = []
-    for p in chunks:
+    for _, _, p in chunks:
         with xr.open_dataset(p, engine="netcdf4") as f:
             parts.append(f.load())
-    ds = xr.concat(parts, "trajectory").sortby("trajectory")
+    ds = xr.concat(parts, "trajectory")
     ds.attrs.update(
         spec=json.dumps(meta["spec"]),
         spec_hash=meta["hash"],

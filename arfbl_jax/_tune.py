@@ -25,10 +25,11 @@ import optax
 from matplotlib.figure import Figure
 
 from ._experiment import Experiment
-from ._io import save_figure, write_text
+from ._io import check_writable, save_figure, write_text
 from ._schema import (
     NONNEGATIVE,
     POSITIVE,
+    SEED,
     ConfigError,
     Section,
     at_least,
@@ -67,7 +68,7 @@ class TuneSettings(Section):
         **at_least(1),
     )
     test_trajectories: int = setting(256, "held-out draws (seed + 1) of the evaluation", **at_least(2))
-    seed: int = setting(0, "training seed", **NONNEGATIVE)
+    seed: int = setting(0, "training seed", **SEED)
     steps: int = setting(40, "adam steps per start (cosine schedule)", **at_least(1))
     learning_rate: float = setting(0.15, "adam's initial step in log parameters", **POSITIVE)
     patience: int = setting(8, "stop a start after this many steps without a lower loss", **at_least(1))
@@ -374,7 +375,12 @@ def grid_search(spec: TuneSpec, store, *, progress=False) -> dict:
     n = math.prod(len(a.values) for a in spec.grid) * t.train_trajectories
     sweep = spec.draws(t.seed, spec.grid, law="hard", trajectories=n)
     run_sweep(sweep, store, progress=progress)
+    # A store made earlier with more training draws holds these n (the same draws, by
+    # index) and more: the grid is decided on exactly the n.
     ds = open_sweep(store)
+    ds = ds.isel(trajectory=ds["trajectory"].values < n)
+    if ds.sizes["trajectory"] != n:
+        raise TuneError(f"{store}: expected {n} grid trajectories, found {ds.sizes['trajectory']}")
     cost = trajectory_cost(t, ds["mean_e2"].values, ds["mean_tau2"].values, ds["tv_per_s"].values)
     point = ds["grid_point"].values
     costs = np.array([float(cost[point == g].mean()) for g in range(sweep.n_grid)])
@@ -412,7 +418,7 @@ def paired_ratio(a, b) -> tuple[float, float]:
 def run_tune(spec: TuneSpec, out_dir, *, progress=True) -> dict:
     """Grid search, tuning, held-out evaluation; writes ``tuned.toml``, ``loss.csv``,
     ``loss.png``, ``evaluation.json`` and ``evaluation.md`` to ``out_dir``."""
-    out = Path(out_dir)
+    out = check_writable(out_dir, folder=True)
     t = spec.tune
     names = t.parameters
     grid = grid_search(spec, out / "grid_store", progress=progress)  # first: resumable, checks the store
@@ -441,13 +447,7 @@ def run_tune(spec: TuneSpec, out_dir, *, progress=True) -> dict:
         if tuned:
             fragment += f"[{section}]\n" + "".join(f"{k} = {v!r}\n" for k, v in tuned.items())
     fragment += f"# The step they were tuned and evaluated with:\n[integrator]\ndt = {spec.base.integrator.dt!r}\n"
-    write_text(out / "tuned.toml", fragment)
     keys = ["start", "step", "loss", "accepted", "screened", *names]
-    write_text(
-        out / "loss.csv",
-        ",".join(keys) + "\n" + "".join(",".join(repr(r[k]) for k in keys) + "\n" for r in result["log"]),
-    )
-    write_text(out / "evaluation.json", json.dumps(evaluation, indent=2) + "\n")
     table = ["| gains | " + " | ".join(names) + " | held-out cost | failed |", "|---|" + "---|" * (len(names) + 2)]
     for k, v in ev.items():
         table.append(f"| {k} | " + " | ".join(f"{v[n]:.4g}" for n in names) + f" | {v['cost']:.6g} | {v['failed']} |")
@@ -457,9 +457,25 @@ def run_tune(spec: TuneSpec, out_dir, *, progress=True) -> dict:
         f"held-out evaluation on {t.test_trajectories} draws with the hard law; "
         f"tuned / grid best = {ratio:.4f} +- {se:.4f} (standard error over the paired draws)."
     )
-    write_text(out / "evaluation.md", "\n".join(table) + "\n")
-    save_figure(_loss_figure(result["log"]), out / "loss.png")
+    outputs = {
+        "tuned.toml": fragment,
+        "loss.csv": ",".join(keys) + "\n" + "".join(",".join(repr(r[k]) for k in keys) + "\n" for r in result["log"]),
+        "evaluation.json": json.dumps(evaluation, indent=2) + "\n",
+        "evaluation.md": "\n".join(table) + "\n",
+    }
+    _write_outputs(out, outputs, _loss_figure(result["log"]))
     return evaluation
+
+
+def _write_outputs(out: Path, texts: dict[str, str], loss_figure: Figure) -> None:
+    """Write ``texts`` (name -> content) and ``loss.png`` to ``out``.  The folder holds
+    one run's outputs, never two runs' mixed: the last run's are removed first, so an
+    interrupted write leaves some of this run's and none of the last one's."""
+    for name in (*texts, "loss.png"):
+        (out / name).unlink(missing_ok=True)
+    for name, text in texts.items():
+        write_text(out / name, text)
+    save_figure(loss_figure, out / "loss.png")
 
 
 def _loss_figure(log) -> Figure:

@@ -122,7 +122,7 @@ def sweep_worker(store, trajectories, t1, chunk):
 
     spec = aj.SweepSpec.from_dict(
         {
-            "sweep": {"trajectories": trajectories, "chunk_size": chunk, "controllers": ["arfbl"]},
+            "sweep": {"trajectories": trajectories, "chunk_size": chunk, "batch": chunk, "controllers": ["arfbl"]},
             "base": {"run": {"t1": t1}},
         }
     )

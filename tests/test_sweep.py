@@ -1,7 +1,10 @@
 import math
+import os
+import shutil
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import jax
@@ -16,6 +19,7 @@ SPEC = """
 [sweep]
 trajectories = 12
 chunk_size = 5
+batch = 4
 controllers = ["arfbl", "fbl"]
 perturbation_delta = 0.2
 
@@ -48,10 +52,15 @@ def _records(ds):
 
 
 @pytest.fixture(scope="module")
-def reference_run(tmp_path_factory):
+def reference_store(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("ref")
     assert main(["sweep", str(_spec(tmp)), "--out", str(tmp / "store")]) == 0
-    return aj.open_sweep(tmp / "store")
+    return tmp / "store"
+
+
+@pytest.fixture(scope="module")
+def reference_run(reference_store):
+    return aj.open_sweep(reference_store)
 
 
 def test_layout_and_pairing(reference_run):
@@ -89,55 +98,115 @@ def test_layout_and_pairing(reference_run):
 
 
 def test_chunk_size_does_not_change_results(tmp_path, reference_run):
-    # Chunks [0, 6), [6, 12) instead of [0, 5), [5, 10), [10, 12); 3 trajectories per
-    # controller per batch in both, so the compiled program is shared.
-    text = SPEC.replace("chunk_size = 5", "chunk_size = 6")
-    assert main(["sweep", str(_spec(tmp_path, text)), "--out", str(tmp_path / "store")]) == 0
-    other = aj.open_sweep(tmp_path / "store")
-    for k, v in _records(reference_run).items():
-        np.testing.assert_array_equal(_records(other)[k], v)
+    # Chunks [0, 12) and [0, 3), [3, 6), ... instead of [0, 5), [5, 10), [10, 12): other
+    # chunks, the same programs of batch 4, the same numbers to the last bit.  Then a
+    # store resumed with another chunk size: [0, 5) and [5, 12).
+    for chunk in (12, 3):
+        aj.run_sweep(aj.SweepSpec.load(_spec(tmp_path)), tmp_path / f"c{chunk}", chunk_size=chunk, progress=False)
+    spec = aj.SweepSpec.load(_spec(tmp_path))
+    aj.run_sweep(spec, tmp_path / "resumed", trajectories=5, progress=False)
+    aj.run_sweep(spec, tmp_path / "resumed", chunk_size=7, progress=False)
+    for store in ("c12", "c3", "resumed"):
+        other = aj.open_sweep(tmp_path / store)
+        for k, v in _records(reference_run).items():
+            np.testing.assert_array_equal(_records(other)[k], v, err_msg=f"{store}: {k}")
 
 
-# Runs the CLI with the chunk writer patched to SIGKILL the process while it writes the
-# second chunk: the temporary file is written, the rename into place has not happened.
-# Deterministic, unlike a kill from outside at a chosen moment (chunks of this small
-# sweep are written milliseconds apart, so a poll-and-kill can miss the middle).
-_KILLED_MID_WRITE = """
+# Runs the CLI with the store's writes patched to SIGKILL the process at one moment:
+# KILL_AT = "spec-tmp" (spec.json written to its temporary name, not renamed),
+# "spec-renamed" (spec.json in place, no chunks/ yet), "chunk-tmp" (chunk KILL_CHUNK of
+# this run written, not renamed) or "chunk-renamed" (that chunk in place).  Deterministic,
+# unlike a kill from outside (chunks of this small sweep are written milliseconds apart).
+_KILLED = """
 import os, signal, sys
 from arfbl_jax import _cli, _io, _sweep
 
-chunks = []
+kill_at, kill_chunk, chunks = os.environ["KILL_AT"], int(os.environ["KILL_CHUNK"]), []
 
-def atomic_write(path, write):
+def atomic_write(path, write, **kw):
+    what = "spec" if path.name == "spec.json" else "chunk"
+    chunks.extend([path] * (what == "chunk"))
+    due = what == "spec" or len(chunks) == kill_chunk
     def dying(tmp):
         write(tmp)
-        if str(path).endswith(".nc"):
-            chunks.append(path)
-            if len(chunks) == 2:
-                os.kill(os.getpid(), signal.SIGKILL)
-    _io.atomic_write(path, dying)
+        if due and kill_at == what + "-tmp":
+            os.kill(os.getpid(), signal.SIGKILL)
+    out = _io.atomic_write(path, dying, **kw)
+    if due and kill_at == what + "-renamed":
+        os.kill(os.getpid(), signal.SIGKILL)
+    return out
 
 _sweep.atomic_write = atomic_write
 sys.exit(_cli.main(sys.argv[1:]))
 """
 
 
-def test_resume_after_kill_loses_and_duplicates_nothing(tmp_path, reference_run):
+def test_kills_and_damage_leave_a_store_that_resumes_to_the_uninterrupted_one(tmp_path, reference_run, capsys):
     spec = _spec(tmp_path)
-    store = tmp_path / "store"
-    cmd = [sys.executable, "-c", _KILLED_MID_WRITE, "sweep", str(spec), "--out", str(store)]
-    proc = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=300)
-    assert proc.returncode == -signal.SIGKILL
-    assert len(list((store / "chunks").glob("*.nc"))) == 1  # the first chunk only
-    assert len(list((store / "chunks").glob(".*.tmp"))) == 1  # the second, never renamed
+    store, chunks = tmp_path / "store", tmp_path / "store" / "chunks"
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "cache")}
+    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+
+    def killed(at, chunk=0):
+        cmd = [sys.executable, "-c", _KILLED, "sweep", str(spec), "--out", str(store)]
+        proc = subprocess.run(
+            cmd, env={**env, "KILL_AT": at, "KILL_CHUNK": str(chunk)}, capture_output=True, timeout=300
+        )
+        assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()[-2000:]
+
+    killed("spec-tmp")
+    assert [p.name for p in store.iterdir()][0].startswith(".spec.json.")  # no spec.json, no chunks/
+    killed("spec-renamed")
+    assert sorted(p.name for p in store.iterdir()) == ["spec.json"]
+    killed("chunk-tmp", 2)
+    assert len(list(chunks.glob("*.nc"))) == 1 and len(list(chunks.glob(".*.tmp"))) == 1
     partial = aj.open_sweep(store)  # readable after kill -9
     assert partial.attrs["complete"] == 0 and partial.sizes["trajectory"] == 5
+    (stale,) = chunks.glob(".*.tmp")
+    os.utime(stale, (time.time() - 120,) * 2)  # a temporary file this old is a killed write's
+    killed("chunk-renamed", 1)
+    assert not stale.exists() and len(list(chunks.glob("*.nc"))) == 2  # chunk [5, 10) of this run
+    # Damage: one chunk cut short, 8 bytes of another overwritten.
+    first, second = sorted(chunks.glob("*.nc"))
+    first.write_bytes(first.read_bytes()[:-100])
+    data = bytearray(second.read_bytes())
+    data[len(data) // 2 : len(data) // 2 + 8] = b"\x00\xff" * 4
+    second.write_bytes(bytes(data))
+    with pytest.raises(aj.SweepError, match=f"damaged chunks.*{first.name}, {second.name}"):
+        aj.open_sweep(store)
     assert main(["sweep", str(spec), "--out", str(store)]) == 0
-    assert not list((store / "chunks").glob(".*.tmp"))
+    assert capsys.readouterr().err.count("damaged (checksum does not match)") == 2
     ds = aj.open_sweep(store)
     np.testing.assert_array_equal(ds["trajectory"].values, np.arange(12))
     for k, v in _records(reference_run).items():
         np.testing.assert_array_equal(_records(ds)[k], v)
+
+
+def test_strays_and_overlapping_chunks_are_refused(tmp_path, reference_store):
+    store = tmp_path / "store"
+    shutil.copytree(reference_store, store)
+    first = sorted((store / "chunks").glob("*.nc"))[0]
+    shutil.copy(first, first.with_name(first.stem + " (copy).nc"))
+    for call in (lambda: aj.open_sweep(store), lambda: aj.run_sweep(aj.SweepSpec.load(_spec(tmp_path)), store)):
+        with pytest.raises(aj.SweepError, match=r"\(copy\).nc: not a chunk of this store"):
+            call()
+    first.with_name(first.stem + " (copy).nc").unlink()
+    # The same trajectories twice (a second writer with another chunk size): refused.
+    shutil.copy(first, first.with_name("000000003-000000008." + first.name.split(".")[1] + ".nc"))
+    with pytest.raises(aj.SweepError, match="hold the same trajectories"):
+        aj.open_sweep(store)
+
+
+def test_broken_stores_name_the_problem(tmp_path):
+    spec = aj.SweepSpec.load(_spec(tmp_path))
+    (tmp_path / "s").mkdir()
+    (tmp_path / "s" / "spec.json").write_text("{ not json")
+    for call in (lambda: aj.open_sweep(tmp_path / "s"), lambda: aj.run_sweep(spec, tmp_path / "s")):
+        with pytest.raises(aj.SweepError, match="spec.json: not a sweep store's spec"):
+            call()
+    with pytest.raises(aj.ConfigError, match="--trajectories: must be in"):
+        aj.run_sweep(spec, tmp_path / "t", trajectories=10**12)
+    assert not (tmp_path / "t").exists()
 
 
 def test_changed_spec_is_refused(tmp_path, capsys):
@@ -184,6 +253,9 @@ def test_failures_are_flagged_not_averaged(tmp_path):
         ("[random]\nk_rho = {uniform = [-10.0, 10.0]}\n", "random.k_rho: must be > 0"),
         ("[random]\namplitude = {uniform = [0.1]}\n", "random.amplitude"),
         ("[base.run]\ndivergence_threshold = -1.0\n", "run.divergence_threshold"),
+        ("[sweep]\nseed = 12345678901234567890\n", "sweep.seed: must be in"),
+        ("[base.reference]\nseed = -1\n", "reference.seed"),
+        ("[sweep]\ntrajectories = 1000000000000\n", "sweep.trajectories: must be in"),
     ],
 )
 def test_bad_specs(text, match):
@@ -228,6 +300,7 @@ GP_SPEC = """
 [sweep]
 trajectories = 12
 chunk_size = 8
+batch = 2
 seed = 3
 controllers = ["arfbl", "fbl"]
 models = ["gp"]
@@ -272,15 +345,32 @@ def test_gp_data_size_axis(tmp_path):
     assert float(sol.metrics.ss_rms) == pytest.approx(ds["ss_rms"].values[7], rel=1e-5)
     gp = aj.claim_rows(ds, "fbl")
     assert gp[0]["pairs"] == 6 and {r["value"] for r in gp if r["axis"] == "model"} == {"gp10", "gp20"}
-    # Resumed with another chunk size (batches of 2 per variant, as above), chunk [3, 9)
-    # starts inside draw 0 and reaches three draws' fits where a batch holds two: the
-    # same records, up to rounding (GP programs of other batch sizes round differently,
-    # and the hard law's switching amplifies it: 2e-10 relative in TV measured; a
-    # wrongly gathered fit would be another GP, off by far more).
+    # Resumed with another chunk size: chunk [3, 6) starts inside draw 0 and reaches
+    # into draw 1, then [6, 12).  The same records to the last bit (fits and runs in
+    # the same programs of batch 2).
     aj.run_sweep(spec, tmp_path / "r", trajectories=3, chunk_size=6, progress=False)
     aj.run_sweep(spec, tmp_path / "r", chunk_size=6, progress=False)
-    assert sorted(p.name for p in (tmp_path / "r" / "chunks").glob("*.nc"))[1] == "000000003-000000009.nc"
+    names = sorted(p.name.split(".")[0] for p in (tmp_path / "r" / "chunks").glob("*.nc"))
+    assert names == ["000000000-000000003", "000000003-000000006", "000000006-000000012"]
     resumed = aj.open_sweep(tmp_path / "r")
     np.testing.assert_array_equal(resumed["trajectory"].values, np.arange(12))
-    for k in ("ss_rms", "gp_nmll", "tv_per_s"):
-        np.testing.assert_allclose(resumed[k].values, ds[k].values, rtol=1e-8)
+    for k in ("ss_rms", "gp_nmll", "tv_per_s", "final_rho"):
+        np.testing.assert_array_equal(resumed[k].values, ds[k].values)
+
+
+def test_report_with_every_pair_failed(tmp_path, reference_run):
+    """Claims 3-6 on a GP store in which every pair has a failed member: no pair to
+    decide them on, said so (an IndexError before)."""
+    import json
+
+    from arfbl_jax._report import _claims_markdown
+
+    ds = reference_run.copy()
+    spec = json.loads(ds.attrs["spec"])
+    spec["sweep"].update(models=["gp"], gp_samples=[10])
+    ds.attrs["spec"] = json.dumps(spec)
+    ds["model"] = ("trajectory", np.full(ds.sizes["trajectory"], "gp"))
+    ds["status"] = ("trajectory", np.where(ds["controller"].values.astype(str) == "fbl", 3, 0))
+    rows = aj.claim_rows(ds, "fbl")
+    assert rows == [{"axis": "all", "value": "", "pairs": 0, "excluded_pairs": 6}]
+    assert "No pair to decide them on: in all 6 a member failed." in _claims_markdown(rows, "fbl")

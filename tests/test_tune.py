@@ -150,3 +150,36 @@ def test_descent_takes_steps_with_many_screened_draws_only_if_the_loss_fell(clif
         assert float(best_x[0]) <= 0.5 and not any(r["accepted"] for r in past)
     else:
         assert float(best_x[0]) == pytest.approx(1.0, abs=0.05)
+
+
+def test_an_interrupted_output_write_mixes_no_runs(tmp_path, monkeypatch):
+    from matplotlib.figure import Figure
+
+    from arfbl_jax import _tune
+
+    outputs = {"tuned.toml": "new\n", "loss.csv": "new\n", "evaluation.json": "{}\n", "evaluation.md": "new\n"}
+    for name in (*outputs, "loss.png"):
+        (tmp_path / name).write_text("last run's")
+    written = []
+
+    def dying(path, text):
+        if written:
+            raise KeyboardInterrupt
+        written.append(path.name)
+        path.write_text(text)
+
+    monkeypatch.setattr(_tune, "write_text", dying)
+    with pytest.raises(KeyboardInterrupt):
+        _tune._write_outputs(tmp_path, outputs, Figure())
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["tuned.toml"]
+    assert (tmp_path / "tuned.toml").read_text() == "new\n"
+
+
+@pytest.mark.slow
+def test_grid_store_of_more_draws_gives_the_grid_of_these(tmp_path):
+    three = aj.TuneSpec.from_dict(tomllib.loads(SPEC))
+    two = aj.TuneSpec.from_dict(tomllib.loads(SPEC.replace("train_trajectories = 3", "train_trajectories = 2")))
+    reused = (aj.grid_search(three, tmp_path / "store"), aj.grid_search(two, tmp_path / "store"))[1]
+    fresh = aj.grid_search(two, tmp_path / "fresh")
+    assert reused["trajectories"] == fresh["trajectories"] == 8
+    assert reused["costs"] == fresh["costs"] and reused["best"] == fresh["best"]
