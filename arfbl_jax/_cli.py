@@ -6,11 +6,24 @@ import sys
 
 def _simulate(args):
     from ._experiment import Experiment
-    from ._io import solution_dataset, write_netcdf
+    from ._io import check_writable, solution_dataset, write_netcdf
     from ._simulate import Status
 
     exp = Experiment.load(args.config)
-    plant, controller, reference = exp.build()
+    if args.save_gp is not None and exp.model.kind != "gp":
+        raise ValueError(f"--save-gp: the model is {exp.model.kind!r}, not a GP (model.kind = 'gp')")
+    for path in filter(None, (args.out, args.save_gp)):
+        check_writable(path)
+    plant = exp.make_plant()
+    if exp.model.kind == "gp":
+        model, data, fit = exp.make_gp(plant)
+        if args.save_gp is not None:
+            model.save(args.save_gp, data, fit)
+            print(f"wrote {args.save_gp}: the GP model (gp.model_file accepts it)")
+    else:
+        model = exp.make_model(plant)
+    reference = exp.make_reference()
+    controller = exp.build_controller(plant, model, reference)
     sol = exp.simulate(plant, controller, reference, throw=False)
     write_netcdf(solution_dataset(sol, exp), args.out)
     m, status = sol.metrics, Status(int(sol.status))
@@ -65,6 +78,7 @@ def main(argv=None) -> int:
     p = sub.add_parser("simulate", help="simulate one run described by a TOML file")
     p.add_argument("config", help="TOML configuration")
     p.add_argument("--out", required=True, help="netCDF file to write")
+    p.add_argument("--save-gp", metavar="FILE.npz", help="model.kind = 'gp': also write the fitted GP there")
     p.set_defaults(func=_simulate)
     p = sub.add_parser("reproduce", help="reproduce the paper's experiments")
     p.add_argument("--out", default="results", help="output folder (default: results/)")

@@ -27,6 +27,7 @@ from ._references import SinusoidReference
 from ._schema import (
     NONNEGATIVE,
     POSITIVE,
+    SEED,
     ConfigError,
     Section,
     at_least,
@@ -81,18 +82,23 @@ def _factor_field(name):
     return setting(1.0, f"`scaled`: the plant's {name} times this", **POSITIVE)
 
 
+def _given_field(name, unit):
+    return setting(None, f"`given`: the model's {name} [{unit}]; not given: the plant's", **POSITIVE)
+
+
 @dataclass(frozen=True)
 class ModelSettings(Section):
     name = "model"
-    kind: Literal["exact", "nominal", "scaled", "random", "gp"] = setting(
+    kind: Literal["exact", "nominal", "scaled", "given", "random", "gp"] = setting(
         "nominal",
         "the controller's model: the plant itself; `nominal` (masses and inertias x mass_factor, "
-        "lengths x length_factor); `scaled` (each parameter x its factor); `random` (each parameter "
-        "x U[1 - delta, 1 + delta], key `seed`); `gp` (a GP fitted to identification data, `[gp]`)",
+        "lengths x length_factor); `scaled` (each parameter x its factor); `given` (the parameters "
+        "m1 ... I2 below, in the plant's units; one not given is the plant's); `random` (each parameter "
+        "x U[1 - delta, 1 + delta], key `seed`); `gp` (a GP, `[gp]`)",
     )
     mass_factor: float = setting(1.1, "`nominal`: masses and inertias x this", **POSITIVE)
     length_factor: float = setting(0.95, "`nominal`: lengths and centre-of-mass distances x this", **POSITIVE)
-    seed: int = setting(0, "`random`: the perturbation's key", **NONNEGATIVE)
+    seed: int = setting(0, "`random`: the perturbation's key", **SEED)
     delta: float = setting(0.2, "`random`: half-width of the factors", **half_open(0, 1))
     m1_factor: float = _factor_field("m1")
     m2_factor: float = _factor_field("m2")
@@ -102,6 +108,20 @@ class ModelSettings(Section):
     lc2_factor: float = _factor_field("lc2")
     I1_factor: float = _factor_field("I1")
     I2_factor: float = _factor_field("I2")
+    m1: float | None = _given_field("m1", "kg")
+    m2: float | None = _given_field("m2", "kg")
+    l1: float | None = _given_field("l1", "m")
+    l2: float | None = _given_field("l2", "m")
+    lc1: float | None = _given_field("lc1", "m")
+    lc2: float | None = _given_field("lc2", "m")
+    I1: float | None = _given_field("I1", "kg m^2")
+    I2: float | None = _given_field("I2", "kg m^2")
+
+    def __post_init__(self):
+        super().__post_init__()
+        given = [k for k in FACTOR_NAMES if getattr(self, k) is not None]
+        if given and self.kind != "given":
+            raise ConfigError(f"model.{given[0]}: a parameter value is used only with model.kind = 'given'")
 
 
 @dataclass(frozen=True)
@@ -109,19 +129,29 @@ class GPSettings(Section):
     """The GP model (`model.kind = "gp"`): data, then a fit with restarts."""
 
     name = "gp"
-    data_seed: int = setting(0, "key of the generated identification trajectory", **NONNEGATIVE)
+    model_file: str | None = setting(
+        None,
+        "`.npz` of a fitted GP (arrays X, lengthscale, variance, alpha; `simulate --save-gp` writes "
+        "one), used as it is: no data, no fit, the weights alpha exactly as given",
+    )
+    data_seed: int = setting(0, "key of the generated identification trajectory", **SEED)
     data_file: str | None = setting(
         None, "`.npz` (arrays X, y) or `.csv` (q1, q2, qd1, qd2, qdd1, qdd2, tau1, tau2) instead"
     )
     n_samples: int = setting(50, "samples of the identification trajectory", **at_least(MIN_SAMPLES))
     rate: float = setting(1.0, "sampling rate of the identification trajectory [Hz]", **POSITIVE)
     noise_std: float = setting(0.0, "std of Gaussian noise on the measured torques [N m]", **NONNEGATIVE)
-    fit_seed: int = setting(0, "key of the restarts' initial hyperparameters", **NONNEGATIVE)
+    fit_seed: int = setting(0, "key of the restarts' initial hyperparameters", **SEED)
     n_restarts: int = setting(
         8, "L-BFGS runs, from the data's scales then random hyperparameters; the best is kept", **at_least(1)
     )
     max_iters: int = setting(300, "L-BFGS iterations per restart at most", **at_least(1))
     gtol: float = setting(1e-5, "a restart stops when ||d NMLL / d log(hyperparameters)|| is below this", **POSITIVE)
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.model_file is not None and self.data_file is not None:
+            raise ConfigError("gp.model_file: a fitted model needs no data; give model_file or data_file, not both")
 
 
 @dataclass(frozen=True)
@@ -129,7 +159,7 @@ class ReferenceSettings(Section):
     """The reference of eq. 19, `q^d_i = A sum_k sin(omega_ik t)`."""
 
     name = "reference"
-    seed: int = setting(0, "key of the random frequencies", **NONNEGATIVE)
+    seed: int = setting(0, "key of the random frequencies", **SEED)
     omega: tuple[tuple[float, ...], ...] | None = setting(
         None, "the frequencies instead, one list per joint [rad/s]", **POSITIVE
     )
@@ -317,15 +347,23 @@ class Experiment(Section):
             return nominal_model(plant, mass_factor=m.mass_factor, length_factor=m.length_factor)
         if m.kind == "scaled":
             return plant.scaled(**{k: getattr(m, f"{k}_factor") for k in FACTOR_NAMES})
+        if m.kind == "given":
+            return dataclasses.replace(plant, **{k: getattr(m, k) for k in FACTOR_NAMES if getattr(m, k) is not None})
         if m.kind == "gp":
             return self.make_gp(plant)[0]
         return random_perturbation(jax.random.key(m.seed), plant, m.delta)
 
-    def make_gp(self, plant: RRArm) -> tuple[GPModel, GPData, GPFit]:
-        """``[gp]``: data from ``data_file`` or generated from ``data_seed`` (a
-        reference-type trajectory of this experiment's amplitude and ``n_terms``),
-        hyperparameters fitted with restarts from ``fit_seed``."""
+    def make_gp(self, plant: RRArm) -> tuple[GPModel, GPData | None, GPFit | None]:
+        """``[gp]``: the model of ``model_file`` (data and fit ``None``), or one fitted
+        with restarts from ``fit_seed`` to the data of ``data_file`` or generated from
+        ``data_seed`` (a reference-type trajectory of this experiment's amplitude and
+        ``n_terms``)."""
         g, r = self.gp, self.reference
+        if g.model_file is not None:
+            try:
+                return GPModel.load(g.model_file), None, None
+            except ValueError as err:
+                raise ConfigError(f"gp.model_file: {err}") from None
         if g.data_file is not None:
             try:
                 data = GPData.load(g.data_file)
@@ -452,13 +490,16 @@ class Experiment(Section):
             throw=throw,
         )
 
+    def build_controller(self, plant: AbstractModel, model: AbstractModel, reference) -> AbstractController:
+        """``run.controller`` with ``model``, and RFBL's bounds for ``plant`` and ``reference``."""
+        bounds = self.make_bounds(plant, model, reference) if self.run.controller == "rfbl" else None
+        return self.make_controller(model, bounds=bounds)
+
     def build(self) -> tuple[RRArm, AbstractController, SinusoidReference]:
         """The plant, controller (``run.controller``) and reference of this run."""
         plant = self.make_plant()
-        model = self.make_model(plant)
         reference = self.make_reference()
-        bounds = self.make_bounds(plant, model, reference) if self.run.controller == "rfbl" else None
-        return plant, self.make_controller(model, bounds=bounds), reference
+        return plant, self.build_controller(plant, self.make_model(plant), reference), reference
 
 
 @eqx.filter_jit

@@ -7,6 +7,7 @@ the dynamics components derived from its posterior mean (paper section IV, V-B).
 """
 
 import math
+import zipfile
 from pathlib import Path
 
 import equinox as eqx
@@ -19,10 +20,26 @@ import optax
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from ._dynamics import AbstractModel, RRArm
+from ._io import atomic_write
 from ._misc import solve
 from ._references import SinusoidReference
 
 MIN_SAMPLES = 5
+
+
+def _load_npz(path: Path, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """The float arrays ``keys`` of the ``.npz`` file ``path``; ``ValueError`` naming
+    the file and what is wrong."""
+    if not zipfile.is_zipfile(path):
+        raise ValueError(f"{path}: not a readable .npz file (not a zip archive)")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            missing = [k for k in keys if k not in f]
+            if missing:
+                raise ValueError(f"{path}: missing arrays {missing} (found {list(f.keys())})")
+            return {k: np.asarray(f[k], dtype=float) for k in keys}
+    except (OSError, EOFError, TypeError, zipfile.BadZipFile) as err:
+        raise ValueError(f"{path}: not a readable .npz file ({err})") from None
 
 
 class GPData(eqx.Module):
@@ -54,10 +71,8 @@ class GPData(eqx.Module):
         if not path.exists():
             raise ValueError(f"GP data file not found: {path}")
         if path.suffix == ".npz":
-            with np.load(path) as f:
-                if "X" not in f or "y" not in f:
-                    raise ValueError(f"{path}: expected arrays 'X' and 'y', found {list(f.keys())}")
-                return cls(f["X"].astype(float), f["y"].astype(float))
+            arrays = _load_npz(path, ("X", "y"))
+            return cls(arrays["X"], arrays["y"])
         if path.suffix == ".csv":
             try:
                 table = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
@@ -106,6 +121,7 @@ class GPFit(eqx.Module):
     iterations: Int[Array, " joint"]  # L-BFGS iterations of the best restart
 
 
+_MODEL_SHAPES = {"X": ("n", 6), "lengthscale": (2, 6), "variance": (2,), "alpha": ("n", 2)}
 JITTER = 1e-6  # GPJax's default, added to the kernel matrix's diagonal (a noise floor)
 
 
@@ -203,32 +219,85 @@ def fit_gp(
 class GPModel(AbstractModel):
     """The GP posterior mean as a model: ``tau_hat`` and the components above.
 
-    Everything that does not depend on the state is computed once, here: the
-    representer weights (scaled by the kernel variance), and the kernel factors of
-    the velocity and acceleration inputs at the fixed points ``qdot = 0`` and
-    ``qdd in {0, e_1, e_2}``.  The RBF kernel factorises over input dimensions, so
-    one evaluation of the ``q`` factor serves ``g_hat``, ``M_hat`` and ``n_hat``.
+    Defined by the training inputs ``X``, each joint's RBF ``lengthscale`` and
+    ``variance``, and its representer weights ``alpha = Sigma^{-1} y``, so that
+    ``tau_hat_j(x) = variance_j sum_n alpha_jn k_j(x, X_n)``.  Built from a fit
+    (:meth:`from_fit`), or from a file (:meth:`load`) with the weights used exactly as
+    given.  Everything that does not depend on the state is computed once, here: the
+    weights scaled by the variance, and the kernel factors of the velocity and
+    acceleration inputs at the fixed points ``qdot = 0`` and ``qdd in {0, e_1, e_2}``.
+    The RBF kernel factorises over input dimensions, so one evaluation of the ``q``
+    factor serves ``g_hat``, ``M_hat`` and ``n_hat``.
     """
 
     X: Float[Array, "sample 6"]
+    lengthscale: Float[Array, "joint 6"]
+    variance: Float[Array, " joint"]
+    alpha: Float[Array, "joint sample"]
     inv_ell: Float[Array, "joint 6"]
-    weights: Float[Array, "joint sample"]  # variance * representer weights
+    weights: Float[Array, "joint sample"]  # variance * alpha
     k_v0: Float[Array, "joint sample"]  # velocity factor at qdot = 0
     k_a: Float[Array, "joint 3 sample"]  # acceleration factor at qdd = 0, e_1, e_2
 
+    def __init__(self, X, lengthscale, variance, alpha):
+        self.X, self.lengthscale, self.variance, self.alpha = X, lengthscale, variance, alpha
+        self.inv_ell = 1.0 / lengthscale
+        self.weights = variance[:, None] * alpha
+        self.k_v0 = _factor(jnp.zeros(2), X[:, 2:4], self.inv_ell[:, 2:4])
+        a_points = jnp.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+        self.k_a = jax.vmap(lambda a: _factor(a, X[:, 4:6], self.inv_ell[:, 4:6]), out_axes=1)(a_points)
+
     @classmethod
     def from_fit(cls, data: GPData, fit: GPFit) -> "GPModel":
-        def weights(y, ell, var, noise):
-            post = _gp_model(ell, var, noise).condition(gpx.Dataset(X=data.X, y=y[:, None]))
-            return var * post.representer_weights[:, 0]
+        """The posterior mean of the fitted GPs (GPJax's representer weights, with the
+        fit's jitter)."""
 
-        w = jax.vmap(weights, in_axes=(1, 0, 0, 0))(data.y, fit.lengthscale, fit.variance, fit.noise_std)
-        inv_ell = 1.0 / fit.lengthscale
-        X = data.X
-        k_v0 = _factor(jnp.zeros(2), X[:, 2:4], inv_ell[:, 2:4])
-        a_points = jnp.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
-        k_a = jax.vmap(lambda a: _factor(a, X[:, 4:6], inv_ell[:, 4:6]), out_axes=1)(a_points)
-        return cls(X, inv_ell, w, k_v0, k_a)
+        def alpha(y, ell, var, noise):
+            return _gp_model(ell, var, noise).condition(gpx.Dataset(X=data.X, y=y[:, None])).representer_weights[:, 0]
+
+        hyper = (data.y, fit.lengthscale, fit.variance, fit.noise_std)
+        return cls(data.X, fit.lengthscale, fit.variance, jax.vmap(alpha, in_axes=(1, 0, 0, 0))(*hyper))
+
+    def save(self, path: str | Path, data: GPData | None = None, fit: GPFit | None = None) -> None:
+        """Write ``.npz``: ``X``, ``lengthscale``, ``variance``, ``alpha`` (sample x
+        joint), and, given the data and fit, ``y``, ``noise_std`` and ``nmll`` for the
+        record (:meth:`load` reads only the first four)."""
+        arrays = dict(X=self.X, lengthscale=self.lengthscale, variance=self.variance, alpha=self.alpha.T)
+        if data is not None:
+            arrays["y"] = data.y
+        if fit is not None:
+            arrays.update(noise_std=fit.noise_std, nmll=fit.nmll)
+
+        def write(tmp):
+            with open(tmp, "wb") as f:
+                np.savez(f, **{k: np.asarray(v) for k, v in arrays.items()})
+
+        atomic_write(path, write)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "GPModel":
+        """A GP posterior mean from ``.npz`` with arrays ``X`` (sample x 6: q, qdot,
+        qdd), ``lengthscale`` (joint x 6), ``variance`` (joint) and ``alpha`` (sample x
+        joint, the representer weights ``Sigma^{-1} y``), as :meth:`save` writes them;
+        the weights are used as given, without re-solving."""
+        path = Path(path)
+        if path.suffix != ".npz":
+            raise ValueError(f"GP model file must be .npz, got {path.name}")
+        if not path.is_file():
+            raise ValueError(f"GP model file not found: {path}")
+        arrays = _load_npz(path, tuple(_MODEL_SHAPES))
+        n = arrays["X"].shape[0] if arrays["X"].ndim == 2 else -1
+        for key, shape in _MODEL_SHAPES.items():
+            want = tuple(n if d == "n" else d for d in shape)
+            if arrays[key].shape != want:
+                raise ValueError(f"{path}: {key} must have shape {want}, got {arrays[key].shape}")
+            if not np.all(np.isfinite(arrays[key])):
+                raise ValueError(f"{path}: {key} must be finite (found NaN or inf)")
+        for key in ("lengthscale", "variance"):
+            if not np.all(arrays[key] > 0):
+                raise ValueError(f"{path}: {key} must be > 0")
+        a = {k: jnp.asarray(v) for k, v in arrays.items()}
+        return cls(a["X"], a["lengthscale"], a["variance"], a["alpha"].T)
 
     def tau_hat(self, q, qdot, qdd) -> Float[Array, " joint"]:
         """The raw posterior mean of the torques."""
@@ -278,7 +347,7 @@ def fit_diagnostics(data: GPData, fit: GPFit, model: "GPModel") -> dict:
     out = {"condition_number": [], "weights_relative_residual": []}
     for j in range(y.shape[1]):
         sigma = np.asarray(_sigma(data.X, fit.lengthscale[j], fit.variance[j], fit.noise_std[j]))
-        alpha = np.asarray(model.weights[j] / fit.variance[j])
+        alpha = np.asarray(model.alpha[j])
         out["condition_number"].append(float(np.linalg.cond(sigma)))
         out["weights_relative_residual"].append(
             float(np.linalg.norm(sigma @ alpha - y[:, j]) / np.linalg.norm(y[:, j]))

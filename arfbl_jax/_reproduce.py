@@ -14,7 +14,8 @@ from matplotlib.figure import Figure
 from ._claims import BY_NUMBER, EQ18_EPS1, decide_claim
 from ._experiment import Experiment
 from ._gp import fit_diagnostics, model_quality
-from ._io import metrics_dict, save_figure, write_text
+from ._io import check_writable, metrics_dict, save_figure, write_text
+from ._schema import ConfigError
 
 
 @eqx.filter_jit
@@ -50,6 +51,8 @@ def experiment2(exp: Experiment | None = None) -> dict:
     """Experiment 2 (GP model from 50 samples): FBL vs ARFBL (``k_rho = 500``), hard
     law.  The GP is fitted once and shared by both controllers."""
     base = (exp or Experiment()).replace(switching={"law": "hard"}, model={"kind": "gp"}, controller={"k_rho": 500.0})
+    if base.gp.model_file is not None:
+        raise ConfigError("gp.model_file: experiment 2 fits its own GP; leave model_file unset")
     plant = base.make_plant()
     model, data, fit = base.make_gp(plant)
     reference = base.make_reference()
@@ -59,7 +62,7 @@ def experiment2(exp: Experiment | None = None) -> dict:
     }
     quality = model_quality(model, plant, jax.random.key(base.gp.data_seed + 10_000))
     quality.update(fit_diagnostics(data, fit, model))
-    return {"experiment": base, "runs": runs, "fit": fit, "data": data, "quality": quality}
+    return {"experiment": base, "runs": runs, "model": model, "fit": fit, "data": data, "quality": quality}
 
 
 def claims_experiment1(exp) -> list[dict]:
@@ -176,7 +179,7 @@ def _figure_rho(runs, names, title) -> Figure:
 def reproduce(out_dir: str | Path = "results", *, progress=print) -> list[dict]:
     """Run the paper's experiments and write figures, ``claims.md`` and ``claims.json``
     to ``out_dir``.  Every file is written atomically."""
-    out = Path(out_dir)
+    out = check_writable(out_dir, folder=True)
     start = time.perf_counter()
     progress("experiment 1: perturbed nominal model (ARFBL, RFBL, FBL, ARFBL eq. 18)")
     exp1 = experiment1()
@@ -209,6 +212,7 @@ def reproduce(out_dir: str | Path = "results", *, progress=print) -> list[dict]:
     for name, fig in figures.items():
         save_figure(fig, out / name, dpi=110)
     claims = sorted(claims, key=lambda c: c["claim"])
+    exp2["model"].save(out / "gp_model.npz", exp2["data"], fit)
     write_text(out / "claims.json", json.dumps(claims, indent=2) + "\n")
     write_text(out / "claims.md", claims_markdown(claims, tables) + _gp_markdown(exp2))
     for c in claims:

@@ -77,6 +77,26 @@ def test_failed_run_is_written_with_its_status(tmp_path, capsys):
     assert ds.attrs["metric_status"] == int(aj.Status.DIVERGED) and "diverged" in ds.attrs["status_message"]
 
 
+def test_output_paths_are_checked_before_the_run(tmp_path, capsys):
+    config = str(_write(tmp_path, GOOD))
+    assert main(["simulate", config, "--out", str(tmp_path)]) == 2
+    assert "is a folder" in capsys.readouterr().err
+    (tmp_path / "file").write_text("")
+    assert main(["simulate", config, "--out", str(tmp_path / "file" / "run.nc")]) == 2
+    assert "cannot write there" in capsys.readouterr().err
+    assert main(["simulate", config, "--out", str(tmp_path / "run.nc"), "--save-gp", str(tmp_path / "gp.npz")]) == 2
+    assert "--save-gp" in capsys.readouterr().err and not (tmp_path / "run.nc").exists()
+    assert main(["reproduce", "--out", str(tmp_path / "file")]) == 2
+    assert "cannot write there" in capsys.readouterr().err
+
+
+def test_non_utf8_config_is_named(tmp_path, capsys):
+    path = tmp_path / "latin1.toml"
+    path.write_bytes("[run]\n# réglage\nt1 = 0.5\n".encode("latin-1"))
+    assert main(["simulate", str(path), "--out", str(tmp_path / "run.nc")]) == 2
+    assert f"{path}: not UTF-8 text" in capsys.readouterr().err
+
+
 def test_rfbl_refusal_at_the_command_line(tmp_path, capsys):
     text = "[run]\ncontroller = 'rfbl'\nt1 = 0.1\n[model]\nkind = 'scaled'\nm1_factor = 3.0\nm2_factor = 3.0\nI1_factor = 3.0\nI2_factor = 3.0\n"
     out = tmp_path / "run.nc"
@@ -131,6 +151,13 @@ def test_gp_model_from_config(tmp_path, capsys, plant):
     assert main(["simulate", str(_write(tmp_path, text)), "--out", str(out)]) == 0
     ds = xr.open_dataset(out)
     assert ds.attrs["config_model_kind"] == "gp" and ds.attrs["metric_status"] == 0
+    # The fitted GP, saved and given back as model_file: the same run, without a fit.
+    assert (
+        main(["simulate", str(_write(tmp_path, text)), "--out", str(out), "--save-gp", str(tmp_path / "gp.npz")]) == 0
+    )
+    again = text.split("[gp]")[0] + f"[gp]\nmodel_file = '{tmp_path / 'gp.npz'}'\n"
+    assert main(["simulate", str(_write(tmp_path, again, "again.toml")), "--out", str(tmp_path / "again.nc")]) == 0
+    np.testing.assert_array_equal(xr.open_dataset(tmp_path / "again.nc")["q"], xr.open_dataset(out)["q"])
     bad = text.replace("data.npz", "nothing.npz")
     out2 = tmp_path / "run2.nc"
     assert main(["simulate", str(_write(tmp_path, bad, "bad.toml")), "--out", str(out2)]) == 2

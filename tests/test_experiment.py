@@ -30,6 +30,9 @@ ROOT = Path(__file__).parent.parent
         ("[model]\ndelta = 1.5\n", "model.delta"),
         ("[bounds]\nq = 1\n", "bounds.q"),
         ("gains = 3\n", "[gains]"),
+        ("[model]\nm1 = 8.0\n", "model.m1"),
+        ("[model]\nkind = 'given'\nI2 = 0.0\n", "model.I2"),
+        ("[gp]\nmodel_file = 'a.npz'\ndata_file = 'b.npz'\n", "gp.model_file"),
     ],
 )
 def test_bad_settings_name_the_key(text, key):
@@ -41,6 +44,13 @@ def test_settings_are_checked_at_construction_too():
     with pytest.raises(aj.ConfigError, match="gains.kp"):
         aj.Experiment(gains=dataclasses.replace(aj.Experiment().gains, kp=-1.0))
     assert aj.Experiment().gains == aj.Experiment.from_dict({"gains": {"kp": 100}}).gains  # 100 -> 100.0
+
+
+def test_given_model_parameters(plant):
+    exp = aj.Experiment.from_dict({"model": {"kind": "given", "m1": 8.5, "lc2": 0.04}})
+    model = exp.make_model(plant)
+    assert float(model.m1) == 8.5 and float(model.lc2) == 0.04
+    assert all(float(getattr(model, k)) == float(getattr(plant, k)) for k in ("m2", "l1", "l2", "lc1", "I1", "I2"))
 
 
 def test_toml_round_trip():

@@ -165,3 +165,49 @@ def test_data_files(tmp_path, plant):
         aj.GPData.load(tmp_path / "bad.csv")
     with pytest.raises(ValueError, match="not found"):
         aj.GPData.load(tmp_path / "missing.npz")
+
+
+def test_model_file_round_trip_and_weights_used_as_given(tmp_path, gp):
+    data, fit, model = gp
+    model.save(tmp_path / "gp.npz", data, fit)
+    loaded = aj.GPModel.load(tmp_path / "gp.npz")
+    x = jnp.asarray(np.asarray(data.X[:8]) + 0.03)
+    tau = lambda m: jax.vmap(lambda x: m.tau_hat(x[:2], x[2:4], x[4:]))(x)
+    np.testing.assert_array_equal(tau(loaded), tau(model))
+    # Weights from elsewhere (scikit-learn's alpha_, solved without jitter) are used
+    # exactly: the loaded model predicts what scikit-learn predicts.
+    X, y = np.asarray(data.X), np.asarray(data.y)
+    alpha, sk = [], []
+    for j in range(2):
+        kernel = ConstantKernel(float(fit.variance[j]), "fixed") * RBF(np.asarray(fit.lengthscale[j]), "fixed")
+        kernel = kernel + WhiteKernel(float(fit.noise_std[j]) ** 2 + 1e-3, "fixed")
+        reg = GaussianProcessRegressor(kernel, optimizer=None).fit(X, y[:, j])
+        alpha.append(reg.alpha_)
+        sk.append(reg.predict(np.asarray(x)))
+    np.savez(tmp_path / "sk.npz", X=X, lengthscale=fit.lengthscale, variance=fit.variance, alpha=np.stack(alpha, 1))
+    given = aj.GPModel.load(tmp_path / "sk.npz")
+    np.testing.assert_array_equal(given.alpha, np.stack(alpha))
+    # Rounding of the sums is relative to sum |weights| (as above), here about 1e5.
+    atol = 1e-14 * float(jnp.abs(given.weights).sum())
+    np.testing.assert_allclose(tau(given), np.stack(sk, 1), rtol=0, atol=atol)
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (dict(alpha=None), "missing arrays \\['alpha'\\]"),
+        (dict(lengthscale=np.ones((2, 5))), "lengthscale must have shape \\(2, 6\\)"),
+        (dict(alpha=np.ones((9, 2))), "alpha must have shape \\(10, 2\\)"),
+        (dict(variance=np.array([1.0, -1.0])), "variance must be > 0"),
+        (dict(X=np.full((10, 6), np.inf)), "X must be finite"),
+    ],
+)
+def test_bad_model_files_rejected(tmp_path, change, match):
+    arrays = dict(X=np.zeros((10, 6)), lengthscale=np.ones((2, 6)), variance=np.ones(2), alpha=np.ones((10, 2)))
+    arrays = {k: v for k, v in {**arrays, **change}.items() if v is not None}
+    np.savez(tmp_path / "m.npz", **arrays)
+    with pytest.raises(ValueError, match=match):
+        aj.GPModel.load(tmp_path / "m.npz")
+    (tmp_path / "junk.npz").write_bytes(b"not a zip file")
+    with pytest.raises(ValueError, match="not a readable .npz"):
+        aj.GPModel.load(tmp_path / "junk.npz")
