@@ -228,7 +228,10 @@ class ARFBL(AbstractController):
       rho's relaxation).  With slope ``s = dr/d rho < 0``, the rate
       ``-(dr/dt + r / relaxation) / s`` (``dr/dt`` along the flow at fixed rho)
       drives the residual to 0 as ``exp(-t / relaxation)``; ``rho_dot = clip(min(rate_V,
-      rate_z), 0, k_rho)``, with ``rate_z = 0`` inside the layer.  Below a face this is
+      rate_z), 0, k_rho)``, with ``rate_V = 0`` below the face ``V_dot = -eps1`` and
+      ``rate_z = 0`` inside the layer, as in eq. 15.  (Anticipating the V face from
+      below lets a fast-oscillating ``dV_dot/dt``, clipped at 0, pump rho up where the
+      1 ms loop is stiff.)  Below a face this is
       ``k_rho``, above it 0, and on it the sliding rate, so rho follows the Filippov
       solution without the stage quanta of the pointwise law.  A face whose slope is
       not negative falls back to its indicator.  ``relaxation`` is best at half the
@@ -285,6 +288,7 @@ class ARFBL(AbstractController):
             return jnp.where(descends, -(rate + residual / tau) / safe, self.k_rho * fallback)
 
         rate_v = rate_to(V_dot + self.eps1, surfaces.vdot_rate, surfaces.vdot_slope, below)
+        rate_v = jnp.where(below > 0, rate_v, 0.0)
         reach = surfaces.z_rate + (z_norm - self.eps) / (4 * tau)
         reach_rate = surfaces.z_rate_rate + surfaces.z_rate / (4 * tau)
         rate_z = jnp.where(outside > 0, rate_to(reach, reach_rate, surfaces.z_rate_slope, outside), 0.0)

@@ -100,6 +100,9 @@ def test_equivalent_rate_follows_the_sliding_faces(model, gains):
     assert ctrl.uses_surfaces
     assert f(5.0, 0.7) == 1000.0  # far below the V face, outside the layer: k_rho
     assert f(-5.0, 0.7) == 0.0  # above it: frozen
+    # Above it and rising fast: still frozen, as eq. 15 says (a rate anticipating the
+    # face, clipped at 0, pumped rho up where dV_dot/dt oscillates at the 1 ms step).
+    assert f(-0.04, 0.7, vdot_rate=1e3) == 0.0
     assert f(5.0, 0.3, z_rate=50.0) == 0.0  # inside the layer: frozen, whatever z does
     # On the V face, rho grows at the rate that keeps V_dot there: -vdot_rate / slope.
     assert f(0.0, 0.7, vdot_rate=4.0) == pytest.approx(2.0)
