@@ -195,7 +195,7 @@ def _worker(args, devices=1, timeout=900):
     import tempfile
 
     # multi_thread_eigen=false: with it on, 2 forced host devices deadlocked intermittently;
-    # with it off they still did in 2 of 4 runs (README).  One device runs
+    # with it off they still did in 2 of 4 runs (docs/usage.md).  One device runs
     # with XLA's defaults (with these flags it hung once, in chunk 3).
     env = dict(os.environ)
     if devices > 1:
