@@ -7,6 +7,7 @@ import jax
 # Control experiments need float64 (tolerances of 1e-8 in the tests, stiff switching).
 jax.config.update("jax_enable_x64", True)
 
+from . import robots as robots
 from ._bounds import BoundsGrid as BoundsGrid
 from ._bounds import RobustBounds as RobustBounds
 from ._bounds import robust_bounds as robust_bounds
@@ -36,6 +37,7 @@ from ._references import SinusoidReference as SinusoidReference
 from ._report import claim_rows as claim_rows
 from ._report import report as report
 from ._schema import ConfigError as ConfigError
+from ._serial import SerialArm as SerialArm
 from ._simulate import RK4 as RK4
 from ._simulate import Integrator as Integrator
 from ._simulate import Metrics as Metrics

@@ -1,0 +1,42 @@
+"""Robots shipped with arfbl-jax, as :class:`arfbl_jax.SerialArm` models.
+
+Each comes from a URDF file in this folder, whose header names the source of its
+parameters; :func:`urdf_path` gives the file, to read or to copy as a template.
+"""
+
+from importlib.resources import files
+from pathlib import Path
+
+from .._serial import SerialArm
+
+ROBOTS = ("rr", "panda", "iiwa14")
+
+
+def urdf_path(name: str) -> Path:
+    """The shipped URDF file of robot ``name`` (one of :data:`ROBOTS`)."""
+    if name not in ROBOTS:
+        raise ValueError(f"unknown robot {name!r}; shipped: {list(ROBOTS)}")
+    return Path(str(files(__package__) / f"{name}.urdf"))
+
+
+def rr(**kwargs) -> SerialArm:
+    """The paper's RR arm (Table I) as a serial chain, in the vertical x-y plane with
+    gravity 9.8 m/s^2 along -y: the dynamics of :class:`arfbl_jax.RRArm`."""
+    return SerialArm.from_urdf(urdf_path("rr"), gravity=(0.0, -9.8, 0.0), **kwargs)
+
+
+def panda(**kwargs) -> SerialArm:
+    """The Franka Emika Panda (7 revolute joints) with its hand, fingers closed."""
+    return SerialArm.from_urdf(urdf_path("panda"), tip_link="panda_hand", **kwargs)
+
+
+def iiwa14(**kwargs) -> SerialArm:
+    """The KUKA LBR iiwa 14 R820 (7 revolute joints), bare flange."""
+    return SerialArm.from_urdf(urdf_path("iiwa14"), **kwargs)
+
+
+def load(name: str, **kwargs) -> SerialArm:
+    """The shipped robot ``name``."""
+    if name not in ROBOTS:
+        raise ValueError(f"unknown robot {name!r}; shipped: {list(ROBOTS)}")
+    return {"rr": rr, "panda": panda, "iiwa14": iiwa14}[name](**kwargs)

@@ -1,0 +1,287 @@
+"""SerialArm: the RR closed form, Pinocchio on the shipped URDFs, energy, perturbations,
+payloads and URDF errors."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import ROUNDING
+
+import arfbl_jax as aj
+from arfbl_jax import robots
+
+ARMS = {name: robots.load(name) for name in robots.ROBOTS}
+PIN_TOLERANCE = 1e-10  # relative, as the two programs differ only in rounding
+
+
+def random_states(arm, n, seed=0):
+    """``n`` states within the joint limits (a box of +-pi and 3 rad/s where a joint
+    has none), accelerations and torques."""
+    rng = np.random.default_rng(seed)
+    lo = np.where(np.isfinite(arm.lower), arm.lower, -np.pi)
+    hi = np.where(np.isfinite(arm.upper), arm.upper, np.pi)
+    v = np.where(np.isfinite(arm.velocity_limit), arm.velocity_limit, 3.0)
+    N = arm.n_joints
+    return (
+        rng.uniform(lo, hi, (n, N)),
+        rng.uniform(-v, v, (n, N)),
+        rng.uniform(-5, 5, (n, N)),
+        rng.uniform(-20, 20, (n, N)),
+    )
+
+
+@jax.jit
+def dynamics_terms(arm, q, qd, qdd, tau):
+    terms = lambda q, qd, qdd, tau: dict(
+        M=arm.M(q),
+        n=arm.n(q, qd),
+        g=arm.g(q),
+        id=arm.inverse_dynamics(q, qd, qdd),
+        fd=arm.forward_dynamics(q, qd, tau),
+    )
+    return jax.vmap(terms)(q, qd, qdd, tau)
+
+
+def pinocchio_model(name, arm, urdf_text=None):
+    pin = pytest.importorskip("pinocchio")
+    model = pin.buildModelFromXML(urdf_text or robots.urdf_path(name).read_text())
+    locked = [model.getJointId(j) for j in model.names[1:] if j not in arm.joint_names]
+    if locked:  # joints off the chain (the Panda's fingers), held at zero
+        model = pin.buildReducedModel(model, locked, pin.neutral(model))
+    model.gravity.linear = np.asarray(arm.gravity)
+    return pin, model
+
+
+def pinocchio_terms(pin, model, q, qd, qdd, tau):
+    data = model.createData()
+    out = {k: [] for k in ("M", "n", "g", "id", "fd")}
+    for x, v, a, t in zip(q, qd, qdd, tau):
+        # A continuous joint is (cos q, sin q) in Pinocchio's configuration.
+        xp = np.concatenate(
+            [[np.cos(xi), np.sin(xi)] if model.joints[i + 1].nq == 2 else [xi] for i, xi in enumerate(x)]
+        )
+        M = pin.crba(model, data, xp)
+        out["M"].append(np.triu(M) + np.triu(M, 1).T)
+        out["n"].append(pin.nonLinearEffects(model, data, xp, v).copy())
+        out["g"].append(pin.computeGeneralizedGravity(model, data, xp).copy())
+        out["id"].append(pin.rnea(model, data, xp, v, a).copy())
+        out["fd"].append(pin.aba(model, data, xp, v, t).copy())
+    return {k: np.stack(v) for k, v in out.items()}
+
+
+def assert_relative(got, ref, rtol, what):
+    for key in ref:
+        g, r = np.asarray(got[key]), ref[key]
+        scale = np.max(np.abs(r).reshape(len(r), -1), axis=1)
+        err = np.max(np.abs(g - r).reshape(len(r), -1), axis=1) / scale
+        assert err.max() < rtol, f"{what} {key}: relative error {err.max():.2e}"
+
+
+@pytest.mark.parametrize("name", robots.ROBOTS)
+def test_matches_pinocchio(name):
+    arm = ARMS[name]
+    states = random_states(arm, 200)
+    pin, model = pinocchio_model(name, arm)
+    assert model.nv == arm.n_joints
+    assert_relative(dynamics_terms(arm, *states), pinocchio_terms(pin, model, *states), PIN_TOLERANCE, name)
+
+
+def test_rr_chain_equals_closed_form(strict_promotion):
+    chain, closed = ARMS["rr"], aj.RRArm()
+    q, qd, qdd, tau = (jnp.asarray(x) for x in random_states(chain, 50, seed=1))
+    got = dynamics_terms(chain, q, qd, qdd, tau)
+    ref = dynamics_terms(closed, q, qd, qdd, tau)
+    for key in ref:
+        np.testing.assert_allclose(got[key], ref[key], rtol=ROUNDING, atol=ROUNDING, err_msg=key)
+
+
+@pytest.mark.parametrize("name", ["panda", "iiwa14"])
+def test_power_balance(name):
+    """``dE/dt = qdot . tau`` along the dynamics without friction (equivalent to
+    ``Mdot - 2C`` skew-symmetric)."""
+    arm = ARMS[name]
+    q, qd, _, tau = random_states(arm, 20, seed=2)
+
+    def power(q, qd, tau):
+        energy = lambda q, qd: arm.kinetic_energy(q, qd) + arm.potential_energy(q)
+        qdd = arm.forward_dynamics(q, qd, tau)
+        return jax.jvp(energy, (q, qd), (qd, qdd))[1], qd @ tau
+
+    dE, work = jax.jit(jax.vmap(power))(q, qd, tau)
+    np.testing.assert_allclose(dE, work, rtol=1e-10, atol=1e-10 * np.abs(work).max())
+
+
+def test_panda_energy_is_conserved():
+    """Unforced and frictionless, the Panda's energy is constant: RK4 at 0.25 ms over
+    10 s keeps it to 1e-8 of the kinetic energy's scale."""
+    arm = ARMS["panda"]
+    q0, qd0, _, _ = random_states(arm, 1, seed=3)
+    f = lambda y: jnp.concatenate([y[7:], arm.forward_dynamics(y[:7], y[7:], jnp.zeros(7))])
+    energy = lambda y: arm.kinetic_energy(y[:7], y[7:]) + arm.potential_energy(y[:7])
+    dt = 2.5e-4
+
+    def step(y, _):
+        k1 = f(y)
+        k2 = f(y + dt / 2 * k1)
+        k3 = f(y + dt / 2 * k2)
+        y = y + dt / 6 * (k1 + 2 * k2 + 2 * k3 + f(y + dt * k3))
+        return y, (energy(y), arm.kinetic_energy(y[:7], y[7:]))
+
+    y0 = jnp.concatenate([q0[0], qd0[0]])
+    E, kinetic = jax.jit(lambda y0: jax.lax.scan(step, y0, length=40_000)[1])(y0)
+    scale = float(jnp.max(kinetic))
+    assert scale > 1.0  # the arm swings: a drift test of a resting arm would prove nothing
+    assert float(jnp.max(jnp.abs(E - energy(y0)))) < 1e-8 * scale
+
+
+def test_friction_dissipates():
+    arm = robots.panda(viscous=np.full(7, 0.5), coulomb=np.full(7, 0.8))
+    q, qd, _, _ = random_states(arm, 50, seed=4)
+    zero = jnp.zeros(7)
+
+    def power(q, qd):
+        energy = lambda q, qd: arm.kinetic_energy(q, qd) + arm.potential_energy(q)
+        return jax.jvp(energy, (q, qd), (qd, arm.forward_dynamics(q, qd, zero)))[1]
+
+    P = jax.jit(jax.vmap(power))(q, qd)
+    friction = jax.vmap(lambda v: v @ (0.5 * v + 0.8 * jnp.tanh(v / 1e-2)))(jnp.asarray(qd))
+    np.testing.assert_allclose(P, -friction, rtol=1e-9, atol=1e-9)
+    assert np.all(np.asarray(P) < 0)
+
+
+def test_perturbations_stay_physical_and_vmap():
+    arm = ARMS["panda"]
+    keys = jax.random.split(jax.random.key(5), 64)
+    arms = jax.vmap(lambda k: arm.random_perturbation(k, delta=0.3))(keys)
+    for b in range(len(keys)):
+        for i in range(arm.n_joints):
+            aj._serial.check_inertial("perturbed", float(arms.mass[b, i]), np.asarray(arms.inertia[b, i]))
+    q, qd, _, tau = (jnp.asarray(x) for x in random_states(arm, 64, seed=6))
+    batched = jax.jit(jax.vmap(lambda a, q, qd, tau: a.forward_dynamics(q, qd, tau)))(arms, q, qd, tau)
+    one = jax.tree.map(lambda x: x[7], arms)
+    np.testing.assert_allclose(batched[7], one.forward_dynamics(q[7], qd[7], tau[7]), rtol=1e-12)
+
+
+def test_gradient_wrt_inertials_matches_finite_differences():
+    arm = ARMS["iiwa14"]
+    q, qd, _, tau = (jnp.asarray(x[0]) for x in random_states(arm, 1, seed=7))
+    f = jax.jit(lambda scale: jnp.sum(arm.scaled(mass=scale, size=1.0).forward_dynamics(q, qd, tau) ** 2))
+    s0 = jnp.linspace(0.9, 1.1, 7)
+    grad = jax.grad(f)(s0)
+    h = 1e-6
+    fd = np.array([(f(s0.at[i].add(h)) - f(s0.at[i].add(-h))) / (2 * h) for i in range(7)])
+    np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-8 * np.abs(fd).max())
+
+
+def test_payload_matches_pinocchio():
+    arm = ARMS["panda"]
+    mass, com, inertia = 2.0, np.array([0.01, -0.02, 0.05]), np.diag([4e-3, 5e-3, 6e-3])
+    loaded = arm.with_payload(mass, com, inertia)
+    text = robots.urdf_path("panda").read_text()
+    payload = f"""
+  <joint name="payload_joint" type="fixed"><parent link="panda_hand"/><child link="payload"/></joint>
+  <link name="payload"><inertial><origin xyz="{" ".join(map(str, com))}"/><mass value="{mass}"/>
+    <inertia ixx="4e-3" ixy="0" ixz="0" iyy="5e-3" iyz="0" izz="6e-3"/></inertial></link>
+</robot>"""
+    text = text.replace("</robot>", payload)
+    pin, model = pinocchio_model("panda", arm, text)
+    states = random_states(arm, 20, seed=8)
+    assert_relative(dynamics_terms(loaded, *states), pinocchio_terms(pin, model, *states), PIN_TOLERANCE, "payload")
+
+
+def test_tip_pose_is_the_hand():
+    pin, model = pinocchio_model("panda", ARMS["panda"])
+    data = model.createData()
+    q = random_states(ARMS["panda"], 1, seed=9)[0][0]
+    pin.framesForwardKinematics(model, data, q)
+    hand = data.oMf[model.getFrameId("panda_hand")]
+    R, p = ARMS["panda"].tip_pose(q)
+    np.testing.assert_allclose(R, hand.rotation, atol=1e-12)
+    np.testing.assert_allclose(p, hand.translation, atol=1e-12)
+
+
+URDF_LINK = '<link name="{0}"><inertial><mass value="1"/><inertia ixx="{1}" iyy="1" izz="1" ixy="0" ixz="0" iyz="0"/></inertial></link>'
+URDF_JOINT = '<joint name="{0}" type="{1}"><parent link="{2}"/><child link="{3}"/><axis xyz="0 0 1"/></joint>'
+
+
+def write_urdf(tmp_path, *parts):
+    path = tmp_path / "arm.urdf"
+    path.write_text('<robot name="t"><link name="base"/>' + "".join(parts) + "</robot>")
+    return path
+
+
+@pytest.mark.parametrize(
+    "parts, tip, message",
+    [
+        (
+            (URDF_LINK.format("a", 1), URDF_JOINT.format("j1", "floating", "base", "a")),
+            None,
+            "joint 'j1' on the chain is floating",
+        ),
+        (
+            (URDF_LINK.format("a", 1), URDF_JOINT.format("j1", "planar", "base", "a")),
+            None,
+            "joint 'j1' on the chain is planar",
+        ),
+        (
+            (
+                URDF_LINK.format("a", 1),
+                URDF_LINK.format("b", 1),
+                URDF_JOINT.format("j1", "revolute", "base", "a"),
+                URDF_JOINT.format("j2", "revolute", "a", "b"),
+                URDF_JOINT.format("j3", "revolute", "base", "b"),
+            ),
+            None,
+            "link 'b' is the child of joints 'j2' and 'j3'",
+        ),
+        (
+            ('<link name="a"/>', URDF_JOINT.format("j1", "revolute", "base", "a")),
+            None,
+            "link 'a' (moved by joint 'j1') has no <inertial>",
+        ),
+        (
+            (URDF_LINK.format("a", -1), URDF_JOINT.format("j1", "revolute", "base", "a")),
+            None,
+            "link 'a': inertia must be positive definite",
+        ),
+        (
+            (URDF_LINK.format("a", 3), URDF_JOINT.format("j1", "revolute", "base", "a")),
+            None,
+            "link 'a': principal moments",
+        ),
+        (
+            (
+                URDF_LINK.format("a", 1),
+                URDF_LINK.format("b", 1),
+                URDF_JOINT.format("j1", "revolute", "base", "a"),
+                URDF_JOINT.format("j2", "revolute", "base", "b"),
+            ),
+            None,
+            "several leaves ['a', 'b']",
+        ),
+        (
+            (URDF_LINK.format("a", 1), URDF_JOINT.format("j1", "revolute", "base", "a")),
+            "hand",
+            "tip_link 'hand' is not a link",
+        ),
+        (
+            (URDF_LINK.format("a", 1), URDF_JOINT.format("j1", "fixed", "base", "a")),
+            None,
+            "has no revolute or prismatic joint",
+        ),
+    ],
+)
+def test_bad_urdf_is_refused(tmp_path, parts, tip, message):
+    with pytest.raises(
+        ValueError, match=message.replace("(", r"\(").replace(")", r"\)").replace("[", r"\[").replace("]", r"\]")
+    ):
+        aj.SerialArm.from_urdf(write_urdf(tmp_path, *parts), tip_link=tip)
+
+
+def test_branching_urdf_needs_a_tip(tmp_path):
+    with pytest.raises(ValueError, match="several leaves.*panda_leftfinger.*panda_rightfinger"):
+        aj.SerialArm.from_urdf(robots.urdf_path("panda"))
+    path = tmp_path / "broken.urdf"
+    path.write_text("<robot name='x'><link name='a'>")
+    with pytest.raises(ValueError, match="not a valid URDF"):
+        aj.SerialArm.from_urdf(path)
