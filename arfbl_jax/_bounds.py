@@ -1,9 +1,11 @@
 """The a-priori uncertainty bounds that RFBL needs (eqs. 8-10, ass. 4), computed by
-dense grids refined by local search."""
+dense grids refined by local search (two joints) or estimated by sampling refined by
+local search (more joints, where no grid is dense enough)."""
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from ._dynamics import AbstractModel, RRArm
@@ -30,20 +32,30 @@ class RobustBounds(eqx.Module):
 
 
 class BoundsGrid(eqx.Module):
-    """Resolution of the search for the bounds: ``q`` points per angle for ``alpha``
-    and ``M_max``; ``q_coarse`` per angle and ``qdot`` per velocity for ``Phi``; each
-    grid maximum refined by ``refine_steps`` steps of projected sign-gradient ascent.
-    Static: a sweep and a single run with the same grid give the same bounds."""
+    """Resolution of the search for the bounds.  Two joints: ``q`` points per angle for
+    ``alpha`` and ``M_max``; ``q_coarse`` per angle and ``qdot`` per velocity for ``Phi``.
+    More joints: ``samples`` uniform points of the state box, the best ``starts`` of
+    them refined, and the result times ``1 + estimate_margin`` (a local search can
+    miss the global maximum: these are estimates, not bounds).  Each maximum is refined
+    by ``refine_steps`` steps of projected sign-gradient ascent.  Static: a sweep and a
+    single run with the same grid give the same bounds."""
 
     q: int = eqx.field(default=181, static=True)
     q_coarse: int = eqx.field(default=73, static=True)
     qdot: int = eqx.field(default=21, static=True)
     refine_steps: int = eqx.field(default=200, static=True)
+    samples: int = eqx.field(default=4096, static=True)
+    starts: int = eqx.field(default=4, static=True)
+    estimate_margin: float = eqx.field(default=0.1, static=True)
 
     def __check_init__(self):
         for name in ("q", "q_coarse", "qdot", "refine_steps"):
             if getattr(self, name) < 2:
                 raise ValueError(f"BoundsGrid.{name} must be >= 2, got {getattr(self, name)}")
+        if not 1 <= self.starts <= self.samples:
+            raise ValueError(f"BoundsGrid.starts must be in [1, samples = {self.samples}], got {self.starts}")
+        if not self.estimate_margin >= 0:
+            raise ValueError(f"BoundsGrid.estimate_margin must be >= 0, got {self.estimate_margin}")
 
 
 def _spectral_norm(A):
@@ -67,6 +79,26 @@ def _refine(f, x0, lo, hi, steps, lr=1e-2):
 
     x = jax.lax.fori_loop(0, steps, body, x0)
     return jnp.maximum(f(x), f(x0))
+
+
+def _compass(f, x0, lo, hi, steps):
+    """``max f`` by compass search from ``x0``: try ``x +- h e_i`` for every coordinate,
+    move to the best if it improves, else halve ``h``.  Derivative-free, so that a
+    7-joint search compiles the forward dynamics alone (reverse mode through them
+    compiles for minutes)."""
+    n = x0.shape[0]
+    directions = jnp.concatenate([jnp.eye(n), -jnp.eye(n)])
+
+    def body(_, carry):
+        x, fx, h = carry
+        candidates = jnp.clip(x + h * directions, lo, hi)
+        values = jax.vmap(f)(candidates)
+        k = jnp.argmax(values)
+        better = values[k] > fx
+        return jnp.where(better, candidates[k], x), jnp.maximum(values[k], fx), jnp.where(better, h, h / 2)
+
+    _, fx, _ = jax.lax.fori_loop(0, steps, body, (x0, f(x0), 0.1 * (hi - lo)))
+    return fx
 
 
 def _refine_in_time(f, ts, qdd_des, t1, iterations=8):
@@ -117,6 +149,9 @@ def _search(plant, model, reference, t1, velocity_factor, grid) -> RobustBounds:
     Q_M = _refine_in_time(lambda t: jnp.linalg.norm(reference(t)[2]) ** 2, ts, qdd_des, t1)
     v_max = velocity_factor * jnp.max(jnp.abs(qdot_des), axis=0)
 
+    n = qdot_des.shape[-1]
+    if n != 2:
+        return _estimate(plant, model, v_max, Q_M, grid)
     angles = jnp.linspace(-jnp.pi, jnp.pi, grid.q)
     lo_q, hi_q = -jnp.pi * jnp.ones(2), jnp.pi * jnp.ones(2)
     if isinstance(plant, RRArm) and isinstance(model, RRArm):
@@ -140,4 +175,32 @@ def _search(plant, model, reference, t1, velocity_factor, grid) -> RobustBounds:
     lo_x = jnp.concatenate([lo_q, -v_max])
     hi_x = jnp.concatenate([hi_q, v_max])
     Phi = _refine(n_err, xs[jnp.argmax(errs)], lo_x, hi_x, steps)
+    return RobustBounds(alpha=alpha, M_max=M_max, Phi=Phi, Q_M=Q_M)
+
+
+def joint_box(plant: AbstractModel, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The joint-position box of the bounds' search: the plant's limits where it has
+    them (:class:`arfbl_jax.SerialArm`), else ``[-pi, pi]``."""
+    lower = np.asarray(getattr(plant, "lower", (-np.inf,) * n), dtype=float)
+    upper = np.asarray(getattr(plant, "upper", (np.inf,) * n), dtype=float)
+    return np.where(np.isfinite(lower), lower, -np.pi), np.where(np.isfinite(upper), upper, np.pi)
+
+
+def _estimate(plant, model, v_max, Q_M, grid: BoundsGrid) -> RobustBounds:
+    """The sampled, refined estimates for more than two joints."""
+    n = v_max.shape[0]
+    lo_q, hi_q = (jnp.asarray(b) for b in joint_box(plant, n))
+    lo_x, hi_x = jnp.concatenate([lo_q, -v_max]), jnp.concatenate([hi_q, v_max])
+    u = jax.random.uniform(jax.random.key(0), (grid.samples, 2 * n))
+    xs = lo_x + (hi_x - lo_x) * u
+
+    def best(f, lo, hi, points):
+        values = jax.vmap(f)(points)
+        starts = points[jax.lax.top_k(values, grid.starts)[1]]
+        refined = jax.lax.map(lambda x0: _compass(f, x0, lo, hi, grid.refine_steps), starts)
+        return (1 + grid.estimate_margin) * jnp.max(refined)
+
+    alpha = best(lambda q: _inv_norms(plant, model, q)[0], lo_q, hi_q, xs[:, :n])
+    M_max = best(lambda q: _inv_norms(plant, model, q)[1], lo_q, hi_q, xs[:, :n])
+    Phi = best(lambda x: jnp.linalg.norm(model.n(x[:n], x[n:]) - plant.n(x[:n], x[n:])), lo_x, hi_x, xs)
     return RobustBounds(alpha=alpha, M_max=M_max, Phi=Phi, Q_M=Q_M)

@@ -21,7 +21,7 @@ def _simulate(args):
             model.save(args.save_gp, data, fit)
             print(f"wrote {args.save_gp}: the GP model (gp.model_file accepts it)")
     else:
-        model = exp.make_model(plant)
+        model = exp.make_model(exp.make_arm())
     reference = exp.make_reference()
     controller = exp.build_controller(plant, model, reference)
     sol = exp.simulate(plant, controller, reference, throw=False)

@@ -8,6 +8,7 @@ the same :meth:`Experiment.make_controller` and run them with the same
 """
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,9 +18,11 @@ import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
-from ._bounds import BoundsGrid, RobustBounds, robust_bounds
+from . import robots
+from ._bounds import BoundsGrid, RobustBounds, joint_box, robust_bounds
 from ._controllers import ARFBL, FBL, RFBL, AbstractController, Gains, Switching
 from ._dynamics import FACTOR_NAMES, AbstractModel, RRArm, nominal_model, random_perturbation
 from ._gp import MIN_SAMPLES, GPData, GPFit, GPModel, fit_gp, identification_data
@@ -37,6 +40,7 @@ from ._schema import (
     setting,
     to_toml,
 )
+from ._serial import SerialArm
 from ._simulate import RK4, Integrator, Solution, simulate
 
 SOLVERS = {"rk4": RK4, "tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "dopri8": diffrax.Dopri8, "heun": diffrax.Heun}
@@ -62,11 +66,37 @@ def _arm_field(name, doc):
     return setting(getattr(RRArm, name), doc, **POSITIVE)
 
 
+ROBOTS = ("rr", *(r for r in robots.ROBOTS if r != "rr"), "urdf")
+CHAIN_ONLY = ("payload_mass", "payload_com", "payload_inertia", "viscous", "coulomb")
+
+
 @dataclass(frozen=True)
 class PlantSettings(Section):
-    """The true arm; the defaults are the paper's Table I."""
+    """The true arm: the paper's RR arm (Table I, closed form; m1 ... I2) or a serial
+    chain (a shipped robot or a URDF), with what its model does not know: a payload
+    at the tip and joint friction."""
 
     name = "plant"
+    robot: Literal[ROBOTS] = setting(
+        "rr",
+        "`rr`: the paper's RR arm in closed form (m1 ... I2); `panda`, `iiwa14`: the shipped chains "
+        "(arfbl_jax.robots); `urdf`: the chain of the file `urdf`",
+    )
+    urdf: str | None = setting(None, '`robot = "urdf"`: the URDF file')
+    tip_link: str | None = setting(None, "`urdf`: the chain's last link (not given: the URDF's one leaf)")
+    payload_mass: float = setting(0.0, "chains: a payload at the tip, unknown to the model [kg]", **NONNEGATIVE)
+    payload_com: tuple[float, ...] = setting((0.0, 0.0, 0.0), "its centre of mass in the tip frame [m]")
+    payload_inertia: tuple[float, ...] = setting(
+        (0.0, 0.0, 0.0), "its principal moments about its centre of mass, along the tip axes [kg m^2]", **NONNEGATIVE
+    )
+    viscous: float | tuple[float, ...] = setting(
+        0.0,
+        "chains: viscous joint friction unknown to the model (added to the URDF's) [N m s/rad]; one or one per joint",
+        **NONNEGATIVE,
+    )
+    coulomb: float | tuple[float, ...] = setting(
+        0.0, "chains: Coulomb friction (smoothed, tanh(qdot / 0.01)) [N m]; one or one per joint", **NONNEGATIVE
+    )
     m1: float = _arm_field("m1", "mass of link 1 [kg]")
     m2: float = _arm_field("m2", "mass of link 2 [kg]")
     l1: float = _arm_field("l1", "length of link 1 [m]")
@@ -75,7 +105,29 @@ class PlantSettings(Section):
     lc2: float = _arm_field("lc2", "joint 2 to the centre of mass of link 2 [m]")
     I1: float = _arm_field("I1", "inertia of link 1 about its centre of mass [kg m^2]")
     I2: float = _arm_field("I2", "inertia of link 2 about its centre of mass [kg m^2]")
-    gravity: float = setting(9.8, "gravity [m/s^2], along -y", **NONNEGATIVE)
+    gravity: float = setting(9.8, "gravity [m/s^2], along -y (`rr`) or the base's -z (chains)", **NONNEGATIVE)
+
+    def __post_init__(self):
+        super().__post_init__()
+        if (self.robot == "urdf") != (self.urdf is not None):
+            raise ConfigError("plant.urdf: give a URDF file exactly when plant.robot = 'urdf'")
+        if self.tip_link is not None and self.robot != "urdf":
+            raise ConfigError("plant.tip_link: used only with plant.robot = 'urdf'")
+        for key, size in (("payload_com", 3), ("payload_inertia", 3)):
+            if len(getattr(self, key)) != size:
+                raise ConfigError(f"plant.{key}: expected {size} values, got {list(getattr(self, key))}")
+        defaults = PlantSettings.__dataclass_fields__
+        if self.robot == "rr":
+            chain = [k for k in CHAIN_ONLY if getattr(self, k) != defaults[k].default]
+            if chain:
+                raise ConfigError(
+                    f"plant.{chain[0]}: needs a serial-chain robot (panda, iiwa14, urdf; the RR arm as a "
+                    "chain is robots.urdf_path('rr'))"
+                )
+        else:
+            rr = [k for k in FACTOR_NAMES if getattr(self, k) != defaults[k].default]
+            if rr:
+                raise ConfigError(f"plant.{rr[0]}: a parameter of the RR arm; plant.robot is {self.robot!r}")
 
 
 def _factor_field(name):
@@ -163,7 +215,14 @@ class ReferenceSettings(Section):
     omega: tuple[tuple[float, ...], ...] | None = setting(
         None, "the frequencies instead, one list per joint [rad/s]", **POSITIVE
     )
-    amplitude: float = setting(0.25, "A [rad]", **NONNEGATIVE)
+    amplitude: float | tuple[float, ...] | None = setting(
+        None, "A [rad], one or one per joint; not given: 0.25 (`rr`), 0.1 (chains)", **NONNEGATIVE
+    )
+    home: tuple[float, ...] | None = setting(
+        None,
+        "the pose the sinusoids are added to [rad]; not given: 0 (`rr`), the robot's home pose "
+        "(arfbl_jax.robots.HOME), or the middle of each URDF joint's range",
+    )
     n_terms: int = setting(3, "K, sinusoids per joint", **at_least(1))
     omega_min: float = setting(math.pi, "frequencies drawn from U[omega_min, omega_max] [rad/s]", **POSITIVE)
     omega_max: float = setting(3 * math.pi, "see omega_min", **POSITIVE)
@@ -172,8 +231,10 @@ class ReferenceSettings(Section):
 @dataclass(frozen=True)
 class GainsSettings(Section):
     name = "gains"
-    kp: float = setting(100.0, "K_P = kp I", **POSITIVE)
-    kd: float | None = setting(None, "K_D = kd I; not given: 2 sqrt(kp) (critical damping)", **POSITIVE)
+    kp: float | tuple[float, ...] = setting(100.0, "K_P = diag(kp): one for all joints, or one per joint", **POSITIVE)
+    kd: float | tuple[float, ...] | None = setting(
+        None, "K_D = diag(kd); not given: 2 sqrt(kp) (critical damping)", **POSITIVE
+    )
     p: float = setting(1000.0, "Lyapunov weight: Q solves H^T Q + Q H = -p I", **POSITIVE)
 
 
@@ -226,6 +287,11 @@ class BoundsSettings(Section):
     q_coarse: int = setting(73, "grid points per angle for Phi", **at_least(2))
     qdot: int = setting(21, "grid points per velocity for Phi", **at_least(2))
     refine_steps: int = setting(200, "steps of the local search from each grid maximum", **at_least(2))
+    samples: int = setting(4096, "more than 2 joints: random points of the state box (no grid)", **at_least(1))
+    starts: int = setting(4, "more than 2 joints: the best points refined by compass search", **at_least(1))
+    estimate_margin: float = setting(
+        0.1, "more than 2 joints: the refined maxima times 1 + this (they are estimates)", **NONNEGATIVE
+    )
 
 
 def _as_float(x):
@@ -240,12 +306,12 @@ class Params(eqx.Module):
     k_rho: Float[Array, ""] = eqx.field(converter=_as_float)
     eps: Float[Array, ""] = eqx.field(converter=_as_float)
     eps1: Float[Array, ""] = eqx.field(converter=_as_float)
-    kp: Float[Array, ""] = eqx.field(converter=_as_float)
-    kd: Float[Array, ""] | None = eqx.field(converter=_as_float)
+    kp: Float[Array, "*joint"] = eqx.field(converter=_as_float)
+    kd: Float[Array, "*joint"] | None = eqx.field(converter=_as_float)
     p: Float[Array, ""] = eqx.field(converter=_as_float)
     temperature: Float[Array, ""] = eqx.field(converter=_as_float)
     e0: Float[Array, "*joint"] = eqx.field(converter=_as_float)
-    amplitude: Float[Array, ""] = eqx.field(converter=_as_float)
+    amplitude: Float[Array, "*joint"] = eqx.field(converter=_as_float)
     delta: Float[Array, ""] = eqx.field(converter=_as_float)
 
 
@@ -286,14 +352,29 @@ class Experiment(Section):
     def __post_init__(self):
         super().__post_init__()
         ref, run, integ = self.reference, self.run, self.integrator
+        try:
+            n = self.n_joints
+        except (ValueError, OSError) as err:
+            raise ConfigError(f"plant.urdf: {err}") from None
         if ref.omega_max < ref.omega_min:
             raise ConfigError("reference.omega_max: must be >= reference.omega_min")
-        if ref.omega is not None and (len(ref.omega) != 2 or len({len(w) for w in ref.omega}) != 1 or not ref.omega[0]):
+        if ref.omega is not None and (len(ref.omega) != n or len({len(w) for w in ref.omega}) != 1 or not ref.omega[0]):
             raise ConfigError(
-                f"reference.omega: expected 2 lists of one length (one per joint), got {[list(w) for w in ref.omega]}"
+                f"reference.omega: expected {n} lists of one length (one per joint), got {[list(w) for w in ref.omega]}"
             )
-        if isinstance(run.e0, tuple) and len(run.e0) != 2:
-            raise ConfigError(f"run.e0: expected a number or 2 values (one per joint), got {list(run.e0)}")
+        per_joint = [("run", "e0"), ("reference", "amplitude"), ("reference", "home"), ("gains", "kp"), ("gains", "kd")]
+        per_joint += [("plant", "viscous"), ("plant", "coulomb")]
+        for section, key in per_joint:
+            value = getattr(getattr(self, section), key)
+            if isinstance(value, tuple) and len(value) != n:
+                raise ConfigError(
+                    f"{section}.{key}: expected a number or {n} values (one per joint), got {list(value)}"
+                )
+        if self.model.kind in ("scaled", "given", "gp") and self.plant.robot != "rr":
+            raise ConfigError(
+                f"model.kind: {self.model.kind!r} needs plant.robot = 'rr' (chains: exact, nominal, random)"
+            )
+        self._check_reference_limits()
         if integ.adaptive and integ.solver == "rk4":
             raise ConfigError(
                 "integrator.solver: rk4 has no error estimate; use tsit5, dopri5 or dopri8 with adaptive = true"
@@ -335,23 +416,48 @@ class Experiment(Section):
 
     # -- what the settings build -------------------------------------------------
 
-    def make_plant(self) -> RRArm:
-        return RRArm(**dataclasses.asdict(self.plant))
+    @property
+    def n_joints(self) -> int:
+        return 2 if self.plant.robot == "rr" else self.make_arm().n_joints
 
-    def make_model(self, plant: RRArm) -> AbstractModel:
-        """The controller's model of ``plant`` (``[model]``; ``gp`` fits one)."""
+    def make_arm(self) -> AbstractModel:
+        """The arm as its model knows it: without the payload and friction of ``[plant]``."""
+        p = self.plant
+        if p.robot == "rr":
+            return RRArm(**{k: getattr(p, k) for k in (*FACTOR_NAMES, "gravity")})
+        return _chain(p.robot, p.urdf, p.tip_link, p.gravity)
+
+    def make_plant(self) -> AbstractModel:
+        """The true arm: :meth:`make_arm` with the payload and the friction."""
+        arm, p = self.make_arm(), self.plant
+        if p.robot == "rr":
+            return arm
+        arm = eqx.tree_at(  # added to the friction a URDF states (which the model knows)
+            lambda a: (a.viscous, a.coulomb),
+            arm,
+            (arm.viscous + jnp.asarray(p.viscous, dtype=float), arm.coulomb + jnp.asarray(p.coulomb, dtype=float)),
+        )
+        if p.payload_mass > 0:
+            arm = arm.with_payload(p.payload_mass, p.payload_com, jnp.diag(jnp.asarray(p.payload_inertia, dtype=float)))
+        return arm
+
+    def make_model(self, arm: AbstractModel) -> AbstractModel:
+        """The controller's model of ``arm`` (``[model]``; ``gp`` fits one): pass
+        :meth:`make_arm`, the arm as it is known."""
         m = self.model
         if m.kind == "exact":
-            return plant
+            return arm
         if m.kind == "nominal":
-            return nominal_model(plant, mass_factor=m.mass_factor, length_factor=m.length_factor)
+            if isinstance(arm, SerialArm):
+                return arm.scaled(mass=m.mass_factor, size=m.length_factor)
+            return nominal_model(arm, mass_factor=m.mass_factor, length_factor=m.length_factor)
         if m.kind == "scaled":
-            return plant.scaled(**{k: getattr(m, f"{k}_factor") for k in FACTOR_NAMES})
+            return arm.scaled(**{k: getattr(m, f"{k}_factor") for k in FACTOR_NAMES})
         if m.kind == "given":
-            return dataclasses.replace(plant, **{k: getattr(m, k) for k in FACTOR_NAMES if getattr(m, k) is not None})
+            return dataclasses.replace(arm, **{k: getattr(m, k) for k in FACTOR_NAMES if getattr(m, k) is not None})
         if m.kind == "gp":
-            return self.make_gp(plant)[0]
-        return random_perturbation(jax.random.key(m.seed), plant, m.delta)
+            return self.make_gp(arm)[0]
+        return perturb(jax.random.key(m.seed), arm, m.delta)
 
     def make_gp(self, plant: RRArm) -> tuple[GPModel, GPData | None, GPFit | None]:
         """``[gp]``: the model of ``model_file`` (data and fit ``None``), or one fitted
@@ -375,23 +481,58 @@ class Experiment(Section):
                 plant,
                 n_samples=g.n_samples,
                 rate=g.rate,
-                amplitude=r.amplitude,
+                amplitude=self.amplitude,
                 n_terms=r.n_terms,
                 noise_std=g.noise_std,
             )
         fit = _fit_gp(data, jax.random.key(g.fit_seed), g.n_restarts, g.max_iters, g.gtol)
         return GPModel.from_fit(data, fit), data, fit
 
+    @property
+    def amplitude(self) -> float | tuple[float, ...]:
+        """``reference.amplitude``, or its default for the robot."""
+        a = self.reference.amplitude
+        return a if a is not None else (0.25 if self.plant.robot == "rr" else 0.1)
+
+    @property
+    def home(self) -> tuple[float, ...]:
+        """``reference.home``, or its default for the robot."""
+        if self.reference.home is not None:
+            return self.reference.home
+        if self.plant.robot in robots.HOME:
+            return robots.HOME[self.plant.robot]
+        lo, hi = (np.asarray(getattr(self.make_arm(), k)) for k in ("lower", "upper"))
+        finite = np.isfinite(lo) & np.isfinite(hi)
+        return tuple(np.where(finite, (np.where(finite, lo, 0) + np.where(finite, hi, 0)) / 2, 0.0).tolist())
+
+    def _check_reference_limits(self):
+        r = self.reference
+        if self.plant.robot == "rr":
+            return
+        lo, hi = joint_box(self.make_arm(), self.n_joints)
+        reach = r.n_terms * np.broadcast_to(np.asarray(self.amplitude, dtype=float), lo.shape)
+        home = np.broadcast_to(np.asarray(self.home, dtype=float), lo.shape)
+        names = self.make_arm().joint_names
+        for i in range(len(lo)):
+            if home[i] - reach[i] < lo[i] or home[i] + reach[i] > hi[i]:
+                raise ConfigError(
+                    f"reference.amplitude: joint {names[i]!r} would leave its limits [{lo[i]:.4g}, {hi[i]:.4g}]: "
+                    f"home {home[i]:.4g} +- n_terms x amplitude = {reach[i]:.4g}"
+                )
+
     def make_reference(self) -> SinusoidReference:
         r = self.reference
+        home = jnp.asarray(self.home, dtype=float) if self.plant.robot != "rr" else 0.0
         if r.omega is not None:
-            return SinusoidReference(jnp.asarray(r.omega, dtype=float), r.amplitude)
+            return SinusoidReference(jnp.asarray(r.omega, dtype=float), jnp.asarray(self.amplitude, dtype=float), home)
         return SinusoidReference.random(
             jax.random.key(r.seed),
+            n_joints=self.n_joints,
             n_terms=r.n_terms,
-            amplitude=r.amplitude,
+            amplitude=jnp.asarray(self.amplitude, dtype=float),
             omega_min=r.omega_min,
             omega_max=r.omega_max,
+            home=home,
         )
 
     def make_integrator(self) -> Integrator:
@@ -419,15 +560,14 @@ class Experiment(Section):
             p=g.p,
             temperature=self.switching.temperature,
             e0=self.run.e0,
-            amplitude=self.reference.amplitude,
+            amplitude=self.amplitude,
             delta=self.model.delta,
         )
         return Params(**{**values, **overrides})
 
     def make_bounds(self, plant: AbstractModel, model: AbstractModel, reference: SinusoidReference) -> RobustBounds:
         """RFBL's bounds for this experiment's horizon, velocity box and search grid."""
-        b = self.bounds
-        grid = BoundsGrid(q=b.q, q_coarse=b.q_coarse, qdot=b.qdot, refine_steps=b.refine_steps)
+        grid = BoundsGrid(**dataclasses.asdict(self.bounds))  # the same fields
         return robust_bounds(
             plant, model, reference, t1=self.run.t1, velocity_factor=self.controller.velocity_factor, grid=grid
         )
@@ -445,7 +585,8 @@ class Experiment(Section):
         p = self.make_params() if params is None else params
         kind = kind or self.run.controller
         kd = 2 * jnp.sqrt(p.kp) if p.kd is None else p.kd
-        gains = Gains(jnp.full(2, p.kp), jnp.full(2, kd), p.p)
+        n = self.n_joints
+        gains = Gains(jnp.broadcast_to(p.kp, (n,)), jnp.broadcast_to(kd, (n,)), p.p)
         s = self.switching
         switching = Switching(s.law, p.temperature, s.vdot_scale, s.kernel)
         if kind == "fbl":
@@ -495,11 +636,28 @@ class Experiment(Section):
         bounds = self.make_bounds(plant, model, reference) if self.run.controller == "rfbl" else None
         return self.make_controller(model, bounds=bounds)
 
-    def build(self) -> tuple[RRArm, AbstractController, SinusoidReference]:
+    def build(self) -> tuple[AbstractModel, AbstractController, SinusoidReference]:
         """The plant, controller (``run.controller``) and reference of this run."""
         plant = self.make_plant()
         reference = self.make_reference()
-        return plant, self.build_controller(plant, self.make_model(plant), reference), reference
+        return plant, self.build_controller(plant, self.make_model(self.make_arm()), reference), reference
+
+
+def perturb(key, arm: AbstractModel, delta) -> AbstractModel:
+    """``arm`` with random parameter errors of relative size ``delta``: each RR parameter
+    (:func:`arfbl_jax.random_perturbation`), or each chain link's mass and size
+    (:meth:`arfbl_jax.SerialArm.random_perturbation`)."""
+    if isinstance(arm, SerialArm):
+        return arm.random_perturbation(key, delta)
+    return random_perturbation(key, arm, delta)
+
+
+@functools.lru_cache(maxsize=16)
+def _chain(robot: str, urdf: str | None, tip_link: str | None, gravity: float) -> SerialArm:
+    g = (0.0, 0.0, -gravity)
+    if robot == "urdf":
+        return SerialArm.from_urdf(urdf, tip_link=tip_link, gravity=g)
+    return robots.load(robot, gravity=g)
 
 
 @eqx.filter_jit

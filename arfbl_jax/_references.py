@@ -9,17 +9,25 @@ from jaxtyping import Array, Float, PRNGKeyArray
 
 
 class SinusoidReference(eqx.Module):
-    """``q^d_i(t) = A sum_k sin(omega_ik t)`` with exact first and second derivatives.
+    """``q^d_i(t) = home_i + A_i sum_k sin(omega_ik t)`` with exact first and second
+    derivatives.
 
-    A run is reproducible from ``omega`` (shape ``(joint, K)``) and ``amplitude`` alone.
+    A run is reproducible from ``omega`` (shape ``(joint, K)``), ``amplitude`` (one for
+    all joints, or one per joint) and ``home`` (default 0) alone.  The reference stays
+    within ``home_i +- K A_i``.
     """
 
     omega: Float[Array, "joint K"] = eqx.field(converter=jnp.asarray)
-    amplitude: Float[Array, ""] = eqx.field(default=0.25, converter=jnp.asarray)
+    amplitude: Float[Array, "*joint"] = eqx.field(default=0.25, converter=jnp.asarray)
+    home: Float[Array, "*joint"] = eqx.field(default=0.0, converter=jnp.asarray)
 
     def __check_init__(self):
         if self.omega.ndim != 2:
             raise ValueError(f"omega must have shape (joint, K), got shape {self.omega.shape}")
+        for name in ("amplitude", "home"):
+            shape = getattr(self, name).shape
+            if shape not in ((), self.omega.shape[:1]):
+                raise ValueError(f"{name} must be a number or one per joint ({self.omega.shape[0]}), got shape {shape}")
 
     @classmethod
     def random(
@@ -28,13 +36,14 @@ class SinusoidReference(eqx.Module):
         *,
         n_joints: int = 2,
         n_terms: int = 3,
-        amplitude: float = 0.25,
+        amplitude=0.25,
         omega_min: float = math.pi,
         omega_max: float = 3 * math.pi,
+        home=0.0,
     ) -> "SinusoidReference":
         """Frequencies drawn independently from ``U[omega_min, omega_max]`` rad/s."""
         omega = jax.random.uniform(key, (n_joints, n_terms), minval=omega_min, maxval=omega_max)
-        return cls(omega, amplitude)
+        return cls(omega, amplitude, home)
 
     def __call__(self, t: Float[Array, ""]) -> tuple[Array, Array, Array]:
         """``(q^d, qdot^d, qddot^d)`` at time ``t``."""
@@ -42,7 +51,7 @@ class SinusoidReference(eqx.Module):
         s, c = jnp.sin(phase), jnp.cos(phase)
         a = self.amplitude
         return (
-            a * jnp.sum(s, -1),
+            self.home + a * jnp.sum(s, -1),
             a * jnp.sum(self.omega * c, -1),
             -a * jnp.sum(self.omega**2 * s, -1),
         )

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 from matplotlib.figure import Figure
 
@@ -16,23 +17,48 @@ from ._experiment import Experiment
 from ._gp import fit_diagnostics, model_quality
 from ._io import check_writable, metrics_dict, save_figure, write_text
 from ._schema import ConfigError
+from ._simulate import simulate
 
 
 @eqx.filter_jit
-def _simulate(exp: Experiment, plant, controller, reference):
-    return exp.simulate(plant, controller, reference, throw=False)
+def _simulate(plant, controller, reference, e0, rho0, threshold, *, t1, integrator):
+    return simulate(
+        plant,
+        controller,
+        reference,
+        e0=e0,
+        t1=t1,
+        integrator=integrator,
+        rho0=rho0,
+        divergence_threshold=threshold,
+        throw=False,
+    )
 
 
 def _run(exp: Experiment, plant, controller, reference):
     # Saved on the sample grid: the figures show every sample the claims are decided on.
+    # Only the horizon and the integrator are static: runs that differ in a gain share
+    # one compiled program.
     exp = exp.replace(integrator={"save_dt": exp.integrator.sample_dt})
-    return jax.tree.map(np.asarray, _simulate(exp, plant, controller, reference))
+    values = (jnp.asarray(exp.run.e0, dtype=float), jnp.asarray(exp.run.rho0, dtype=float))
+    sol = _simulate(
+        plant,
+        controller,
+        reference,
+        *values,
+        jnp.asarray(exp.run.divergence_threshold, dtype=float),
+        t1=exp.run.t1,
+        integrator=exp.make_integrator(),
+    )
+    return jax.tree.map(np.asarray, sol)
 
 
-def experiment1(exp: Experiment | None = None) -> dict:
+def experiment1(exp: Experiment | None = None, model_kind: str | None = "nominal") -> dict:
     """Experiment 1 (perturbed nominal model): ARFBL vs RFBL (and FBL for context),
     and ARFBL with eq. 18 (``eps1 = 0.1``), all on the hard law."""
-    base = (exp or Experiment()).replace(switching={"law": "hard"}, model={"kind": "nominal"})
+    base = (exp or Experiment()).replace(
+        switching={"law": "hard"}, **({"model": {"kind": model_kind}} if model_kind else {})
+    )
     runs, bounds = {}, None
     for name, kind, eps1 in (
         ("ARFBL", "arfbl", None),
@@ -63,6 +89,34 @@ def experiment2(exp: Experiment | None = None) -> dict:
     quality = model_quality(model, plant, jax.random.key(base.gp.data_seed + 10_000))
     quality.update(fit_diagnostics(data, fit, model))
     return {"experiment": base, "runs": runs, "model": model, "fit": fit, "data": data, "quality": quality}
+
+
+# Experiment 3: the Panda with a 0.1 kg tool at the flange that its model does not
+# know, and the nominal inertial errors (masses x1.1, sizes x0.95). 0.1 kg is about
+# the largest payload for which RFBL's condition alpha < 1 (eq. 8) still holds on the
+# Panda (alpha = 0.91; 1.14 at 0.15 kg): a larger one leaves no RFBL to compare with.
+# References: home +- 3 x 0.1 rad, frequencies in [pi, 2 pi] rad/s, which keep the
+# joints within their position and velocity limits.
+PANDA = {
+    "plant": {"robot": "panda", "payload_mass": 0.1, "payload_com": [0.0, 0.0, 0.05]},
+    "model": {"kind": "nominal"},
+    "reference": {"amplitude": 0.1, "omega_min": 3.141592653589793, "omega_max": 6.283185307179586},
+    "run": {"t1": 5.0},
+}
+
+
+def experiment3(exp: Experiment | None = None) -> dict:
+    """Experiment 3 (ours): the Panda with an unknown payload and inertial errors;
+    ARFBL, RFBL (estimated bounds), FBL and ARFBL with eq. 18, hard law."""
+    base = (exp or Experiment.from_dict(PANDA)).replace(switching={"law": "hard"})
+    return experiment1(base, model_kind=None)
+
+
+def claims_experiment3(exp) -> list[dict]:
+    claims = claims_experiment1(exp)
+    for c in claims:
+        c["claim"] = f"{c['claim']}-panda"
+    return claims
 
 
 def claims_experiment1(exp) -> list[dict]:
@@ -98,7 +152,7 @@ def claims_markdown(claims, tables) -> str:
     ]
     for c in claims:
         ev = "; ".join(f"{k} = {_fmt(v)}" for k, v in c["evidence"].items())
-        text = BY_NUMBER[c["claim"]].statement.replace("|", "\\|")
+        text = BY_NUMBER[int(str(c["claim"]).split("-")[0])].statement.replace("|", "\\|")
         lines.append(f"| {c['claim']} | {text} | {'yes' if c['holds'] else '**no**'} | {ev} |")
     for title, rows in tables.items():
         lines += [
@@ -144,10 +198,11 @@ def _gp_markdown(exp2) -> str:
 
 
 def _figure_tracking(runs, names, title) -> Figure:
-    fig = Figure(figsize=(11, 8), layout="tight")
-    axes = fig.subplots(3, 2, sharex=True)
     ref = runs[names[0]]
-    for j in range(2):
+    n = ref.obs.q.shape[-1]
+    fig = Figure(figsize=(5.5 * n if n <= 2 else 2.6 * n, 8), layout="tight")
+    axes = fig.subplots(3, n, sharex=True, squeeze=False)
+    for j in range(n):
         axes[0, j].plot(ref.ts, ref.obs.q_des[:, j], "k--", lw=1, label="reference")
         for name in names:
             s = runs[name]
@@ -209,9 +264,22 @@ def reproduce(out_dir: str | Path = "results", *, progress=print) -> list[dict]:
         ),
         "fig5_gp_rho.png": _figure_rho(exp2["runs"], ["ARFBL"], "Experiment 2: rho of ARFBL with the GP model"),
     }
+    progress("experiment 3: the Panda, unknown 0.1 kg payload and inertial errors (ARFBL, RFBL, FBL, ARFBL eq. 18)")
+    exp3 = experiment3()
+    panda_claims = claims_experiment3(exp3)
+    tables["Experiment 3 runs (Panda)"] = {k: metrics_dict(s) for k, s in exp3["runs"].items()}
+    b = exp3["bounds"]
+    progress(
+        "  RFBL bound estimates: "
+        + ", ".join(f"{k} = {float(getattr(b, k)):.4g}" for k in ("alpha", "M_max", "Phi", "Q_M"))
+    )
+    figures["fig6_panda_arfbl_vs_rfbl.png"] = _figure_tracking(
+        exp3["runs"], ["ARFBL", "RFBL", "FBL"], "Experiment 3: the Panda with an unknown payload"
+    )
+    figures["fig7_panda_rho.png"] = _figure_rho(exp3["runs"], ["ARFBL", "RFBL"], "Experiment 3: rho on the Panda")
     for name, fig in figures.items():
         save_figure(fig, out / name, dpi=110)
-    claims = sorted(claims, key=lambda c: c["claim"])
+    claims = sorted(claims, key=lambda c: c["claim"]) + panda_claims
     exp2["model"].save(out / "gp_model.npz", exp2["data"], fit)
     write_text(out / "claims.json", json.dumps(claims, indent=2) + "\n")
     write_text(out / "claims.md", claims_markdown(claims, tables) + _gp_markdown(exp2))

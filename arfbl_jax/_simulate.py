@@ -131,10 +131,18 @@ def closed_loop(
     if not controller.uses_surfaces:
         qdd, obs, _ = _evaluate(t, q, qdot, rho_state, *args)
         return (qdot, qdd, controller.rho_dot(rho_state, obs.V_dot, obs.z_norm)), obs
-    (qdd, obs, z_rate), linear = jax.linearize(lambda *x: _evaluate(*x, *args), t, q, qdot, rho_state)
     zero, one = jnp.zeros_like(t), jnp.ones_like(t)
-    _, d_obs, d_z_rate = linear(zero, jnp.zeros_like(q), jnp.zeros_like(qdot), one)
-    _, f_obs, f_z_rate = linear(one, qdot, qdd, zero)
+    if q.shape[-1] > COMPACT_JOINTS:
+        # Two JVPs: the one along rho alone sees symbolic zeros for t, q and qdot, so
+        # it costs a linear solve, not a second pass through the dynamics' tangents.
+        field = lambda t, q, qdot, rho: _evaluate(t, q, qdot, rho, *args)
+        qdd, obs, z_rate = field(t, q, qdot, rho_state)
+        _, (_, f_obs, f_z_rate) = jax.jvp(lambda *x: field(*x, rho_state), (t, q, qdot), (one, qdot, qdd))
+        _, (_, d_obs, d_z_rate) = jax.jvp(lambda r: field(t, q, qdot, r), (rho_state,), (one,))
+    else:
+        (qdd, obs, z_rate), linear = jax.linearize(lambda *x: _evaluate(*x, *args), t, q, qdot, rho_state)
+        _, d_obs, d_z_rate = linear(zero, jnp.zeros_like(q), jnp.zeros_like(qdot), one)
+        _, f_obs, f_z_rate = linear(one, qdot, qdd, zero)
     surfaces = Surfaces(d_obs.V_dot, z_rate, d_z_rate, f_obs.V_dot, f_z_rate)
     return (qdot, qdd, controller.rho_dot(rho_state, obs.V_dot, obs.z_norm, surfaces)), obs
 
@@ -307,7 +315,8 @@ def simulate(
     args = (plant, controller, reference, Q)
 
     def observe(t, y):
-        return closed_loop(t, y, *args)[1]
+        # The observation alone: without the linearisation of the surfaces' terms.
+        return _evaluate(jnp.asarray(t, dtype=float), y[0], y[1], y[2], *args)[1]
 
     if integrator.adaptive:
         term = diffrax.ODETerm(lambda t, y, a: closed_loop(t, y, *a)[0])
@@ -328,13 +337,28 @@ def simulate(
     return Solution(ts, obs, metrics, status)
 
 
-def _erk_step(tableau, field, t, y, f0, dt):
-    """One step of the explicit Runge--Kutta method of a diffrax ``ButcherTableau``,
-    stages unrolled, given the first stage ``f0 = field(t, y)``."""
+def _erk_step(tableau, field, t, y, f0, dt, compact=False):
+    """One step of the explicit Runge--Kutta method of a diffrax ``ButcherTableau``
+    given the first stage ``f0 = field(t, y)``: stages unrolled, or with ``compact`` a
+    loop over the stages where each uses only the one before (classical RK4, Heun),
+    so that ``field`` is traced once."""
 
     def combine(weights, ks):
         return jax.tree.map(lambda y0, *k: y0 + dt * sum(w * kk for w, kk in zip(weights, k) if w != 0), y, *ks)
 
+    a = [row[-1] if all(x == 0 for x in row[:-1]) else None for row in tableau.a_lower]
+    if compact and None not in a:
+        c, b = jnp.asarray(tableau.c), jnp.asarray(tableau.b_sol[1:])
+        a = jnp.asarray(a)
+
+        def stage(i, carry):
+            k, total = carry
+            k = field(t + c[i] * dt, jax.tree.map(lambda y0, kk: y0 + a[i] * dt * kk, y, k))
+            return k, jax.tree.map(lambda s, kk: s + b[i] * kk, total, k)
+
+        total = jax.tree.map(lambda k: tableau.b_sol[0] * k, f0)
+        _, total = jax.lax.fori_loop(0, len(a), stage, (f0, total))
+        return jax.tree.map(lambda y0, s: y0 + dt * s, y, total)
     ks = [f0]
     for c, a_row in zip(tableau.c, tableau.a_lower):
         ks.append(field(t + c * dt, combine(a_row, ks)))
@@ -342,12 +366,19 @@ def _erk_step(tableau, field, t, y, f0, dt):
 
 
 UNROLLED_SUBSTEPS = 4  # fixed steps per sample up to which the steps are unrolled
+# Plants of more joints than this get the compact program (see _fixed): their vector
+# field is large enough that tracing it once per stage dominates the compile time.
+COMPACT_JOINTS = 2
 
 
 def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
     tableau = (integ.solver or RK4()).tableau
     substeps = _ratio("sample_dt", integ.sample_dt, "dt", integ.dt)
     field = lambda t, y: closed_loop(t, y, *args)[0]
+    # Compact: the closed loop traced about 3 times instead of 10 (stages in a loop, one
+    # sample per block body); a 7-joint loop compiles ~3x faster. Small loops keep the
+    # unrolled program, which runs faster.
+    compact = y0[0].shape[-1] > COMPACT_JOINTS
 
     def sample(carry):
         # The observation at (t, y) is the first stage of the step from (t, y): one
@@ -356,16 +387,16 @@ def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
         k, y, acc = carry
         t = k.astype(float) * integ.sample_dt
         f0, obs = closed_loop(t, y, *args)
-        y = _erk_step(tableau, field, t, y, f0, integ.dt)
+        y = _erk_step(tableau, field, t, y, f0, integ.dt, compact)
 
         def substep(j, y):
             tj = t + j * integ.dt
-            return _erk_step(tableau, field, tj, y, field(tj, y), integ.dt)
+            return _erk_step(tableau, field, tj, y, field(tj, y), integ.dt, compact)
 
-        if substeps <= UNROLLED_SUBSTEPS:
+        if substeps <= UNROLLED_SUBSTEPS and not compact:
             for j in range(1, substeps):
                 y = substep(j, y)
-        else:  # a loop: compile time and memory do not grow with sample_dt / dt
+        elif substeps > 1:  # a loop: compile time and memory do not grow with sample_dt / dt
             y = jax.lax.fori_loop(1, substeps, lambda j, y: substep(j.astype(float), y), y)
         return (k + 1, y, acc.update(obs, k, marks)), obs
 
@@ -373,11 +404,22 @@ def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
     # block (memory O(n_save), not O(n_steps)); no effect on the forward pass.
     @jax.checkpoint
     def block(carry, _):
-        carry, obs = sample(carry)
-        carry, _ = jax.lax.scan(lambda c, _: (sample(c)[0], None), carry, length=per_save - 1)
+        if not compact:
+            carry, obs = sample(carry)
+            carry, _ = jax.lax.scan(lambda c, _: (sample(c)[0], None), carry, length=per_save - 1)
+            return carry, obs
+
+        def body(c, j):
+            carry, first = c
+            carry, obs = sample(carry)
+            return (carry, jax.tree.map(lambda f, o: jnp.where(j == 0, o, f), first, obs)), None
+
+        first = jax.tree.map(jnp.zeros_like, obs0)
+        (carry, obs), _ = jax.lax.scan(body, (carry, first), jnp.arange(per_save))
         return carry, obs
 
-    acc0 = _Accumulator.start(observe(0.0, y0).tau)
+    obs0 = observe(0.0, y0)
+    acc0 = _Accumulator.start(obs0.tau)
     (k, y1, acc), saved = jax.lax.scan(block, (jnp.asarray(0), y0, acc0), length=n_samples // per_save)
     last = observe(k.astype(float) * integ.sample_dt, y1)
     acc = acc.update(last, k, marks)

@@ -44,8 +44,8 @@ import jax.numpy as jnp
 import numpy as np
 import xarray as xr
 
-from ._dynamics import AbstractModel, RRArm, random_perturbation
-from ._experiment import PARAMS, Controller, Experiment, Params
+from ._dynamics import AbstractModel
+from ._experiment import PARAMS, Controller, Experiment, Params, perturb
 from ._gp import MIN_SAMPLES, GPModel, fit_gp, identification_data
 from ._io import METRICS, atomic_write, to_netcdf
 from ._references import SinusoidReference
@@ -254,8 +254,8 @@ in the order of their names, axis n from `fold_in(key, 1000 + n)` of the draw's 
 
     def sampler(self) -> "Sampler":
         base = self.base
-        plant = base.make_plant()
-        return Sampler(self.definition(), plant, base.make_model(plant), base.make_reference())
+        arm = base.make_arm()
+        return Sampler(self.definition(), base.make_plant(), arm, base.make_model(arm), base.make_reference())
 
 
 def _table(raw, name):
@@ -269,7 +269,8 @@ class Sampler(eqx.Module):
     """The draws of a sweep: trajectory index -> parameters, reference, model."""
 
     spec: SweepSpec = eqx.field(static=True)
-    plant: RRArm
+    plant: AbstractModel
+    arm: AbstractModel  # the plant as its model knows it (no payload, no friction)
     base_model: AbstractModel
     base_reference: SinusoidReference
 
@@ -292,9 +293,12 @@ class Sampler(eqx.Module):
         k_ref, k_model = jax.random.split(jax.random.fold_in(key, 1))
         ref, r = self.base_reference, self.spec.base.reference
         if self.spec.sweep.random_reference:
-            ref = SinusoidReference.random(k_ref, n_terms=r.n_terms, omega_min=r.omega_min, omega_max=r.omega_max)
-        ref = SinusoidReference(ref.omega, params.amplitude)
-        model = random_perturbation(k_model, self.plant, params.delta) if self.spec.perturbed else self.base_model
+            n = ref.omega.shape[0]
+            ref = SinusoidReference.random(
+                k_ref, n_joints=n, n_terms=r.n_terms, omega_min=r.omega_min, omega_max=r.omega_max
+            )
+        ref = SinusoidReference(ref.omega, params.amplitude, self.base_reference.home)
+        model = perturb(k_model, self.arm, params.delta) if self.spec.perturbed else self.base_model
         return params, ref, model
 
     def gp(self, index, n_samples: int) -> tuple[GPModel, jax.Array]:

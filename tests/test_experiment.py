@@ -96,3 +96,41 @@ def test_sample_step_from_toml():
     assert exp.make_integrator().sample_dt == 2e-3 and exp.make_integrator().dt == 5e-4
     with pytest.raises(aj.ConfigError, match="sample_dt"):
         aj.Experiment.from_dict({"integrator": {"dt": 3e-4}})  # 1 ms is no whole number of steps
+
+
+@pytest.mark.parametrize(
+    "raw, match",
+    [
+        ({"plant": {"robot": "panda", "m1": 3.0}}, "plant.m1: a parameter of the RR arm"),
+        ({"plant": {"payload_mass": 1.0}}, "plant.payload_mass: needs a serial-chain robot"),
+        ({"plant": {"robot": "panda"}, "reference": {"amplitude": 0.5}}, "joint 'panda_joint2' would leave its limits"),
+        ({"plant": {"robot": "urdf"}}, "plant.urdf: give a URDF file exactly when"),
+        ({"plant": {"robot": "urdf", "urdf": "/nonexistent.urdf"}}, "plant.urdf: .*cannot read the URDF file"),
+        ({"plant": {"robot": "panda"}, "gains": {"kp": [1.0, 2.0]}}, "gains.kp: expected a number or 7 values"),
+        ({"plant": {"robot": "iiwa14"}, "model": {"kind": "gp"}}, "model.kind: 'gp' needs plant.robot = 'rr'"),
+        ({"plant": {"robot": "panda", "payload_com": [0.0, 0.1]}}, "plant.payload_com: expected 3 values"),
+    ],
+)
+def test_chain_settings_are_checked(raw, match):
+    with pytest.raises(aj.ConfigError, match=match):
+        aj.Experiment.from_dict(raw)
+
+
+def test_chain_experiment_builds_the_unknown_payload_into_the_plant_only():
+    exp = aj.Experiment.from_dict(
+        {
+            "plant": {"robot": "panda", "payload_mass": 0.5, "payload_com": [0.0, 0.0, 0.1], "viscous": 0.2},
+            "model": {"kind": "nominal"},
+            "gains": {"kp": [100.0, 100.0, 100.0, 100.0, 50.0, 50.0, 50.0]},
+        }
+    )
+    plant, arm = exp.make_plant(), exp.make_arm()
+    model = exp.make_model(arm)
+    assert float(plant.mass[-1]) == pytest.approx(float(arm.mass[-1]) + 0.5)
+    assert float(model.mass[-1]) == pytest.approx(1.1 * float(arm.mass[-1]))
+    np.testing.assert_array_equal(plant.viscous, np.full(7, 0.2))
+    np.testing.assert_array_equal(model.viscous, np.zeros(7))
+    controller = exp.make_controller(model)
+    np.testing.assert_array_equal(controller.gains.kp, [100.0] * 4 + [50.0] * 3)
+    ref = exp.make_reference()
+    np.testing.assert_allclose(ref(jnp.asarray(0.0))[0], aj.robots.HOME["panda"], atol=1e-15)

@@ -34,3 +34,15 @@ def test_random_frequencies_reproducible_and_in_range():
 def test_bad_shape_rejected():
     with pytest.raises(ValueError, match="omega"):
         aj.SinusoidReference(jnp.ones(3))
+
+
+def test_per_joint_amplitude_and_home():
+    omega = jax.random.uniform(jax.random.key(1), (7, 3), minval=1.0, maxval=4.0)
+    amplitude, home = jnp.linspace(0.05, 0.2, 7), jnp.linspace(-1.0, 1.0, 7)
+    ref = aj.SinusoidReference(omega, amplitude, home)
+    t = jnp.asarray(0.9)
+    np.testing.assert_allclose(ref(t)[0], home + amplitude * jnp.sin(omega * t).sum(-1), rtol=1e-14)
+    pos = lambda t: ref(t)[0]
+    np.testing.assert_allclose(ref(t)[2], jax.jacfwd(jax.jacfwd(pos))(t), rtol=1e-12)
+    with pytest.raises(ValueError, match="home must be a number or one per joint"):
+        aj.SinusoidReference(omega, 0.1, jnp.zeros(2))

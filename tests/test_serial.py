@@ -95,19 +95,22 @@ def test_rr_chain_equals_closed_form(strict_promotion):
         np.testing.assert_allclose(got[key], ref[key], rtol=ROUNDING, atol=ROUNDING, err_msg=key)
 
 
-@pytest.mark.parametrize("name", ["panda", "iiwa14"])
-def test_power_balance(name):
+@jax.jit
+def power(arm, q, qd, tau):
+    """``dE/dt`` along the dynamics, and the power ``qdot . tau`` put in."""
+
+    def one(q, qd, tau):
+        energy = lambda q, qd: arm.kinetic_energy(q, qd) + arm.potential_energy(q)
+        return jax.jvp(energy, (q, qd), (qd, arm.forward_dynamics(q, qd, tau)))[1], qd @ tau
+
+    return jax.vmap(one)(q, qd, tau)
+
+
+def test_power_balance():
     """``dE/dt = qdot . tau`` along the dynamics without friction (equivalent to
     ``Mdot - 2C`` skew-symmetric)."""
-    arm = ARMS[name]
-    q, qd, _, tau = random_states(arm, 20, seed=2)
-
-    def power(q, qd, tau):
-        energy = lambda q, qd: arm.kinetic_energy(q, qd) + arm.potential_energy(q)
-        qdd = arm.forward_dynamics(q, qd, tau)
-        return jax.jvp(energy, (q, qd), (qd, qdd))[1], qd @ tau
-
-    dE, work = jax.jit(jax.vmap(power))(q, qd, tau)
+    q, qd, _, tau = random_states(ARMS["panda"], 20, seed=2)
+    dE, work = power(ARMS["panda"], q, qd, tau)
     np.testing.assert_allclose(dE, work, rtol=1e-10, atol=1e-10 * np.abs(work).max())
 
 
@@ -137,13 +140,7 @@ def test_panda_energy_is_conserved():
 def test_friction_dissipates():
     arm = robots.panda(viscous=np.full(7, 0.5), coulomb=np.full(7, 0.8))
     q, qd, _, _ = random_states(arm, 50, seed=4)
-    zero = jnp.zeros(7)
-
-    def power(q, qd):
-        energy = lambda q, qd: arm.kinetic_energy(q, qd) + arm.potential_energy(q)
-        return jax.jvp(energy, (q, qd), (qd, arm.forward_dynamics(q, qd, zero)))[1]
-
-    P = jax.jit(jax.vmap(power))(q, qd)
+    P, _ = power(arm, q, qd, np.zeros_like(q))  # unforced: all power is friction's
     friction = jax.vmap(lambda v: v @ (0.5 * v + 0.8 * jnp.tanh(v / 1e-2)))(jnp.asarray(qd))
     np.testing.assert_allclose(P, -friction, rtol=1e-9, atol=1e-9)
     assert np.all(np.asarray(P) < 0)

@@ -152,6 +152,18 @@ def test_fine_steps_run_in_a_loop(plant, model, reference, gains, monkeypatch):
     assert_tree_allclose(looped.obs, unrolled.obs)
 
 
+def test_compact_program_equals_the_unrolled_one(monkeypatch, plant, model, reference, gains):
+    """The program of arms with many joints (stages in a loop, one sample per block,
+    the rho derivative by its own JVP) is the same closed loop as the RR arm's."""
+    ctrl = aj.ARFBL(model, gains)  # the sliding treatment: both derivative paths
+    run = jax.jit(lambda c: aj.simulate(plant, c, reference, t1=0.5, integrator=aj.Integrator(dt=5e-4)))
+    unrolled = run(ctrl)
+    monkeypatch.setattr(aj._simulate, "COMPACT_JOINTS", 0)
+    compact = jax.jit(lambda c: aj.simulate(plant, c, reference, t1=0.5, integrator=aj.Integrator(dt=5e-4)))(ctrl)
+    assert float(unrolled.obs.rho[-1]) > 0  # rho moved: the sliding terms were used
+    assert_tree_allclose(compact.obs, unrolled.obs, rtol=1e-9, atol=1e-9)
+
+
 def test_initial_rho(plant, model, reference, gains):
     sol = jax.jit(lambda r0: aj.simulate(plant, aj.ARFBL(model, gains), reference, t1=0.1, rho0=r0))(5.0)
     rho = np.asarray(sol.obs.rho)

@@ -374,3 +374,29 @@ def test_report_with_every_pair_failed(tmp_path, reference_run):
     rows = aj.claim_rows(ds, "fbl")
     assert rows == [{"axis": "all", "value": "", "pairs": 0, "excluded_pairs": 6}]
     assert "No pair to decide them on: in all 6 a member failed." in _claims_markdown(rows, "fbl")
+
+
+def test_panda_sweep_and_report(tmp_path):
+    """A 7-joint sweep: perturbed arms and references per draw, per-joint metrics, a
+    report with one panel per joint's peak torque."""
+    text = """
+[sweep]
+trajectories = 4
+batch = 4
+controllers = ["fbl"]
+perturbation_delta = 0.1
+
+[base.plant]
+robot = "panda"
+payload_mass = 0.2
+
+[base.run]
+t1 = 0.02
+"""
+    assert main(["sweep", str(_spec(tmp_path, text)), "--out", str(tmp_path / "s")]) == 0
+    ds = aj.open_sweep(tmp_path / "s")
+    assert ds.sizes["joint"] == 7 and ds["omega"].shape == (4, 7, 3)
+    assert np.all(ds["status"].values == 0)
+    assert len(np.unique(ds["ss_rms"].values)) == 4  # every draw its own arm and reference
+    rows = aj.report(tmp_path / "s", tmp_path / "rep")
+    assert next(r for r in rows if r["axis"] == "all")["n_ok"] == 4

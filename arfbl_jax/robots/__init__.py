@@ -4,12 +4,21 @@ Each comes from a URDF file in this folder, whose header names the source of its
 parameters; :func:`urdf_path` gives the file, to read or to copy as a template.
 """
 
+import math
 from importlib.resources import files
 from pathlib import Path
 
 from .._serial import SerialArm
 
 ROBOTS = ("rr", "panda", "iiwa14")
+
+# Poses that references are centred on: away from the joint limits and from
+# singularities (the Panda's is Franka's "ready" pose).
+HOME = {
+    "rr": (0.0, 0.0),
+    "panda": (0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 2, math.pi / 4),
+    "iiwa14": (0.0, math.pi / 6, 0.0, -math.pi / 2, 0.0, math.pi / 3, 0.0),
+}
 
 
 def urdf_path(name: str) -> Path:
