@@ -46,7 +46,9 @@ def solution_dataset(sol: Solution, experiment=None) -> xr.Dataset:
         x = np.asarray(getattr(sol.obs, f.name))
         dims = ("time", "joint") if x.ndim == 2 else ("time",)
         data[f.name] = xr.Variable(dims, x, {"units": _UNITS[f.name]})
-    ds = xr.Dataset(data, coords={"time": np.asarray(sol.ts), "joint": [1, 2]})
+    ds = xr.Dataset(
+        data, coords={"time": np.asarray(sol.ts), "joint": np.arange(1, np.asarray(sol.obs.q).shape[-1] + 1)}
+    )
     ds["time"].attrs["units"] = "s"
     for key, value in metrics_dict(sol).items():
         ds.attrs[f"metric_{key}"] = np.asarray(value) if isinstance(value, list) else value

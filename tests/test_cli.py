@@ -166,3 +166,12 @@ def test_gp_model_from_config(tmp_path, capsys, plant):
     out2 = tmp_path / "run2.nc"
     assert main(["simulate", str(_write(tmp_path, bad, "bad.toml")), "--out", str(out2)]) == 2
     assert "gp.data_file" in capsys.readouterr().err and not out2.exists()
+
+
+def test_simulate_a_chain_writes_every_joint(tmp_path):
+    text = '[plant]\nrobot = "panda"\npayload_mass = 0.1\n[run]\ncontroller = "fbl"\nt1 = 0.02\n'
+    out = tmp_path / "panda.nc"
+    assert main(["simulate", str(_write(tmp_path, text)), "--out", str(out)]) == 0
+    ds = xr.open_dataset(out)
+    assert ds.sizes["joint"] == 7 and list(ds["joint"].values) == list(range(1, 8))
+    assert ds.attrs["metric_status"] == 0 and np.all(np.isfinite(ds["tau"].values))

@@ -31,7 +31,7 @@ def urdf_path(name: str) -> Path:
 def rr(**kwargs) -> SerialArm:
     """The paper's RR arm (Table I) as a serial chain, in the vertical x-y plane with
     gravity 9.8 m/s^2 along -y: the dynamics of :class:`arfbl_jax.RRArm`."""
-    return SerialArm.from_urdf(urdf_path("rr"), gravity=(0.0, -9.8, 0.0), **kwargs)
+    return SerialArm.from_urdf(urdf_path("rr"), **{"gravity": (0.0, -9.8, 0.0), **kwargs})
 
 
 def panda(**kwargs) -> SerialArm:
