@@ -522,7 +522,7 @@ class Experiment(Section):
 
     def make_reference(self) -> SinusoidReference:
         r = self.reference
-        home = jnp.asarray(self.home, dtype=float) if self.plant.robot != "rr" else 0.0
+        home = jnp.asarray(self.home, dtype=float) if self.plant.robot != "rr" else None
         if r.omega is not None:
             return SinusoidReference(jnp.asarray(r.omega, dtype=float), jnp.asarray(self.amplitude, dtype=float), home)
         return SinusoidReference.random(

@@ -13,18 +13,22 @@ class SinusoidReference(eqx.Module):
     derivatives.
 
     A run is reproducible from ``omega`` (shape ``(joint, K)``), ``amplitude`` (one for
-    all joints, or one per joint) and ``home`` (default 0) alone.  The reference stays
+    all joints, or one per joint) and ``home`` (``None``: 0) alone.  The reference stays
     within ``home_i +- K A_i``.
     """
 
     omega: Float[Array, "joint K"] = eqx.field(converter=jnp.asarray)
     amplitude: Float[Array, "*joint"] = eqx.field(default=0.25, converter=jnp.asarray)
-    home: Float[Array, "*joint"] = eqx.field(default=0.0, converter=jnp.asarray)
+    home: Float[Array, "*joint"] | None = eqx.field(
+        default=None, converter=lambda x: x if x is None else jnp.asarray(x)
+    )
 
     def __check_init__(self):
         if self.omega.ndim != 2:
             raise ValueError(f"omega must have shape (joint, K), got shape {self.omega.shape}")
         for name in ("amplitude", "home"):
+            if getattr(self, name) is None:
+                continue
             shape = getattr(self, name).shape
             if shape not in ((), self.omega.shape[:1]):
                 raise ValueError(f"{name} must be a number or one per joint ({self.omega.shape[0]}), got shape {shape}")
@@ -39,7 +43,7 @@ class SinusoidReference(eqx.Module):
         amplitude=0.25,
         omega_min: float = math.pi,
         omega_max: float = 3 * math.pi,
-        home=0.0,
+        home=None,
     ) -> "SinusoidReference":
         """Frequencies drawn independently from ``U[omega_min, omega_max]`` rad/s."""
         omega = jax.random.uniform(key, (n_joints, n_terms), minval=omega_min, maxval=omega_max)
@@ -50,8 +54,9 @@ class SinusoidReference(eqx.Module):
         phase = self.omega * t
         s, c = jnp.sin(phase), jnp.cos(phase)
         a = self.amplitude
+        q = a * jnp.sum(s, -1)
         return (
-            self.home + a * jnp.sum(s, -1),
+            q if self.home is None else self.home + q,
             a * jnp.sum(self.omega * c, -1),
             -a * jnp.sum(self.omega**2 * s, -1),
         )
