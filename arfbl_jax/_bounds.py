@@ -194,13 +194,14 @@ def _estimate(plant, model, v_max, Q_M, grid: BoundsGrid) -> RobustBounds:
     u = jax.random.uniform(jax.random.key(0), (grid.samples, 2 * n))
     xs = lo_x + (hi_x - lo_x) * u
 
-    def best(f, lo, hi, points):
-        values = jax.vmap(f)(points)
+    def best(f, lo, hi, points, values):
         starts = points[jax.lax.top_k(values, grid.starts)[1]]
         refined = jax.lax.map(lambda x0: _compass(f, x0, lo, hi, grid.refine_steps), starts)
         return (1 + grid.estimate_margin) * jnp.max(refined)
 
-    alpha = best(lambda q: _inv_norms(plant, model, q)[0], lo_q, hi_q, xs[:, :n])
-    M_max = best(lambda q: _inv_norms(plant, model, q)[1], lo_q, hi_q, xs[:, :n])
-    Phi = best(lambda x: jnp.linalg.norm(model.n(x[:n], x[n:]) - plant.n(x[:n], x[n:])), lo_x, hi_x, xs)
+    n_err = lambda x: jnp.linalg.norm(model.n(x[:n], x[n:]) - plant.n(x[:n], x[n:]))
+    alphas, m_invs = jax.vmap(lambda q: _inv_norms(plant, model, q))(xs[:, :n])  # one pass for both
+    alpha = best(lambda q: _inv_norms(plant, model, q)[0], lo_q, hi_q, xs[:, :n], alphas)
+    M_max = best(lambda q: _inv_norms(plant, model, q)[1], lo_q, hi_q, xs[:, :n], m_invs)
+    Phi = best(n_err, lo_x, hi_x, xs, jax.vmap(n_err)(xs))
     return RobustBounds(alpha=alpha, M_max=M_max, Phi=Phi, Q_M=Q_M)

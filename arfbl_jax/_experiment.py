@@ -503,7 +503,7 @@ class Experiment(Section):
             return robots.HOME[self.plant.robot]
         lo, hi = (np.asarray(getattr(self.make_arm(), k)) for k in ("lower", "upper"))
         finite = np.isfinite(lo) & np.isfinite(hi)
-        return tuple(np.where(finite, (np.where(finite, lo, 0) + np.where(finite, hi, 0)) / 2, 0.0).tolist())
+        return tuple(np.where(finite, (np.where(finite, lo, 0.0) + np.where(finite, hi, 0.0)) / 2, 0.0).tolist())
 
     def _check_reference_limits(self):
         r = self.reference

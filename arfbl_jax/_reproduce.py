@@ -53,12 +53,10 @@ def _run(exp: Experiment, plant, controller, reference):
     return jax.tree.map(np.asarray, sol)
 
 
-def experiment1(exp: Experiment | None = None, model_kind: str | None = "nominal") -> dict:
+def experiment1(exp: Experiment | None = None) -> dict:
     """Experiment 1 (perturbed nominal model): ARFBL vs RFBL (and FBL for context),
     and ARFBL with eq. 18 (``eps1 = 0.1``), all on the hard law."""
-    base = (exp or Experiment()).replace(
-        switching={"law": "hard"}, **({"model": {"kind": model_kind}} if model_kind else {})
-    )
+    base = (exp or Experiment()).replace(switching={"law": "hard"}, model={"kind": "nominal"})
     runs, bounds = {}, None
     for name, kind, eps1 in (
         ("ARFBL", "arfbl", None),
@@ -108,8 +106,7 @@ PANDA = {
 def experiment3(exp: Experiment | None = None) -> dict:
     """Experiment 3 (ours): the Panda with an unknown payload and inertial errors;
     ARFBL, RFBL (estimated bounds), FBL and ARFBL with eq. 18, hard law."""
-    base = (exp or Experiment.from_dict(PANDA)).replace(switching={"law": "hard"})
-    return experiment1(base, model_kind=None)
+    return experiment1(exp or Experiment.from_dict(PANDA))
 
 
 def claims_experiment3(exp) -> list[dict]:

@@ -269,7 +269,7 @@ class SerialArm(AbstractModel):
         self.mass = jnp.asarray(mass, dtype=float)
         com, inertia = jnp.asarray(com, dtype=float), jnp.asarray(inertia, dtype=float)
         self.first_moment = self.mass[..., None] * com
-        self.rotational_inertia = inertia + _point_inertia(self.mass, com)
+        self.rotational_inertia = inertia + point_inertia(self.mass, com)
         self.viscous = jnp.zeros(n) if viscous is None else jnp.asarray(viscous, dtype=float)
         self.coulomb = jnp.zeros(n) if coulomb is None else jnp.asarray(coulomb, dtype=float)
         self.coulomb_velocity = jnp.asarray(coulomb_velocity, dtype=float)
@@ -324,7 +324,7 @@ class SerialArm(AbstractModel):
     @property
     def inertia(self) -> Float[Array, "joint 3 3"]:
         """Each link's inertia tensor about its centre of mass, in its frame."""
-        return self.rotational_inertia - _point_inertia(self.mass, self.com)
+        return self.rotational_inertia - point_inertia(self.mass, self.com)
 
     def _barycentric(self, i):
         """Link ``i``'s ``(m, h, I_O)`` as a scalar and rows of scalars."""
@@ -333,12 +333,12 @@ class SerialArm(AbstractModel):
 
     # -- algorithms ----------------------------------------------------------------
 
-    def _rnea(self, q, qdot, qdd, with_gravity=True):
+    def _rnea(self, q, qdot, qdd):
         """Recursive Newton-Euler: the joint torques for ``(q, qdot, qdd)``, without
         friction."""
         joints = self._joints()
         trig = self._trig(q, joints)
-        g = [-self.gravity[k] for k in range(3)] if with_gravity else [0.0, 0.0, 0.0]
+        g = [-self.gravity[k] for k in range(3)]
         w, dw, a = [0.0] * 3, [0.0] * 3, g  # base: at rest, accelerating against gravity
         forces = []
         for i, j in enumerate(joints):
@@ -485,7 +485,7 @@ class SerialArm(AbstractModel):
         Rt, rt = np.array(self.tip_rotation), np.array(self.tip_translation)
         m = jnp.asarray(mass, dtype=float)
         c = rt + Rt @ jnp.asarray(com, dtype=float)  # in the last link's frame
-        I = Rt @ inertia @ Rt.T + _point_inertia(m, c)
+        I = Rt @ inertia @ Rt.T + point_inertia(m, c)
         # Barycentric parameters about one origin add.
         return eqx.tree_at(
             lambda a: (a.mass, a.first_moment, a.rotational_inertia),
@@ -551,25 +551,11 @@ def _cholesky_solve(A, b):
     return x
 
 
-def _point_inertia(m, c):
+def point_inertia(m, c):
     """``-m [c]x^2``: the inertia about the origin of a point mass ``m`` at ``c``."""
     c = jnp.asarray(c)
     cc = jnp.sum(c * c, -1)[..., None, None]
     return jnp.asarray(m)[..., None, None] * (cc * jnp.eye(3) - c[..., :, None] * c[..., None, :])
-
-
-def combine_inertials(m1, c1, I1, m2, c2, I2):
-    """Two rigid bodies in one frame (masses, centres of mass, inertias about them) as
-    one: ``(m, c, I_c)``.  A massless pair has its centre of mass at the origin."""
-    m = m1 + m2
-    safe = jnp.where(m > 0, m, 1.0)
-    c = jnp.where(m > 0, (m1 * c1 + m2 * c2) / safe, 0.0)
-
-    def shifted(mi, ci, Ii):
-        d = ci - c
-        return Ii + mi * ((d @ d) * jnp.eye(3) - jnp.outer(d, d))
-
-    return m, c, shifted(m1, c1, I1) + shifted(m2, c2, I2)
 
 
 def check_inertial(where: str, mass, inertia) -> None:

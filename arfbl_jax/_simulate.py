@@ -133,11 +133,12 @@ def closed_loop(
         return (qdot, qdd, controller.rho_dot(rho_state, obs.V_dot, obs.z_norm)), obs
     zero, one = jnp.zeros_like(t), jnp.ones_like(t)
     if q.shape[-1] > COMPACT_JOINTS:
-        # Two JVPs: the one along rho alone sees symbolic zeros for t, q and qdot, so
-        # it costs a linear solve, not a second pass through the dynamics' tangents.
+        # The flow direction linearised once; the rho direction by its own JVP, which
+        # sees symbolic zeros for t, q and qdot, so it costs a linear solve, not a
+        # second pass through the dynamics' tangents (its primal is XLA's to share).
         field = lambda t, q, qdot, rho: _evaluate(t, q, qdot, rho, *args)
-        qdd, obs, z_rate = field(t, q, qdot, rho_state)
-        _, (_, f_obs, f_z_rate) = jax.jvp(lambda *x: field(*x, rho_state), (t, q, qdot), (one, qdot, qdd))
+        (qdd, obs, z_rate), flow = jax.linearize(lambda *x: field(*x, rho_state), t, q, qdot)
+        _, f_obs, f_z_rate = flow(one, qdot, qdd)
         _, (_, d_obs, d_z_rate) = jax.jvp(lambda r: field(t, q, qdot, r), (rho_state,), (one,))
     else:
         (qdd, obs, z_rate), linear = jax.linearize(lambda *x: _evaluate(*x, *args), t, q, qdot, rho_state)

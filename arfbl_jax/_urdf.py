@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._serial import check_inertial, combine_inertials, rpy_matrix
+from ._serial import check_inertial, point_inertia, rpy_matrix
 
 MOVABLE = ("revolute", "continuous", "prismatic")
 
@@ -136,8 +136,10 @@ def chain_from_urdf(path, tip_link: str | None = None) -> dict:
                 owner[joint.child], frames[joint.child] = owner[name], pose
             stack.append(joint.child)
 
+    # Each moving body's mass, first moment and inertia about its origin: sums over
+    # its links (barycentric parameters about one origin add).
     n = len(moving)
-    body = [(0.0, np.zeros(3), np.zeros((3, 3))) for _ in range(n)]
+    bary = [[0.0, np.zeros(3), np.zeros((3, 3))] for _ in range(n)]
     for name, link in links.items():
         m, c, I = _link_inertial(link)
         if m != 0:
@@ -146,13 +148,18 @@ def chain_from_urdf(path, tip_link: str | None = None) -> dict:
         if k < 0 or link.inertial is None:
             continue
         R, p = frames[name]
-        mb, cb, Ib = body[k]
-        merged = combine_inertials(mb, cb, Ib, m, p + R @ c, R @ I @ R.T)
-        body[k] = tuple(np.asarray(x, dtype=float) for x in merged)
-    for joint, (m, _, I) in zip(moving, body):
+        c = p + R @ c
+        bary[k][0] += m
+        bary[k][1] = bary[k][1] + m * c
+        bary[k][2] = bary[k][2] + R @ I @ R.T + np.asarray(point_inertia(m, c))
+    body = []
+    for joint, (m, h, I_O) in zip(moving, bary):
         if m == 0 and links[joint.child].inertial is None:
             raise ValueError(f"{path}: link {joint.child!r} (moved by joint {joint.name!r}) has no <inertial>")
+        c = h / m if m > 0 else np.zeros(3)
+        I = I_O - np.asarray(point_inertia(m, c))
         check_inertial(f"{path}: link {joint.child!r} (moved by joint {joint.name!r}, with its fixed links)", m, I)
+        body.append((m, c, I))
 
     def limit(joint, key, default):
         value = None if joint.limit is None else getattr(joint.limit, key)

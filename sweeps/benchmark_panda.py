@@ -74,7 +74,7 @@ class NaiveArm(AbstractModel):
     arm: aj.SerialArm
 
     def _transforms(self, q):
-        Xs, S = [], jnp.concatenate([jnp.asarray(self.arm.axis), jnp.zeros((7, 3))], 1)
+        Xs, S = [], jnp.concatenate([jnp.asarray(self.arm.axis), jnp.zeros((self.arm.n_joints, 3))], 1)
         for i in range(self.arm.n_joints):
             a = jnp.asarray(self.arm.axis[i])
             ax = jnp.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
@@ -94,19 +94,20 @@ class NaiveArm(AbstractModel):
             out.append(jnp.block([[I, hx], [hx.T, m * jnp.eye(3)]]))
         return out
 
-    def _rnea(self, q, qdot, qdd, gravity=True):
+    def _rnea(self, q, qdot, qdd):
         Xs, S = self._transforms(q)
         Is = self._inertias()
         cross = lambda v: jnp.block([[_skew(v[:3]), jnp.zeros((3, 3))], [_skew(v[3:]), _skew(v[:3])]])
         v = jnp.zeros(6)
-        a = jnp.concatenate([jnp.zeros(3), -self.arm.gravity]) if gravity else jnp.zeros(6)
+        a = jnp.concatenate([jnp.zeros(3), -self.arm.gravity])
         fs = []
-        for i in range(7):
+        N = self.arm.n_joints
+        for i in range(N):
             v = Xs[i] @ v + S[i] * qdot[i]
             a = Xs[i] @ a + S[i] * qdd[i] + cross(v) @ (S[i] * qdot[i])
             fs.append(Is[i] @ a - cross(v).T @ (Is[i] @ v))
-        tau = [None] * 7
-        for i in reversed(range(7)):
+        tau = [None] * N
+        for i in reversed(range(N)):
             tau[i] = S[i] @ fs[i]
             if i > 0:
                 fs[i - 1] = fs[i - 1] + Xs[i].T @ fs[i]
@@ -115,10 +116,11 @@ class NaiveArm(AbstractModel):
     def M(self, q):
         Xs, S = self._transforms(q)
         Ic = self._inertias()
-        for i in reversed(range(1, 7)):
+        N = self.arm.n_joints
+        for i in reversed(range(1, N)):
             Ic[i - 1] = Ic[i - 1] + Xs[i].T @ Ic[i] @ Xs[i]
-        M = jnp.zeros((7, 7))
-        for i in range(7):
+        M = jnp.zeros((N, N))
+        for i in range(N):
             f = Ic[i] @ S[i]
             M = M.at[i, i].set(S[i] @ f)
             j = i
@@ -129,10 +131,10 @@ class NaiveArm(AbstractModel):
         return M
 
     def n(self, q, qdot):
-        return self._rnea(q, qdot, jnp.zeros(7))
+        return self._rnea(q, qdot, jnp.zeros_like(q))
 
     def g(self, q):
-        return self._rnea(q, jnp.zeros(7), jnp.zeros(7))
+        return self._rnea(q, jnp.zeros_like(q), jnp.zeros_like(q))
 
     def inverse_dynamics(self, q, qdot, qdd):
         return self._rnea(q, qdot, qdd)
