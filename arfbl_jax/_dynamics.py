@@ -42,6 +42,11 @@ class AbstractModel(eqx.Module):
     :class:`arfbl_jax.GPModel`), each in the form that is fastest for it.
     """
 
+    @property
+    @abc.abstractmethod
+    def n_joints(self) -> int:
+        """The number of joints N (static)."""
+
     @abc.abstractmethod
     def M(self, q: Float[Array, " joint"]) -> Float[Array, "joint joint"]:
         """Inertia matrix."""
@@ -85,6 +90,10 @@ class RRArm(AbstractModel):
     I1: Float[Array, ""] = eqx.field(default=0.176, converter=jnp.asarray)
     I2: Float[Array, ""] = eqx.field(default=0.0411, converter=jnp.asarray)
     gravity: Float[Array, ""] = eqx.field(default=9.8, converter=jnp.asarray)
+
+    @property
+    def n_joints(self) -> int:
+        return 2
 
     def _terms(self, q, qdot):
         # Scalar closed forms (M11, M12, M22, n1, n2): the hot path builds no 2x2

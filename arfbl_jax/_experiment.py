@@ -188,7 +188,9 @@ class GPSettings(Section):
     )
     data_seed: int = setting(0, "key of the generated identification trajectory", **SEED)
     data_file: str | None = setting(
-        None, "`.npz` (arrays X, y) or `.csv` (q1, q2, qd1, qd2, qdd1, qdd2, tau1, tau2) instead"
+        None,
+        "`.npz` (arrays X, y) or `.csv` (q1..qN, qd1..qdN, qdd1..qddN, tau1..tauN; one header line) "
+        "instead",
     )
     n_samples: int = setting(50, "samples of the identification trajectory", **at_least(MIN_SAMPLES))
     rate: float = setting(1.0, "sampling rate of the identification trajectory [Hz]", **POSITIVE)
@@ -370,9 +372,9 @@ class Experiment(Section):
                 raise ConfigError(
                     f"{section}.{key}: expected a number or {n} values (one per joint), got {list(value)}"
                 )
-        if self.model.kind in ("scaled", "given", "gp") and self.plant.robot != "rr":
+        if self.model.kind in ("scaled", "given") and self.plant.robot != "rr":
             raise ConfigError(
-                f"model.kind: {self.model.kind!r} needs plant.robot = 'rr' (chains: exact, nominal, random)"
+                f"model.kind: {self.model.kind!r} needs plant.robot = 'rr' (chains: exact, nominal, random, gp)"
             )
         self._check_reference_limits()
         if integ.adaptive and integ.solver == "rk4":
@@ -442,8 +444,9 @@ class Experiment(Section):
         return arm
 
     def make_model(self, arm: AbstractModel) -> AbstractModel:
-        """The controller's model of ``arm`` (``[model]``; ``gp`` fits one): pass
-        :meth:`make_arm`, the arm as it is known."""
+        """The controller's model of ``arm`` (``[model]``): pass :meth:`make_arm`, the
+        arm as it is known.  ``gp`` fits one to data of the true arm,
+        :meth:`make_plant` (as a robot's own measurements would be)."""
         m = self.model
         if m.kind == "exact":
             return arm
@@ -456,37 +459,54 @@ class Experiment(Section):
         if m.kind == "given":
             return dataclasses.replace(arm, **{k: getattr(m, k) for k in FACTOR_NAMES if getattr(m, k) is not None})
         if m.kind == "gp":
-            return self.make_gp(arm)[0]
+            return self.make_gp(self.make_plant())[0]
         return perturb(jax.random.key(m.seed), arm, m.delta)
 
-    def make_gp(self, plant: RRArm) -> tuple[GPModel, GPData | None, GPFit | None]:
+    def make_gp(self, plant: AbstractModel) -> tuple[GPModel, GPData | None, GPFit | None]:
         """``[gp]``: the model of ``model_file`` (data and fit ``None``), or one fitted
         with restarts from ``fit_seed`` to the data of ``data_file`` or generated from
-        ``data_seed`` (a reference-type trajectory of this experiment's amplitude and
-        ``n_terms``)."""
-        g, r = self.gp, self.reference
+        ``data_seed`` (:meth:`identification_data`)."""
+        g, n = self.gp, self.n_joints
         if g.model_file is not None:
             try:
-                return GPModel.load(g.model_file), None, None
+                model = GPModel.load(g.model_file)
             except ValueError as err:
                 raise ConfigError(f"gp.model_file: {err}") from None
+            if model.n_joints != n:
+                raise ConfigError(f"gp.model_file: a GP of {model.n_joints} joints for an arm of {n}")
+            return model, None, None
         if g.data_file is not None:
             try:
                 data = GPData.load(g.data_file)
             except ValueError as err:
                 raise ConfigError(f"gp.data_file: {err}") from None
+            if data.y.shape[1] != n:
+                raise ConfigError(f"gp.data_file: data of {data.y.shape[1]} joints for an arm of {n}")
         else:
-            data = identification_data(
-                jax.random.key(g.data_seed),
-                plant,
-                n_samples=g.n_samples,
-                rate=g.rate,
-                amplitude=self.amplitude,
-                n_terms=r.n_terms,
-                noise_std=g.noise_std,
-            )
+            data = self.identification_data(jax.random.key(g.data_seed), plant, g.n_samples, self.amplitude)
         fit = _fit_gp(data, jax.random.key(g.fit_seed), g.n_restarts, g.max_iters, g.gtol)
         return GPModel.from_fit(data, fit), data, fit
+
+    def identification_data(self, key, plant: AbstractModel, n_samples: int, amplitude) -> GPData:
+        """``n_samples`` samples, at ``gp.rate`` with ``gp.noise_std``, of one
+        reference-type trajectory of ``plant`` (:attr:`reference_distribution`, with
+        amplitude ``amplitude``)."""
+        g = self.gp
+        kw = {**self.reference_distribution, "amplitude": amplitude}
+        return identification_data(key, plant, n_samples=n_samples, rate=g.rate, noise_std=g.noise_std, **kw)
+
+    @property
+    def reference_distribution(self) -> dict:
+        """The keywords of ``SinusoidReference.random`` that draw this experiment's
+        references (all but the joint count)."""
+        r = self.reference
+        return dict(
+            n_terms=r.n_terms,
+            amplitude=jnp.asarray(self.amplitude, dtype=float),
+            omega_min=r.omega_min,
+            omega_max=r.omega_max,
+            home=self.reference_home,
+        )
 
     @property
     def amplitude(self) -> float | tuple[float, ...]:
@@ -521,19 +541,15 @@ class Experiment(Section):
                 )
 
     def make_reference(self) -> SinusoidReference:
-        r = self.reference
-        home = jnp.asarray(self.home, dtype=float) if self.plant.robot != "rr" else None
+        r, home = self.reference, self.reference_home
         if r.omega is not None:
             return SinusoidReference(jnp.asarray(r.omega, dtype=float), jnp.asarray(self.amplitude, dtype=float), home)
-        return SinusoidReference.random(
-            jax.random.key(r.seed),
-            n_joints=self.n_joints,
-            n_terms=r.n_terms,
-            amplitude=jnp.asarray(self.amplitude, dtype=float),
-            omega_min=r.omega_min,
-            omega_max=r.omega_max,
-            home=home,
-        )
+        return SinusoidReference.random(jax.random.key(r.seed), n_joints=self.n_joints, **self.reference_distribution)
+
+    @property
+    def reference_home(self) -> jax.Array | None:
+        """The home pose the reference adds its sinusoids to (``None`` for ``rr``: 0)."""
+        return jnp.asarray(self.home, dtype=float) if self.plant.robot != "rr" else None
 
     def make_integrator(self) -> Integrator:
         i = self.integrator

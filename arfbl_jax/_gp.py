@@ -4,6 +4,9 @@ the dynamics components derived from its posterior mean (paper section IV, V-B).
     g_hat(q)     = tau_hat(q, 0, 0)
     M_hat(q) e_j = tau_hat(q, 0, e_j) - g_hat(q)      (a unit step in qdd)
     n_hat(q, v)  = tau_hat(q, v, 0)
+
+Everything is generic in the number of joints N: the inputs are ``(q, qdot, qdd)``
+(3N numbers), one GP per joint torque (N outputs).
 """
 
 import math
@@ -19,7 +22,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
-from ._dynamics import AbstractModel, RRArm
+from ._dynamics import AbstractModel
 from ._io import atomic_write
 from ._misc import solve
 from ._references import SinusoidReference
@@ -43,17 +46,21 @@ def _load_npz(path: Path, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
 
 
 class GPData(eqx.Module):
-    """Identification data: inputs ``X = (q, qdot, qdd)`` and torques ``y``."""
+    """Identification data: inputs ``X = (q, qdot, qdd)`` (N joints: 3N columns) and
+    torques ``y`` (N columns)."""
 
-    X: Float[Array, "sample 6"] = eqx.field(converter=jnp.asarray)
+    X: Float[Array, "sample 3*joint"] = eqx.field(converter=jnp.asarray)
     y: Float[Array, "sample joint"] = eqx.field(converter=jnp.asarray)
 
     def __check_init__(self):
         X, y = self.X, self.y
-        if X.ndim != 2 or X.shape[-1] != 6:
-            raise ValueError(f"GP data: X must have shape (samples, 6) = (q, qdot, qdd), got {X.shape}")
-        if y.ndim != 2 or y.shape != (X.shape[0], 2):
-            raise ValueError(f"GP data: y must have shape ({X.shape[0]}, 2) (one torque per joint), got {y.shape}")
+        if y.ndim != 2 or y.shape[1] < 1:
+            raise ValueError(f"GP data: y must have shape (samples, joints) (one torque per joint), got {y.shape}")
+        n = y.shape[1]
+        if X.shape != (y.shape[0], 3 * n):
+            raise ValueError(
+                f"GP data: X must have shape ({y.shape[0]}, {3 * n}) = (q, qdot, qdd) of {n} joints, got {X.shape}"
+            )
         if X.shape[0] < MIN_SAMPLES:
             raise ValueError(f"GP data: need at least {MIN_SAMPLES} samples, got {X.shape[0]}")
         try:
@@ -65,8 +72,8 @@ class GPData(eqx.Module):
 
     @classmethod
     def load(cls, path: str | Path) -> "GPData":
-        """From ``.npz`` (arrays ``X``, ``y``) or ``.csv`` (columns
-        q1, q2, qd1, qd2, qdd1, qdd2, tau1, tau2; one header line)."""
+        """From ``.npz`` (arrays ``X``, ``y``) or ``.csv`` (one header line, then 4N
+        columns for N joints: q1..qN, qd1..qdN, qdd1..qddN, tau1..tauN)."""
         path = Path(path)
         if not path.exists():
             raise ValueError(f"GP data file not found: {path}")
@@ -78,11 +85,13 @@ class GPData(eqx.Module):
                 table = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
             except ValueError as err:
                 raise ValueError(f"{path}: not a numeric CSV: {err}") from None
-            if table.shape[1] != 8:
+            n, rest = divmod(table.shape[1], 4)
+            if rest or n == 0:
                 raise ValueError(
-                    f"{path}: expected 8 columns (q1, q2, qd1, qd2, qdd1, qdd2, tau1, tau2), got {table.shape[1]}"
+                    f"{path}: expected 4N columns for N joints (q, qd, qdd, tau; 8 for the RR arm), "
+                    f"got {table.shape[1]}"
                 )
-            return cls(table[:, :6], table[:, 6:])
+            return cls(table[:, : 3 * n], table[:, 3 * n :])
         raise ValueError(f"GP data file must be .npz or .csv, got {path.name}")
 
 
@@ -92,15 +101,27 @@ def identification_data(
     *,
     n_samples: int = 50,
     rate: float = 1.0,
-    amplitude: float = 0.25,
+    amplitude=0.25,
     n_terms: int = 3,
+    omega_min: float = math.pi,
+    omega_max: float = 3 * math.pi,
+    home=None,
     noise_std: float = 0.0,
 ) -> GPData:
-    """One reference-type trajectory (its own random frequencies) sampled at
-    ``t_k = k / rate``, ``k = 0..n_samples-1``; torques from the plant's inverse
-    dynamics, plus optional Gaussian noise (docs/conventions.md, experiment 2)."""
+    """One reference-type trajectory of the plant's joints (its own random frequencies
+    in ``[omega_min, omega_max]``, around ``home``) sampled at ``t_k = k / rate``,
+    ``k = 0..n_samples-1``; torques from the plant's inverse dynamics, plus optional
+    Gaussian noise (docs/conventions.md, experiment 2)."""
     k_ref, k_noise = jax.random.split(key)
-    ref = SinusoidReference.random(k_ref, n_terms=n_terms, amplitude=amplitude)
+    ref = SinusoidReference.random(
+        k_ref,
+        n_joints=plant.n_joints,
+        n_terms=n_terms,
+        amplitude=amplitude,
+        omega_min=omega_min,
+        omega_max=omega_max,
+        home=home,
+    )
     ts = jnp.arange(n_samples, dtype=float) / rate
     q, qdot, qdd = jax.vmap(ref)(ts)
     y = jax.vmap(plant.inverse_dynamics)(q, qdot, qdd)
@@ -112,7 +133,7 @@ class GPFit(eqx.Module):
     """Fitted hyperparameters per joint GP (best of the restarts), with how the best
     restart's L-BFGS run ended."""
 
-    lengthscale: Float[Array, "joint 6"]
+    lengthscale: Float[Array, "joint 3*joint"]
     variance: Float[Array, " joint"]
     noise_std: Float[Array, " joint"]
     nmll: Float[Array, " joint"]  # final negative log marginal likelihood of the best
@@ -121,7 +142,7 @@ class GPFit(eqx.Module):
     iterations: Int[Array, " joint"]  # L-BFGS iterations of the best restart
 
 
-_MODEL_SHAPES = {"X": ("n", 6), "lengthscale": (2, 6), "variance": (2,), "alpha": ("n", 2)}
+_MODEL_SHAPES = {"X": ("s", "3n"), "lengthscale": ("n", "3n"), "variance": ("n",), "alpha": ("s", "n")}
 JITTER = 1e-6  # GPJax's default, added to the kernel matrix's diagonal (a noise floor)
 
 
@@ -139,11 +160,11 @@ def _sigma(X, lengthscale, variance, noise_std):
 
 def _nmll(log_hyper, X, y):
     """The negative log marginal likelihood of the model of :func:`_gp_model` (equal to
-    GPJax's ``conjugate_mll``, tests/test_gp.py) as a function of ``log(lengthscale_1..6,
-    variance, noise_std)``, written out: GPJax's takes about 9 ms per value and
+    GPJax's ``conjugate_mll``, tests/test_gp.py) as a function of ``log(lengthscale_1..D,
+    variance, noise_std)`` (D inputs), written out: GPJax's takes about 9 ms per value and
     gradient at 50 samples, this a small fraction of that."""
-    h = jnp.exp(log_hyper)
-    L = jnp.linalg.cholesky(_sigma(X, h[:6], h[6], h[7]))
+    h, d = jnp.exp(log_hyper), X.shape[1]
+    L = jnp.linalg.cholesky(_sigma(X, h[:d], h[d], h[d + 1]))
     a = jax.scipy.linalg.solve_triangular(L, y, lower=True)
     return 0.5 * jnp.dot(a, a) + jnp.sum(jnp.log(jnp.diag(L))) + 0.5 * X.shape[0] * math.log(2 * math.pi)
 
@@ -173,6 +194,7 @@ def _lbfgs(loss, x0, max_iters, gtol):
 def _fit_one(X, y, key, n_restarts, max_iters, gtol):
     """One joint's GP: L-BFGS on the NMLL in log hyperparameters from ``n_restarts``
     starts, the best kept."""
+    d = X.shape[1]
     x_scale = jnp.maximum(jnp.std(X, 0), 1e-3)
     y_power = jnp.mean(y**2)
     # The first start is the data's scales: lengthscales = input stds, variance =
@@ -180,17 +202,17 @@ def _fit_one(X, y, key, n_restarts, max_iters, gtol):
     # [0.1, 10] input stds, the variance in [0.3, 3] mean(y^2) and the noise std in
     # [1e-6, 0.3] rms(y): they span the "interpolating", "signal" and "all noise" basins.
     log_scale = jnp.concatenate([jnp.log(x_scale), jnp.log(y_power)[None], 0.5 * jnp.log(y_power)[None]])
-    lo = jnp.log(jnp.array([0.1] * 6 + [0.3, 1e-6]))
-    hi = jnp.log(jnp.array([10.0] * 6 + [3.0, 0.3]))
-    x0 = log_scale + jax.random.uniform(key, (n_restarts, 8), minval=lo, maxval=hi)
-    x0 = x0.at[0].set(log_scale + jnp.log(jnp.array([1.0] * 7 + [0.01])))
+    lo = jnp.log(jnp.array([0.1] * d + [0.3, 1e-6]))
+    hi = jnp.log(jnp.array([10.0] * d + [3.0, 0.3]))
+    x0 = log_scale + jax.random.uniform(key, (n_restarts, d + 2), minval=lo, maxval=hi)
+    x0 = x0.at[0].set(log_scale + jnp.log(jnp.array([1.0] * (d + 1) + [0.01])))
     # lax.map, not vmap: batched while loops of this line search hang XLA's CPU
     # runtime (jax 0.10.2) from about 20 batch members on.
     x, nmll, grad_norm, count = jax.lax.map(lambda x0: _lbfgs(lambda x: _nmll(x, X, y), x0, max_iters, gtol), x0)
     nmll = jnp.where(jnp.isfinite(nmll), nmll, jnp.inf)
     best = jnp.argmin(nmll)
     h = jnp.exp(x[best])
-    return h[:6], h[6], h[7], nmll[best], nmll, grad_norm[best], count[best]
+    return h[:d], h[d], h[d + 1], nmll[best], nmll, grad_norm[best], count[best]
 
 
 def fit_gp(
@@ -225,27 +247,34 @@ class GPModel(AbstractModel):
     (:meth:`from_fit`), or from a file (:meth:`load`) with the weights used exactly as
     given.  Everything that does not depend on the state is computed once, here: the
     weights scaled by the variance, and the kernel factors of the velocity and
-    acceleration inputs at the fixed points ``qdot = 0`` and ``qdd in {0, e_1, e_2}``.
+    acceleration inputs at the fixed points ``qdot = 0`` and ``qdd in {0, e_1 .. e_N}``.
     The RBF kernel factorises over input dimensions, so one evaluation of the ``q``
     factor serves ``g_hat``, ``M_hat`` and ``n_hat``.
     """
 
-    X: Float[Array, "sample 6"]
-    lengthscale: Float[Array, "joint 6"]
+    X: Float[Array, "sample 3*joint"]
+    lengthscale: Float[Array, "joint 3*joint"]
     variance: Float[Array, " joint"]
     alpha: Float[Array, "joint sample"]
-    inv_ell: Float[Array, "joint 6"]
+    inv_ell: Float[Array, "joint 3*joint"]
     weights: Float[Array, "joint sample"]  # variance * alpha
     k_v0: Float[Array, "joint sample"]  # velocity factor at qdot = 0
-    k_a: Float[Array, "joint 3 sample"]  # acceleration factor at qdd = 0, e_1, e_2
+    k_a0: Float[Array, "joint sample"]  # acceleration factor at qdd = 0
+    dk_a: Float[Array, "joint column sample"]  # acceleration factor at qdd = e_column, less k_a0
 
     def __init__(self, X, lengthscale, variance, alpha):
         self.X, self.lengthscale, self.variance, self.alpha = X, lengthscale, variance, alpha
         self.inv_ell = 1.0 / lengthscale
         self.weights = variance[:, None] * alpha
-        self.k_v0 = _factor(jnp.zeros(2), X[:, 2:4], self.inv_ell[:, 2:4])
-        a_points = jnp.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
-        self.k_a = jax.vmap(lambda a: _factor(a, X[:, 4:6], self.inv_ell[:, 4:6]), out_axes=1)(a_points)
+        n = self.n_joints
+        self.k_v0 = _factor(jnp.zeros(n), X[:, n : 2 * n], self.inv_ell[:, n : 2 * n])
+        self.k_a0 = _factor(jnp.zeros(n), X[:, 2 * n :], self.inv_ell[:, 2 * n :])
+        steps = jax.vmap(lambda a: _factor(a, X[:, 2 * n :], self.inv_ell[:, 2 * n :]), out_axes=1)(jnp.eye(n))
+        self.dk_a = steps - self.k_a0[:, None, :]
+
+    @property
+    def n_joints(self) -> int:
+        return self.X.shape[1] // 3
 
     @classmethod
     def from_fit(cls, data: GPData, fit: GPFit) -> "GPModel":
@@ -276,9 +305,9 @@ class GPModel(AbstractModel):
 
     @classmethod
     def load(cls, path: str | Path) -> "GPModel":
-        """A GP posterior mean from ``.npz`` with arrays ``X`` (sample x 6: q, qdot,
-        qdd), ``lengthscale`` (joint x 6), ``variance`` (joint) and ``alpha`` (sample x
-        joint, the representer weights ``Sigma^{-1} y``), as :meth:`save` writes them;
+        """A GP posterior mean from ``.npz`` with arrays ``X`` (sample x 3N: q, qdot,
+        qdd of N joints), ``lengthscale`` (joint x 3N), ``variance`` (joint) and
+        ``alpha`` (sample x joint, the representer weights ``Sigma^{-1} y``), as :meth:`save` writes them;
         the weights are used as given, without re-solving."""
         path = Path(path)
         if path.suffix != ".npz":
@@ -286,9 +315,11 @@ class GPModel(AbstractModel):
         if not path.is_file():
             raise ValueError(f"GP model file not found: {path}")
         arrays = _load_npz(path, tuple(_MODEL_SHAPES))
-        n = arrays["X"].shape[0] if arrays["X"].ndim == 2 else -1
+        dims = {"s": arrays["X"].shape[0] if arrays["X"].ndim == 2 else -1}
+        dims["n"] = arrays["variance"].shape[0] if arrays["variance"].ndim == 1 else -1
+        dims["3n"] = 3 * dims["n"]
         for key, shape in _MODEL_SHAPES.items():
-            want = tuple(n if d == "n" else d for d in shape)
+            want = tuple(dims[d] for d in shape)
             if arrays[key].shape != want:
                 raise ValueError(f"{path}: {key} must have shape {want}, got {arrays[key].shape}")
             if not np.all(np.isfinite(arrays[key])):
@@ -305,28 +336,28 @@ class GPModel(AbstractModel):
         return jnp.sum(self.weights * _factor(x, self.X, self.inv_ell), -1)
 
     def _q_weights(self, q):
-        return self.weights * _factor(q, self.X[:, :2], self.inv_ell[:, :2])
+        n = self.n_joints
+        return self.weights * _factor(q, self.X[:, :n], self.inv_ell[:, :n])
+
+    def _v_factor(self, qdot):
+        n = self.n_joints
+        return _factor(qdot, self.X[:, n : 2 * n], self.inv_ell[:, n : 2 * n])
 
     def M(self, q):
         wq = self._q_weights(q) * self.k_v0
-        cols = jnp.sum(wq[:, None, :] * (self.k_a[:, 1:] - self.k_a[:, :1]), -1)
-        return cols  # (joint i, column j) = tau_hat_i(q, 0, e_j) - g_hat_i(q)
+        return jnp.sum(wq[:, None, :] * self.dk_a, -1)  # (joint i, column j) = tau_hat_i(q, 0, e_j) - g_hat_i(q)
 
     def n(self, q, qdot):
-        wq = self._q_weights(q)
-        k_v = _factor(qdot, self.X[:, 2:4], self.inv_ell[:, 2:4])
-        return jnp.sum(wq * k_v * self.k_a[:, 0], -1)
+        return jnp.sum(self._q_weights(q) * self._v_factor(qdot) * self.k_a0, -1)
 
     def g(self, q):
-        return jnp.sum(self._q_weights(q) * self.k_v0 * self.k_a[:, 0], -1)
+        return jnp.sum(self._q_weights(q) * self.k_v0 * self.k_a0, -1)
 
     def inverse_dynamics(self, q, qdot, u):
         # M_hat u + n_hat with one evaluation of the q factor.
         wq = self._q_weights(q)
-        k_v = _factor(qdot, self.X[:, 2:4], self.inv_ell[:, 2:4])
-        a0 = self.k_a[:, 0]
-        step = u[0] * (self.k_a[:, 1] - a0) + u[1] * (self.k_a[:, 2] - a0)
-        return jnp.sum(wq * (self.k_v0 * step + k_v * a0), -1)
+        step = jnp.sum(u[None, :, None] * self.dk_a, 1)
+        return jnp.sum(wq * (self.k_v0 * step + self._v_factor(qdot) * self.k_a0), -1)
 
     def forward_dynamics(self, q, qdot, tau):
         return solve(self.M(q), tau - self.n(q, qdot))
@@ -355,14 +386,18 @@ def fit_diagnostics(data: GPData, fit: GPFit, model: "GPModel") -> dict:
     return out
 
 
-def model_quality(model: GPModel, plant: RRArm, key: PRNGKeyArray, *, n_refs=4, t1=10.0, dt=0.01) -> dict:
-    """Errors of the GP model on held-out states along fresh reference trajectories:
-    torque RMSE per joint, relative errors of ``M_hat``, ``n_hat``, ``g_hat``, and the
-    fraction of states where ``M_hat`` is symmetric positive definite."""
-    refs = jax.vmap(SinusoidReference.random)(jax.random.split(key, n_refs))
+def model_quality(model: GPModel, plant: AbstractModel, key: PRNGKeyArray, *, n_refs=4, t1=10.0, dt=0.01, **reference) -> dict:
+    """Errors of the GP model on held-out states along fresh reference trajectories
+    (``SinusoidReference.random`` with the keywords ``reference``: amplitude, home,
+    n_terms, omega_min, omega_max): torque RMSE per joint, relative errors of
+    ``M_hat``, ``n_hat``, ``g_hat``, and the fraction of states where ``M_hat`` is
+    symmetric positive definite."""
+    n = plant.n_joints
+    keys = jax.random.split(key, n_refs)
+    refs = jax.vmap(lambda k: SinusoidReference.random(k, n_joints=n, **reference))(keys)
     ts = jnp.arange(0.0, t1 + dt / 2, dt)
     q, qdot, qdd = jax.vmap(lambda r: jax.vmap(r)(ts))(refs)
-    q, qdot, qdd = (x.reshape(-1, 2) for x in (q, qdot, qdd))
+    q, qdot, qdd = (x.reshape(-1, n) for x in (q, qdot, qdd))
     tau = jax.vmap(plant.inverse_dynamics)(q, qdot, qdd)
     tau_hat = jax.vmap(model.tau_hat)(q, qdot, qdd)
     M, M_hat = jax.vmap(plant.M)(q), jax.vmap(model.M)(q)
@@ -372,7 +407,7 @@ def model_quality(model: GPModel, plant: RRArm, key: PRNGKeyArray, *, n_refs=4, 
         jnp.sqrt(jnp.mean(jnp.sum((a - b) ** 2, axis=tuple(range(1, a.ndim)))))
         / jnp.sqrt(jnp.mean(jnp.sum(b**2, axis=tuple(range(1, b.ndim)))))
     )
-    sym = jnp.abs(M_hat[:, 0, 1] - M_hat[:, 1, 0]) <= 1e-6 * jnp.abs(M_hat).max()
+    sym = jnp.max(jnp.abs(M_hat - jnp.swapaxes(M_hat, 1, 2)), (1, 2)) <= 1e-6 * jnp.abs(M_hat).max()
     eig_min = jnp.linalg.eigvalsh(0.5 * (M_hat + jnp.swapaxes(M_hat, 1, 2)))[:, 0]
     return {
         "torque_rmse": [float(x) for x in jnp.sqrt(jnp.mean((tau_hat - tau) ** 2, 0))],

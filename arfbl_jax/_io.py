@@ -16,6 +16,7 @@ import xarray as xr
 from ._simulate import Metrics, Observation, Solution, Status
 
 METRICS = tuple(f.name for f in dataclasses.fields(Metrics))
+PER_JOINT = tuple(f.name for f in dataclasses.fields(Metrics) if f.metadata["per_joint"])
 _UNITS = {
     "q": "rad",
     "q_des": "rad",

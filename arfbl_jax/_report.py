@@ -9,7 +9,7 @@ import xarray as xr
 from matplotlib.figure import Figure
 
 from ._claims import CLAIMS
-from ._io import METRICS, check_writable, save_figure, write_text
+from ._io import METRICS, PER_JOINT, check_writable, save_figure, write_text
 from ._simulate import Metrics, Status
 from ._sweep import open_sweep, stored_spec
 
@@ -19,7 +19,7 @@ _FAILED = [s for s in Status if s != Status.SUCCESS]
 
 def _scalar(ds, name) -> np.ndarray:
     x = ds[name].values
-    return x.max(-1) if x.ndim == 2 else x  # peak_tau: the peak over joints
+    return x.max(-1) if x.ndim == 2 else x  # a per-joint metric: its largest joint
 
 
 def labels(ds: xr.Dataset) -> np.ndarray:
@@ -185,6 +185,25 @@ def _distributions(ds) -> Figure:
     return fig
 
 
+def _joints(ds) -> Figure:
+    """One column per joint, one row per per-joint metric: the distribution of each
+    controller's values."""
+    lab = labels(ds)
+    ok = ds["status"].values == Status.SUCCESS
+    kinds = list(dict.fromkeys(lab))
+    n = ds.sizes["joint"]
+    fig = Figure(figsize=(max(3 * n, 6), 3.2 * len(PER_JOINT)), layout="tight")
+    for row, m in zip(fig.subplots(len(PER_JOINT), n, squeeze=False), PER_JOINT):
+        x = ds[m].values
+        for j, ax in enumerate(row):
+            ax.boxplot([x[(lab == k) & ok, j] for k in kinds], tick_labels=kinds, showfliers=False)
+            ax.tick_params(axis="x", labelrotation=90 if len(kinds) > 2 else 0)
+            ax.set_title(f"joint {j + 1}: {m}")
+            if m == "ss_rms_joint":
+                ax.set_yscale("log")
+    return fig
+
+
 def _heatmap(ds, a, b) -> Figure:
     lab = labels(ds)
     ok = ds["status"].values == Status.SUCCESS
@@ -208,8 +227,10 @@ def _heatmap(ds, a, b) -> Figure:
 
 
 def report(store, out) -> list[dict]:
-    """Write ``summary.md``, ``summary.csv``, ``distributions.png`` (and a heatmap of
-    median ss_rms over the first two grid axes) for the sweep in ``store``."""
+    """Write ``summary.md``, ``summary.csv``, ``distributions.png`` (per-joint metrics
+    at their largest joint), ``joints.png`` (per-joint metrics, a column per joint)
+    and a heatmap of median ss_rms over the first two grid axes for the sweep in
+    ``store``."""
     ds = open_sweep(store)
     out = check_writable(out, folder=True)
     rows = summarise(ds)
@@ -221,6 +242,7 @@ def report(store, out) -> list[dict]:
     write_text(out / "summary.md", text)
     write_text(out / "summary.csv", _csv(rows))
     save_figure(_distributions(ds), out / "distributions.png")
+    save_figure(_joints(ds), out / "joints.png")
     grid = stored_spec(ds).grid
     if len(grid) >= 2:
         save_figure(_heatmap(ds, *grid[:2]), out / f"heatmap_{grid[0].name}_{grid[1].name}.png")

@@ -84,7 +84,7 @@ def experiment2(exp: Experiment | None = None) -> dict:
         name: _run(base, plant, base.make_controller(model, kind=kind), reference)
         for name, kind in (("FBL", "fbl"), ("ARFBL", "arfbl"))
     }
-    quality = model_quality(model, plant, jax.random.key(base.gp.data_seed + 10_000))
+    quality = model_quality(model, plant, jax.random.key(base.gp.data_seed + 10_000), **base.reference_distribution)
     quality.update(fit_diagnostics(data, fit, model))
     return {"experiment": base, "runs": runs, "model": model, "fit": fit, "data": data, "quality": quality}
 

@@ -148,8 +148,8 @@ def closed_loop(
     return (qdot, qdd, controller.rho_dot(rho_state, obs.V_dot, obs.z_norm, surfaces)), obs
 
 
-def _metric(doc: str, unit: str):
-    return eqx.field(metadata={"doc": doc, "unit": unit})
+def _metric(doc: str, unit: str, per_joint: bool = False):
+    return eqx.field(metadata={"doc": doc, "unit": unit, "per_joint": per_joint})
 
 
 class Metrics(eqx.Module):
@@ -159,7 +159,8 @@ class Metrics(eqx.Module):
 
     ss_rms: Float[Array, ""] = _metric("sqrt(mean ||e||^2) over t >= T/2 (steady-state RMS error)", "rad")
     max_e: Float[Array, ""] = _metric("max ||e|| over the run", "rad")
-    peak_tau: Float[Array, " joint"] = _metric("max |tau_i| per joint", "N m")
+    ss_rms_joint: Float[Array, " joint"] = _metric("sqrt(mean e_i^2) over t >= T/2, per joint", "rad", True)
+    peak_tau: Float[Array, " joint"] = _metric("max |tau_i| per joint", "N m", True)
     tv_per_s: Float[Array, ""] = _metric(
         "total variation of tau per second: sum_k sum_i |tau_i(t_k+1) - tau_i(t_k)| / T", "N m/s"
     )
@@ -176,6 +177,7 @@ class _Accumulator(eqx.Module):
     """Running sums and maxima from which :class:`Metrics` are finished."""
 
     sum_e2_ss: Array
+    sum_e2_ss_joint: Array
     max_e2: Array
     peak_tau: Array
     tv: Array
@@ -191,13 +193,15 @@ class _Accumulator(eqx.Module):
     def start(cls, tau0) -> "_Accumulator":
         zero = jnp.zeros_like(tau0[0])
         scalars = ("sum_e2_ss", "max_e2", "tv", "sum_rho_ss", "max_z_ss", "sum_e2", "sum_tau2", "rho_q3", "max_z_q4")
-        return cls(peak_tau=jnp.zeros_like(tau0), prev_tau=tau0, **dict.fromkeys(scalars, zero))
+        per_joint = dict(sum_e2_ss_joint=jnp.zeros_like(tau0), peak_tau=jnp.zeros_like(tau0))
+        return cls(prev_tau=tau0, **per_joint, **dict.fromkeys(scalars, zero))
 
     def update(self, obs: Observation, k, marks) -> "_Accumulator":
         """Take in sample ``k``; ``marks`` = the first samples with t >= T/2, 0.75 T."""
         e2, tau, ss, q4 = dot(obs.e, obs.e), obs.tau, k >= marks[0], k >= marks[1]
         return _Accumulator(
             sum_e2_ss=self.sum_e2_ss + jnp.where(ss, e2, 0.0),
+            sum_e2_ss_joint=self.sum_e2_ss_joint + jnp.where(ss, obs.e * obs.e, 0.0),
             max_e2=jnp.maximum(self.max_e2, e2),
             peak_tau=jnp.maximum(self.peak_tau, jnp.abs(tau)),
             tv=self.tv + jnp.where(k > 0, jnp.sum(jnp.abs(tau - self.prev_tau)), 0.0),
@@ -213,6 +217,7 @@ class _Accumulator(eqx.Module):
     def finish(self, n_ss, n_all, t1, final_rho) -> Metrics:
         return Metrics(
             ss_rms=jnp.sqrt(self.sum_e2_ss / n_ss),
+            ss_rms_joint=jnp.sqrt(self.sum_e2_ss_joint / n_ss),
             max_e=jnp.sqrt(self.max_e2),
             peak_tau=self.peak_tau,
             tv_per_s=self.tv / t1,

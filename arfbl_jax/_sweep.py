@@ -46,8 +46,8 @@ import xarray as xr
 
 from ._dynamics import AbstractModel
 from ._experiment import PARAMS, Controller, Experiment, Params, perturb
-from ._gp import MIN_SAMPLES, GPModel, fit_gp, identification_data
-from ._io import METRICS, atomic_write, to_netcdf
+from ._gp import MIN_SAMPLES, GPModel, fit_gp
+from ._io import METRICS, PER_JOINT, atomic_write, to_netcdf
 from ._references import SinusoidReference
 from ._schema import (
     SEED,
@@ -307,16 +307,8 @@ class Sampler(eqx.Module):
         the draw's amplitude), and the fit's summed NMLL."""
         params, key = self.params(index)
         k_data, k_fit = jax.random.split(jax.random.fold_in(key, 2))
-        gp, ref = self.spec.base.gp, self.spec.base.reference
-        data = identification_data(
-            k_data,
-            self.plant,
-            n_samples=n_samples,
-            rate=gp.rate,
-            amplitude=params.amplitude,
-            n_terms=ref.n_terms,
-            noise_std=gp.noise_std,
-        )
+        gp = self.spec.base.gp
+        data = self.spec.base.identification_data(k_data, self.plant, n_samples, params.amplitude)
         fit = fit_gp(data, key=k_fit, n_restarts=gp.n_restarts, max_iters=gp.max_iters, gtol=gp.gtol)
         return GPModel.from_fit(data, fit), jnp.sum(fit.nmll)
 
@@ -408,7 +400,7 @@ def _run(sampler: Sampler, indices: np.ndarray) -> dict:
 
 
 _DIMS = {
-    "peak_tau": ("trajectory", "joint"),
+    **dict.fromkeys(PER_JOINT, ("trajectory", "joint")),
     "omega": ("trajectory", "joint", "term"),
     "ts_e": ("trajectory", "time", "joint"),
     "ts_tau": ("trajectory", "time", "joint"),

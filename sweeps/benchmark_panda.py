@@ -43,6 +43,10 @@ class FraxModel(AbstractModel):
 
     robot: object = eqx.field(static=True)
 
+    @property
+    def n_joints(self):
+        return self.robot.num_joints
+
     def M(self, q):
         return self.robot.mass_matrix(q)
 
@@ -72,6 +76,10 @@ class NaiveArm(AbstractModel):
     the package's structure would be."""
 
     arm: aj.SerialArm
+
+    @property
+    def n_joints(self):
+        return self.arm.n_joints
 
     def _transforms(self, q):
         Xs, S = [], jnp.concatenate([jnp.asarray(self.arm.axis), jnp.zeros((self.arm.n_joints, 3))], 1)

@@ -107,7 +107,7 @@ def test_sample_step_from_toml():
         ({"plant": {"robot": "urdf"}}, "plant.urdf: give a URDF file exactly when"),
         ({"plant": {"robot": "urdf", "urdf": "/nonexistent.urdf"}}, "plant.urdf: .*cannot read the URDF file"),
         ({"plant": {"robot": "panda"}, "gains": {"kp": [1.0, 2.0]}}, "gains.kp: expected a number or 7 values"),
-        ({"plant": {"robot": "iiwa14"}, "model": {"kind": "gp"}}, "model.kind: 'gp' needs plant.robot = 'rr'"),
+        ({"plant": {"robot": "iiwa14"}, "model": {"kind": "scaled"}}, "model.kind: 'scaled' needs plant.robot = 'rr'"),
         ({"plant": {"robot": "panda", "payload_com": [0.0, 0.1]}}, "plant.payload_com: expected 3 values"),
     ],
 )

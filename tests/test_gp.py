@@ -161,7 +161,7 @@ def test_data_files(tmp_path, plant):
     np.savetxt(tmp_path / "d.csv", table, delimiter=",", header="q1,q2,qd1,qd2,qdd1,qdd2,tau1,tau2")
     np.testing.assert_allclose(aj.GPData.load(tmp_path / "d.csv").X, data.X, rtol=1e-15)
     np.savetxt(tmp_path / "bad.csv", table[:, :7], delimiter=",", header="x")
-    with pytest.raises(ValueError, match="8 columns"):
+    with pytest.raises(ValueError, match="4N columns"):
         aj.GPData.load(tmp_path / "bad.csv")
     with pytest.raises(ValueError, match="not found"):
         aj.GPData.load(tmp_path / "missing.npz")
@@ -211,3 +211,56 @@ def test_bad_model_files_rejected(tmp_path, change, match):
     (tmp_path / "junk.npz").write_bytes(b"not a zip file")
     with pytest.raises(ValueError, match="not a readable .npz"):
         aj.GPModel.load(tmp_path / "junk.npz")
+
+
+@pytest.fixture(scope="module")
+def panda_gp():
+    """A GP of the Panda (7 joints: 21 inputs, 7 outputs) from 50 samples around its
+    home pose, as `model.kind = "gp"` fits it."""
+    exp = aj.Experiment.from_dict({"plant": {"robot": "panda"}, "model": {"kind": "gp"}, "gp": {"n_restarts": 2}})
+    plant = exp.make_plant()
+    model, data, fit = exp.make_gp(plant)
+    return exp, plant, model, data, fit
+
+
+def test_chain_gp_components_and_held_out_quality(panda_gp):
+    exp, plant, m, data, fit = panda_gp
+    assert data.X.shape == (50, 21) and data.y.shape == (50, 7) and fit.lengthscale.shape == (7, 21)
+    assert m.n_joints == 7 and m.M(data.X[0, :7]).shape == (7, 7)
+    k = jax.random.split(jax.random.key(4), 3)
+    q = jnp.asarray(exp.home) + 0.1 * jax.random.normal(k[0], (7,))
+    v, u, zero = jax.random.normal(k[1], (7,)), jax.random.normal(k[2], (7,)), jnp.zeros(7)
+    tol = dict(rtol=0, atol=1e-14 * float(jnp.abs(m.weights).sum()))
+    g = m.tau_hat(q, zero, zero)
+    np.testing.assert_allclose(m.g(q), g, **tol)
+    np.testing.assert_allclose(m.n(q, v), m.tau_hat(q, v, zero), **tol)
+    for j in range(7):
+        np.testing.assert_allclose(m.M(q)[:, j], m.tau_hat(q, zero, zero.at[j].set(1.0)) - g, **tol)
+    np.testing.assert_allclose(m.inverse_dynamics(q, v, u), m.M(q) @ u + m.n(q, v), **tol)
+    quality = aj.model_quality(m, plant, jax.random.key(9), n_refs=2, **exp.reference_distribution)
+    ratio = np.array(quality["torque_rmse"]) / np.array(quality["torque_rms"])
+    print("held-out torque RMSE / RMS per joint:", ratio.round(3), "M rel error", quality["M_rel_error"])
+    # Better than predicting no torque on every joint, from 50 samples in 21 dimensions.
+    assert np.all(ratio < 1.0) and ratio.mean() < 0.5
+
+
+def test_chain_gp_files_round_trip(tmp_path, panda_gp):
+    exp, _, model, data, fit = panda_gp
+    model.save(tmp_path / "gp.npz", data, fit)
+    loaded = aj.GPModel.load(tmp_path / "gp.npz")
+    x = data.X[:5] + 0.01
+    tau = lambda m: jax.vmap(lambda x: m.tau_hat(x[:7], x[7:14], x[14:]))(x)
+    np.testing.assert_array_equal(tau(loaded), tau(model))
+    table = np.concatenate([data.X, data.y], 1)
+    np.savetxt(tmp_path / "d.csv", table, delimiter=",", header="28 columns")
+    assert aj.GPData.load(tmp_path / "d.csv").y.shape == (50, 7)
+    with pytest.raises(aj.ConfigError, match="gp.data_file: data of 7 joints for an arm of 2"):
+        aj.Experiment.from_dict({"model": {"kind": "gp"}, "gp": {"data_file": str(tmp_path / "d.csv")}}).make_gp(
+            aj.RRArm()
+        )
+    with pytest.raises(aj.ConfigError, match="gp.model_file: a GP of 7 joints for an arm of 2"):
+        aj.Experiment.from_dict({"model": {"kind": "gp"}, "gp": {"model_file": str(tmp_path / "gp.npz")}}).make_gp(
+            aj.RRArm()
+        )
+    with pytest.raises(ValueError, match="X must have shape \\(50, 21\\)"):
+        aj.GPData(data.X[:, :20], data.y)

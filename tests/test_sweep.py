@@ -376,27 +376,37 @@ def test_report_with_every_pair_failed(tmp_path, reference_run):
     assert "No pair to decide them on: in all 6 a member failed." in _claims_markdown(rows, "fbl")
 
 
-def test_panda_sweep_and_report(tmp_path):
-    """A 7-joint sweep: perturbed arms and references per draw, per-joint metrics, a
-    report with one panel per joint's peak torque."""
-    text = """
+def test_chain_sweep_and_report(tmp_path):
+    """A sweep of a chain (the Panda's first three joints; notebook 04 sweeps all
+    seven of the iiwa's): perturbed arms and references per draw, RFBL with bounds
+    estimated per draw, per-joint metrics, a report with a column per joint."""
+    text = f"""
 [sweep]
-trajectories = 4
+trajectories = 8
 batch = 4
-controllers = ["fbl"]
-perturbation_delta = 0.1
+controllers = ["fbl", "rfbl"]
+perturbation_delta = 0.05
 
 [base.plant]
-robot = "panda"
-payload_mass = 0.2
+robot = "urdf"
+urdf = "{aj.robots.urdf_path("panda")}"
+tip_link = "panda_link3"
+payload_mass = 0.5
 
 [base.run]
 t1 = 0.02
 """
     assert main(["sweep", str(_spec(tmp_path, text)), "--out", str(tmp_path / "s")]) == 0
     ds = aj.open_sweep(tmp_path / "s")
-    assert ds.sizes["joint"] == 7 and ds["omega"].shape == (4, 7, 3)
+    assert ds.sizes["joint"] == 3 and ds["omega"].shape == (8, 3, 3) and ds["ss_rms_joint"].shape == (8, 3)
     assert np.all(ds["status"].values == 0)
-    assert len(np.unique(ds["ss_rms"].values)) == 4  # every draw its own arm and reference
+    fbl, rfbl = (ds.where(ds["controller"] == k, drop=True) for k in ("fbl", "rfbl"))
+    assert len(np.unique(fbl["ss_rms"].values)) == 4  # every draw its own arm and reference
+    np.testing.assert_array_equal(fbl["omega"].values, rfbl["omega"].values)  # paired draws
+    assert np.all(rfbl["final_rho"].values > 0) and len(np.unique(rfbl["final_rho"].values)) == 4  # bounds per draw
+    np.testing.assert_allclose(
+        np.sqrt(np.sum(ds["ss_rms_joint"].values ** 2, -1)), ds["ss_rms"].values, rtol=1e-12
+    )
     rows = aj.report(tmp_path / "s", tmp_path / "rep")
-    assert next(r for r in rows if r["axis"] == "all")["n_ok"] == 4
+    assert [r["n_ok"] for r in rows if r["axis"] == "all"] == [4, 4]
+    assert (tmp_path / "rep" / "joints.png").exists()

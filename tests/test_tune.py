@@ -75,21 +75,44 @@ def test_bad_tune_specs(text, match):
         aj.TuneSpec.from_dict(tomllib.loads(text))
 
 
+# The Panda's first three joints (the rest locked, their links merged): a chain that
+# takes the compact program of longer chains, at a fraction of a 7-joint compile.
+PANDA3 = f"""
+[tune]
+train_trajectories = 2
+tv_weight = 1e-7
+
+[grid]
+k_rho = [300.0]
+eps = [0.1]
+
+[base.plant]
+robot = "urdf"
+urdf = "{aj.robots.urdf_path("panda")}"
+tip_link = "panda_link3"
+viscous = 0.1
+
+[base.run]
+t1 = 0.1
+"""
+
+
 @pytest.mark.slow
-def test_tuning_gradient_matches_central_differences():
-    """The forward-mode gradient tune() steps on (the same compiled program as the
+@pytest.mark.parametrize("text, mode", [(SPEC, "forward"), (PANDA3, "forward")], ids=["rr", "panda3"])
+def test_tuning_gradient_matches_central_differences(text, mode):
+    """The gradient tune() steps on (for the RR arm the same compiled program as the
     end-to-end test's), of the batch cost in log parameters, against central
-    differences of the costs it returns."""
+    differences of the costs it returns; on a chain through its compact loop."""
     import jax.numpy as jnp
     import numpy as np
 
     from arfbl_jax._tune import BatchCost, _costs_and_gradients
 
-    spec = aj.TuneSpec.from_dict(tomllib.loads(SPEC))
+    spec = aj.TuneSpec.from_dict(tomllib.loads(text))
     cost = BatchCost.make(spec, 0, spec.tune.train_trajectories, "smooth")
 
     def value_and_grad(x):
-        costs, per_draw = _costs_and_gradients(cost, ("k_rho", "eps"), x, "forward")
+        costs, per_draw = _costs_and_gradients(cost, ("k_rho", "eps"), x, mode)
         return float(jnp.mean(costs)), np.asarray(per_draw).mean(0)
 
     x = jnp.log(jnp.array([2000.0, 0.3]))
