@@ -39,6 +39,7 @@ from ._report import report as report
 from ._schema import ConfigError as ConfigError
 from ._serial import SerialArm as SerialArm
 from ._simulate import RK4 as RK4
+from ._loop import Loop as Loop
 from ._simulate import Integrator as Integrator
 from ._simulate import Metrics as Metrics
 from ._simulate import Observation as Observation

@@ -138,7 +138,8 @@ class AbstractController(eqx.Module):
     @abc.abstractmethod
     def rho_dot(self, rho_state, V_dot, z_norm, surfaces: "Surfaces | None" = None) -> Float[Array, ""]:
         """Time derivative of the adaptive state; ``surfaces`` is given when
-        :attr:`uses_surfaces` is true (else None)."""
+        :attr:`uses_surfaces` is true in a continuous loop (else None: the pointwise
+        law)."""
 
     @property
     def uses_surfaces(self) -> bool:
@@ -278,7 +279,7 @@ class ARFBL(AbstractController):
         s = self.switching
         outside = s.indicator(z_norm - self.eps, self.eps)
         below = s.indicator(V_dot + self.eps1, s.vdot_scale)
-        if not self.uses_surfaces:
+        if surfaces is None:  # the pointwise law (and a sampled-data controller's)
             return self.k_rho * below * outside
         tau = self.relaxation
 

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, PRNGKeyArray
 
-from ._misc import materialised, matvec
+from ._misc import joint_friction, materialised, matvec
 
 
 @jax.custom_jvp
@@ -78,7 +78,8 @@ class RRArm(AbstractModel):
     ``q1`` is measured from the horizontal, ``q2`` relative to link 1, gravity acts
     along ``-y``; ``I_i`` is about the centre of mass.  Every parameter is an array
     leaf, so one code path vmaps over perturbed arms and differentiates with respect
-    to parameters.
+    to parameters.  ``viscous`` and ``coulomb`` (per joint; ``None``: none) add joint
+    friction to ``n``, ``viscous * qdot + coulomb * tanh(qdot / coulomb_velocity)``.
     """
 
     m1: Float[Array, ""] = eqx.field(default=7.8, converter=jnp.asarray)
@@ -90,6 +91,9 @@ class RRArm(AbstractModel):
     I1: Float[Array, ""] = eqx.field(default=0.176, converter=jnp.asarray)
     I2: Float[Array, ""] = eqx.field(default=0.0411, converter=jnp.asarray)
     gravity: Float[Array, ""] = eqx.field(default=9.8, converter=jnp.asarray)
+    viscous: Float[Array, " joint"] | None = None
+    coulomb: Float[Array, " joint"] | None = None
+    coulomb_velocity: Float[Array, ""] = eqx.field(default=1e-2, converter=jnp.asarray)
 
     @property
     def n_joints(self) -> int:
@@ -107,6 +111,11 @@ class RRArm(AbstractModel):
         g1, g2 = self._gravity(c1, c12)
         n1 = h * (2 * qdot[0] + qdot[1]) * qdot[1] + g1
         n2 = -h * qdot[0] ** 2 + g2
+        if self.viscous is not None or self.coulomb is not None:
+            zero = jnp.zeros(2)
+            v, c = (zero if x is None else x for x in (self.viscous, self.coulomb))
+            f = joint_friction(v, c, self.coulomb_velocity, qdot)
+            n1, n2 = n1 + f[0], n2 + f[1]
         return m11, m12, m22, n1, n2
 
     def _gravity(self, c1, c12):

@@ -19,7 +19,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, Float, PRNGKeyArray
 
 from . import robots
 from ._bounds import BoundsGrid, RobustBounds, joint_box, robust_bounds
@@ -41,6 +41,7 @@ from ._schema import (
     to_toml,
 )
 from ._serial import SerialArm
+from ._loop import Loop
 from ._simulate import RK4, Integrator, Solution, simulate
 
 SOLVERS = {"rk4": RK4, "tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "dopri8": diffrax.Dopri8, "heun": diffrax.Heun}
@@ -67,7 +68,7 @@ def _arm_field(name, doc):
 
 
 ROBOTS = ("rr", *(r for r in robots.ROBOTS if r != "rr"), "urdf")
-CHAIN_ONLY = ("payload_mass", "payload_com", "payload_inertia", "viscous", "coulomb")
+CHAIN_ONLY = ("payload_mass", "payload_com", "payload_inertia")
 
 
 @dataclass(frozen=True)
@@ -91,11 +92,12 @@ class PlantSettings(Section):
     )
     viscous: float | tuple[float, ...] = setting(
         0.0,
-        "chains: viscous joint friction unknown to the model (added to the URDF's) [N m s/rad]; one or one per joint",
+        "viscous joint friction unknown to the model (chains: added to the URDF's) [N m s/rad]; one or one per joint",
         **NONNEGATIVE,
     )
     coulomb: float | tuple[float, ...] = setting(
-        0.0, "chains: Coulomb friction (smoothed, tanh(qdot / 0.01)) [N m]; one or one per joint", **NONNEGATIVE
+        0.0, "Coulomb friction unknown to the model (smoothed, tanh(qdot / 0.01)) [N m]; one or one per joint",
+        **NONNEGATIVE,
     )
     m1: float = _arm_field("m1", "mass of link 1 [kg]")
     m2: float = _arm_field("m2", "mass of link 2 [kg]")
@@ -268,6 +270,47 @@ class SwitchingSettings(Section):
 
 
 @dataclass(frozen=True)
+class LoopSettings(Section):
+    """How the controller meets the plant (`arfbl_jax.Loop`): continuously (the paper's
+    setting, the default), or sampled with a zero-order hold as a real robot's is."""
+
+    name = "loop"
+    control_dt: float | None = setting(
+        None,
+        "controller period [s], a multiple of integrator.dt dividing integrator.sample_dt; not given: "
+        "a continuous-time controller, evaluated at every integrator stage",
+        **POSITIVE,
+    )
+    delay: int = setting(0, "the torque is applied this many periods after it is computed", **NONNEGATIVE)
+    q_noise: float | tuple[float, ...] = setting(
+        0.0, "std of Gaussian noise on measured joint positions [rad]; one or one per joint", **NONNEGATIVE
+    )
+    qdot_noise: float | tuple[float, ...] = setting(
+        0.0, '`velocity = "measured"`: std of noise on measured velocities [rad/s]', **NONNEGATIVE
+    )
+    encoder_counts: int | None = setting(
+        None, "positions quantised to this many counts per revolution; not given: not quantised", **at_least(1)
+    )
+    velocity: Literal["measured", "filtered"] = setting(
+        "measured", "measured velocities, or the backward difference of positions through a low-pass filter"
+    )
+    cutoff: float = setting(100.0, '`velocity = "filtered"`: the first-order filter\'s cut-off [Hz]', **POSITIVE)
+    torque_limit: float | tuple[float, ...] | None = setting(
+        None, "motor torque limits [N m], one or one per joint; not given: unlimited", **POSITIVE
+    )
+    seed: int = setting(0, "key of a single run's measurement noise (a sweep uses each trajectory's)", **SEED)
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.control_dt is None:
+            for key in ("delay", "q_noise", "qdot_noise", "encoder_counts", "velocity"):
+                if getattr(self, key) != LoopSettings.__dataclass_fields__[key].default:
+                    raise ConfigError(f"loop.{key}: needs a sampled-data loop (give loop.control_dt)")
+        if self.velocity == "filtered" and self.qdot_noise != 0.0:
+            raise ConfigError("loop.qdot_noise: the filtered velocity is estimated from positions, not measured")
+
+
+@dataclass(frozen=True)
 class IntegratorSettings(Section):
     name = "integrator"
     dt: float = setting(1e-3, "step [s] (the initial step when adaptive)", **POSITIVE)
@@ -315,6 +358,7 @@ class Params(eqx.Module):
     e0: Float[Array, "*joint"] = eqx.field(converter=_as_float)
     amplitude: Float[Array, "*joint"] = eqx.field(converter=_as_float)
     delta: Float[Array, ""] = eqx.field(converter=_as_float)
+    q_noise: Float[Array, "*joint"] = eqx.field(converter=_as_float)
 
 
 PARAMS = tuple(f.name for f in dataclasses.fields(Params))
@@ -330,6 +374,7 @@ PARAM_SETTINGS = {
     "e0": ("run", "e0"),
     "amplitude": ("reference", "amplitude"),
     "delta": ("model", "delta"),
+    "q_noise": ("loop", "q_noise"),
 }
 
 
@@ -349,6 +394,7 @@ class Experiment(Section):
     controller: ControllerSettings = field(default_factory=ControllerSettings)
     switching: SwitchingSettings = field(default_factory=SwitchingSettings)
     integrator: IntegratorSettings = field(default_factory=IntegratorSettings)
+    loop: LoopSettings = field(default_factory=LoopSettings)
     bounds: BoundsSettings = field(default_factory=BoundsSettings)
 
     def __post_init__(self):
@@ -366,6 +412,7 @@ class Experiment(Section):
             )
         per_joint = [("run", "e0"), ("reference", "amplitude"), ("reference", "home"), ("gains", "kp"), ("gains", "kd")]
         per_joint += [("plant", "viscous"), ("plant", "coulomb")]
+        per_joint += [("loop", "q_noise"), ("loop", "qdot_noise"), ("loop", "torque_limit")]
         for section, key in per_joint:
             value = getattr(getattr(self, section), key)
             if isinstance(value, tuple) and len(value) != n:
@@ -385,6 +432,17 @@ class Experiment(Section):
             self.make_integrator()
         except ValueError as err:
             raise ConfigError(f"integrator: {err}") from None
+        if self.loop.control_dt is not None:
+            cdt = self.loop.control_dt
+            if integ.adaptive:
+                raise ConfigError("loop.control_dt: a sampled-data loop needs fixed steps (integrator.adaptive = false)")
+            for what, a, b in (("integrator.dt", cdt, integ.dt), ("integrator.sample_dt", integ.sample_dt, cdt)):
+                r = a / b
+                if abs(r - round(r)) > 1e-9 * r or round(r) < 1:
+                    raise ConfigError(
+                        f"loop.control_dt = {cdt} must be a whole multiple of integrator.dt = {integ.dt} and divide "
+                        f"integrator.sample_dt = {integ.sample_dt} ({what})"
+                    )
         r = run.t1 / integ.save_dt
         if abs(r - round(r)) > 1e-9 * r:
             raise ConfigError(f"run.t1 = {run.t1} must be a whole multiple of integrator.save_dt = {integ.save_dt}")
@@ -433,7 +491,10 @@ class Experiment(Section):
         """The true arm: :meth:`make_arm` with the payload and the friction."""
         arm, p = self.make_arm(), self.plant
         if p.robot == "rr":
-            return arm
+            if p.viscous == 0 and p.coulomb == 0:
+                return arm  # the frictionless program
+            friction = [jnp.broadcast_to(jnp.asarray(x, dtype=float), (2,)) for x in (p.viscous, p.coulomb)]
+            return dataclasses.replace(arm, viscous=friction[0], coulomb=friction[1])
         arm = eqx.tree_at(  # added to the friction a URDF states (which the model knows)
             lambda a: (a.viscous, a.coulomb),
             arm,
@@ -578,6 +639,7 @@ class Experiment(Section):
             e0=self.run.e0,
             amplitude=self.amplitude,
             delta=self.model.delta,
+            q_noise=self.loop.q_noise,
         )
         return Params(**{**values, **overrides})
 
@@ -630,10 +692,12 @@ class Experiment(Section):
         reference: SinusoidReference,
         params: Params | None = None,
         *,
+        key: PRNGKeyArray | None = None,
         throw: bool = True,
     ) -> Solution:
         """:func:`arfbl_jax.simulate` with this experiment's ``e0`` (from ``params``),
-        horizon, integrator and divergence threshold."""
+        horizon, integrator, loop and divergence threshold; the loop's noise from
+        ``key`` (default: ``loop.seed``'s)."""
         p = self.make_params() if params is None else params
         return simulate(
             plant,
@@ -644,7 +708,27 @@ class Experiment(Section):
             rho0=self.run.rho0,
             integrator=self.make_integrator(),
             divergence_threshold=self.run.divergence_threshold,
+            loop=self.make_loop(p),
+            key=jax.random.key(self.loop.seed) if key is None else key,
             throw=throw,
+        )
+
+    def make_loop(self, params: Params | None = None) -> Loop:
+        """``[loop]``, with the noise level of ``params``; its saturation smoothed as
+        the switching law is."""
+        p = self.make_params() if params is None else params
+        s, lp = self.switching, self.loop
+        limit = None if lp.torque_limit is None else jnp.asarray(lp.torque_limit, dtype=float)
+        return Loop(
+            control_dt=lp.control_dt,
+            delay=lp.delay,
+            q_noise=p.q_noise,
+            qdot_noise=jnp.asarray(lp.qdot_noise, dtype=float),
+            encoder_counts=lp.encoder_counts,
+            velocity=lp.velocity,
+            cutoff=lp.cutoff,
+            torque_limit=limit,
+            switching=Switching(s.law, p.temperature, s.vdot_scale, s.kernel),
         )
 
     def build_controller(self, plant: AbstractModel, model: AbstractModel, reference) -> AbstractController:

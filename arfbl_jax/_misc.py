@@ -35,6 +35,12 @@ def solve(A: Float[Array, "n n"], b: Float[Array, " n"]) -> Float[Array, " n"]:
     return jnp.linalg.solve(A, b)
 
 
+def joint_friction(viscous, coulomb, coulomb_velocity, qdot) -> Float[Array, " joint"]:
+    """Viscous and smoothed Coulomb friction torques,
+    ``viscous * qdot + coulomb * tanh(qdot / coulomb_velocity)``."""
+    return viscous * qdot + coulomb * jnp.tanh(qdot / coulomb_velocity)
+
+
 def safe_norm(x: Float[Array, " n"]) -> Float[Array, ""]:
     # sqrt has an infinite derivative at 0 (z = 0 at t = 0 when e0 = 0): the
     # double-where keeps gradients finite there.

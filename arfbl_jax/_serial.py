@@ -23,6 +23,7 @@ import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from ._dynamics import AbstractModel
+from ._misc import joint_friction
 
 # -- vectors of three scalars, with static coefficients --------------------------------
 # A "scalar" here is a JAX scalar or the Python float 0.0; a product with a static 0.0
@@ -425,7 +426,7 @@ class SerialArm(AbstractModel):
         return M
 
     def _friction(self, qdot):
-        return self.viscous * qdot + self.coulomb * jnp.tanh(qdot / self.coulomb_velocity)
+        return joint_friction(self.viscous, self.coulomb, self.coulomb_velocity, qdot)
 
     def _stack(self, xs, like):
         return jnp.stack([jnp.zeros_like(like) if _is_zero(x) else x for x in xs])

@@ -8,10 +8,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from ._controllers import AbstractController, Surfaces
 from ._dynamics import AbstractModel
+from ._loop import Loop
 from ._misc import check_range, dot, materialised, matvec, safe_norm
 from ._references import SinusoidReference
 
@@ -88,13 +89,17 @@ def _tracking_errors_jvp(primals, tangents):
     return tuple(materialised(q_des - q, qdot_des - qdot, qdd_des)), (dq_des - dq, dqdot_des - dqdot, dqdd_des)
 
 
-def _evaluate(t, q, qdot, rho_state, plant, controller, reference, Q):
-    """The plant's acceleration, what is observed at ``(t, q, qdot, rho_state)``, and
-    ``d||z||/dt``."""
+def _blocks(Q):
+    n = Q.shape[0] // 2
+    return Q[:n, :n], Q[:n, n:], Q[n:, :n], Q[n:, n:]
+
+
+def _control(t, q, qdot, rho_state, controller, reference, Q, loop):
+    """The controller at ``(t, q, qdot, rho_state)``: the reference, the tracking
+    errors, ``z``, ``||z||``, rho and the applied (saturated) torque."""
     q_des, qdot_des, qdd_des = reference(t)
     e, edot, qdd_des = _tracking_errors(q_des, qdot_des, qdd_des, q, qdot)
-    n = e.shape[0]
-    Q11, Q12, Q21, Q22 = Q[:n, :n], Q[:n, n:], Q[n:, :n], Q[n:, n:]
+    _, _, Q21, Q22 = _blocks(Q)
     # xi = [e; edot] is kept in its two halves: no concatenation in the hot path.
     z = matvec(Q21, e) + matvec(Q22, edot)  # z = D^T Q xi
     z_norm = safe_norm(z)
@@ -102,7 +107,15 @@ def _evaluate(t, q, qdot, rho_state, plant, controller, reference, Q):
     w = controller.w(rho, z, z_norm)
     gains = controller.gains
     u = qdd_des + gains.kp * e + gains.kd * edot + w
-    tau = controller.model.inverse_dynamics(q, qdot, u)
+    tau = loop.saturate(controller.model.inverse_dynamics(q, qdot, u))
+    return (q_des, qdot_des, qdd_des), e, edot, z, z_norm, rho, tau
+
+
+def _evaluate(t, q, qdot, rho_state, plant, controller, reference, Q, loop):
+    """The plant's acceleration, what is observed at ``(t, q, qdot, rho_state)``, and
+    ``d||z||/dt``."""
+    (q_des, _, qdd_des), e, edot, z, z_norm, rho, tau = _control(t, q, qdot, rho_state, controller, reference, Q, loop)
+    Q11, Q12, Q21, Q22 = _blocks(Q)
     qdd = plant.forward_dynamics(q, qdot, tau)
     r = qdd_des - qdd  # xidot = [edot; r]
     V_dot = 2 * (dot(e, matvec(Q11, edot) + matvec(Q12, r)) + dot(edot, matvec(Q21, edot) + matvec(Q22, r)))
@@ -117,6 +130,7 @@ def closed_loop(
     controller: AbstractController,
     reference: SinusoidReference,
     Q: Float[Array, "2*joint 2*joint"],
+    loop: Loop = Loop(),
 ) -> tuple[State, Observation]:
     """Vector field of the closed loop, and what is observed at ``(t, y)``.
 
@@ -127,7 +141,7 @@ def closed_loop(
     """
     q, qdot, rho_state = y
     t = jnp.asarray(t, dtype=float)
-    args = (plant, controller, reference, Q)
+    args = (plant, controller, reference, Q, loop)
     if not controller.uses_surfaces:
         qdd, obs, _ = _evaluate(t, q, qdot, rho_state, *args)
         return (qdot, qdd, controller.rho_dot(rho_state, obs.V_dot, obs.z_norm)), obs
@@ -291,13 +305,22 @@ def simulate(
     integrator: Integrator = Integrator(),
     rho0: float | Float[Array, ""] = 0.0,
     divergence_threshold: float | Float[Array, ""] = math.inf,
+    loop: Loop = Loop(),
+    key: PRNGKeyArray | None = None,
     throw: bool = True,
 ) -> Solution:
     """Simulate the closed loop from ``q(0) = q^d(0) + e0``, ``qdot(0) = qdot^d(0)``,
     ``rho(0) = rho0`` (ARFBL's adaptive state; unused by FBL and RFBL) over ``[0, t1]``.
 
+    ``loop`` says how the controller meets the plant (:class:`arfbl_jax.Loop`: by
+    default continuously); a sampled-data loop draws its measurement noise from
+    ``key`` (default ``jax.random.key(0)``).  With a sampled-data loop the
+    observations are the true state, the applied torque and the controller's own
+    ``rho``, ``||z||`` and ``V_dot`` estimate at each sample.
+
     Pure and jittable; ``jax.vmap`` over plants, controllers, references or ``e0``
-    batches it.  ``t1`` and ``integrator`` fix array shapes and are static.
+    batches it.  ``t1``, ``integrator`` and ``loop``'s periods fix array shapes and
+    are static.
 
     **Returns** a :class:`Solution` whose ``status`` is a :class:`Status`: non-finite
     state, solver failure, ``max ||e|| > divergence_threshold`` (diverged; traced, so
@@ -318,13 +341,18 @@ def simulate(
     check_range("rho0", rho0, lambda v: v >= 0, ">= 0")
     y0 = (q_des0 + e0, qdot_des0, jnp.asarray(rho0, dtype=float))
     Q = controller.gains.Q()
-    args = (plant, controller, reference, Q)
+    args = (plant, controller, reference, Q, loop)
 
     def observe(t, y):
         # The observation alone: without the linearisation of the surfaces' terms.
         return _evaluate(jnp.asarray(t, dtype=float), y[0], y[1], y[2], *args)[1]
 
-    if integrator.adaptive:
+    if loop.sampled:
+        if integrator.adaptive:
+            raise ValueError("a sampled-data loop (control_dt) integrates the plant with fixed steps: adaptive = False")
+        key = jax.random.key(0) if key is None else key
+        obs, acc, y1, status = _sampled(y0, args, key, n_samples, per_save, marks, integrator)
+    elif integrator.adaptive:
         term = diffrax.ODETerm(lambda t, y, a: closed_loop(t, y, *a)[0])
         obs, acc, y1, status = _adaptive(term, observe, y0, args, n_samples, marks, integrator)
     else:
@@ -429,6 +457,86 @@ def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
     (k, y1, acc), saved = jax.lax.scan(block, (jnp.asarray(0), y0, acc0), length=n_samples // per_save)
     last = observe(k.astype(float) * integ.sample_dt, y1)
     acc = acc.update(last, k, marks)
+    return _stack_last(saved, last), acc, y1, jnp.asarray(Status.SUCCESS)
+
+
+class _Memory(eqx.Module):
+    """What a sampled-data controller keeps between periods."""
+
+    q_prev: Array  # the last measured q
+    v_prev: Array  # the last velocity estimate
+    V_prev: Array  # the last measured V = xi^T Q xi
+    held: Array  # torques computed but not yet applied (delay, oldest first)
+
+
+def _sampled(y0, args, key, n_samples, per_save, marks, integ):
+    """The sampled-data loop (:class:`arfbl_jax.Loop`): the controller once per period
+    from measurements, its torque held while the plant takes fixed steps."""
+    plant, controller, reference, Q, loop = args
+    tableau = (integ.solver or RK4()).tableau
+    cdt = loop.control_dt
+    per_sample = _ratio("sample_dt", integ.sample_dt, "control_dt", cdt)
+    substeps = _ratio("control_dt", cdt, "dt", integ.dt)
+    compact = y0[0].shape[-1] > COMPACT_JOINTS
+    Q11, Q12, _, Q22 = _blocks(Q)
+
+    def control(k, y, mem):
+        """Period ``k``: what is observed, the torque to hold, the next rho and memory."""
+        q, qdot, rho_state = y
+        t = k.astype(float) * cdt
+        q_m, v_measured = loop.measure(jax.random.fold_in(key, k), q, qdot)
+        v = loop.velocity_estimate(q_m, mem.q_prev, mem.v_prev, v_measured)
+        (q_des, qdot_des, _), e, edot, _, z_norm, rho, tau = _control(t, q_m, v, rho_state, controller, reference, Q, loop)
+        V = dot(e, matvec(Q11, e) + 2 * matvec(Q12, edot)) + dot(edot, matvec(Q22, edot))
+        V_dot = jnp.where(k > 0, (V - mem.V_prev) / cdt, 0.0)
+        rho_next = rho_state + cdt * controller.rho_dot(rho_state, V_dot, z_norm)
+        held = jnp.concatenate([mem.held, tau[None]])
+        applied, held = held[0], held[1:]
+        obs = Observation(q, q_des, q_des - q, qdot_des - qdot, applied, rho, z_norm, V_dot)
+        return obs, applied, rho_next, _Memory(q_m, v, V, held)
+
+    def period(k, y, mem):
+        obs, tau, rho_next, mem = control(k, y, mem)
+        field = lambda t, x: (x[1], plant.forward_dynamics(x[0], x[1], tau))
+        t0 = k.astype(float) * cdt
+
+        def step(j, x):
+            tj = t0 + j * integ.dt
+            return _erk_step(tableau, field, tj, x, field(tj, x), integ.dt, compact)
+
+        # A loop even for a few steps: unrolled, the RR plant's 4 steps run 1.6x slower.
+        x = step(0.0, (y[0], y[1]))
+        if substeps > 1:
+            x = jax.lax.fori_loop(1, substeps, lambda j, x: step(j.astype(float), x), x)
+        return (x[0], x[1], rho_next), mem, obs
+
+    def sample(carry):
+        i, k, y, mem, acc = carry
+        y, mem, obs = period(k, y, mem)
+        if per_sample > 1:
+            y, mem = jax.lax.fori_loop(1, per_sample, lambda j, c: period(k + j, *c)[:2], (y, mem))
+        return (i + 1, k + per_sample, y, mem, acc.update(obs, i, marks)), obs
+
+    @jax.checkpoint
+    def block(carry, _):
+        carry, obs = sample(carry)
+        carry, _ = jax.lax.scan(lambda c, _: (sample(c)[0], None), carry, length=per_save - 1)
+        return carry, obs
+
+    # The filter starts in steady state on the initial velocity; a delayed torque
+    # starts as the first one computed.
+    q0, qdot0, _ = y0
+    q_m0 = loop.measure(jax.random.fold_in(key, 0), q0, qdot0)[0]
+    n = q0.shape[-1]
+    mem0 = _Memory(q_m0 - cdt * qdot0, qdot0, jnp.zeros(()), jnp.zeros((loop.delay, n)))
+    if loop.delay:
+        tau0 = control(jnp.asarray(0), y0, mem0)[3].held[-1]
+        mem0 = eqx.tree_at(lambda m: m.held, mem0, jnp.broadcast_to(tau0, (loop.delay, n)))
+    acc0 = _Accumulator.start(jnp.zeros_like(q0))
+    carry0 = (jnp.asarray(0), jnp.asarray(0), y0, mem0, acc0)
+    (i, k, y1, mem, acc), saved = jax.lax.scan(block, carry0, length=n_samples // per_save)
+    last = control(k, y1, mem)[0]
+    acc = acc.update(last, i, marks)
     return _stack_last(saved, last), acc, y1, jnp.asarray(Status.SUCCESS)
 
 

@@ -237,6 +237,10 @@ in the order of their names, axis n from `fold_in(key, 1000 + n)` of the draw's 
     def n_grid(self) -> int:
         return math.prod(len(a.values) for a in self.grid)
 
+    @property
+    def axis_names(self) -> tuple[str, ...]:
+        return tuple(a.name for a in (*self.grid, *self.random))
+
     def split(self, index):
         """``(variant, grid point, draw)`` of trajectory ``index`` (NumPy or JAX)."""
         n_var = len(self.variants)
@@ -301,6 +305,11 @@ class Sampler(eqx.Module):
         model = perturb(k_model, self.arm, params.delta) if self.spec.perturbed else self.base_model
         return params, ref, model
 
+    def noise_key(self, index) -> jax.Array:
+        """The key of trajectory ``index``'s measurement noise (its draw's: paired
+        controllers see the same noise)."""
+        return jax.random.fold_in(self.params(index)[1], 3)
+
     def gp(self, index, n_samples: int) -> tuple[GPModel, jax.Array]:
         """The GP model of trajectory ``index``, fitted (``base.gp``) to its draw's own
         identification data (``n_samples`` samples of one reference-type trajectory of
@@ -312,14 +321,16 @@ class Sampler(eqx.Module):
         fit = fit_gp(data, key=k_fit, n_restarts=gp.n_restarts, max_iters=gp.max_iters, gtol=gp.gtol)
         return GPModel.from_fit(data, fit), jnp.sum(fit.nmll)
 
-    def trajectory(self, kind, params, ref, model, bounds) -> dict:
-        """Simulate one drawn trajectory with controller ``kind`` (static); its record."""
+    def trajectory(self, kind, params, ref, model, bounds, key) -> dict:
+        """Simulate one drawn trajectory with controller ``kind`` (static) and noise
+        key ``key``; its record."""
         spec, base = self.spec, self.spec.base
+        if "q_noise" not in spec.axis_names:  # a known 0 draws no noise (Loop.measure)
+            params = eqx.tree_at(lambda p: p.q_noise, params, jnp.asarray(base.loop.q_noise, dtype=float))
         ctrl = base.make_controller(model, params, kind=kind, bounds=bounds)
-        sol = base.simulate(self.plant, ctrl, ref, params, throw=False)
+        sol = base.simulate(self.plant, ctrl, ref, params, key=key, throw=False)
         rec = {name: getattr(sol.metrics, name) for name in METRICS}
-        axes = [a.name for a in (*spec.grid, *spec.random)]
-        rec.update(status=sol.status, omega=ref.omega, **{a: getattr(params, a) for a in axes})
+        rec.update(status=sol.status, omega=ref.omega, **{a: getattr(params, a) for a in spec.axis_names})
         if spec.store.time_series:
             d = spec.store.decimate
             rec.update(ts_e=sol.obs.e[::d], ts_tau=sol.obs.tau[::d], ts_rho=sol.obs.rho[::d])
@@ -345,7 +356,8 @@ def _run_chunk(sampler: Sampler, variant: tuple, idx, gp):
     if kind == "rfbl":  # the search grids are large: batches of 16 keep memory at O(grid)
         make = lambda mr: sampler.spec.base.make_bounds(sampler.plant, *mr)
         bounds = jax.lax.map(make, (model, ref), batch_size=16)
-    rec = jax.vmap(lambda *a: sampler.trajectory(kind, *a))(params, ref, model, bounds)
+    keys = jax.vmap(sampler.noise_key)(idx)
+    rec = jax.vmap(lambda *a: sampler.trajectory(kind, *a))(params, ref, model, bounds, keys)
     return {**rec, "gp_samples": jnp.full(idx.shape, n_samples), "gp_nmll": nmll}
 
 

@@ -205,25 +205,28 @@ class BatchCost(eqx.Module):
     plant: eqx.Module
     refs: eqx.Module
     models: eqx.Module
+    keys: jax.Array  # each draw's measurement noise
 
     @classmethod
     def make(cls, spec: TuneSpec, seed: int, n: int, law: str) -> "BatchCost":
         sampler = spec.draws(seed).sampler()
         _, refs, models = jax.vmap(sampler.draw)(jnp.arange(n))
+        keys = jax.vmap(sampler.noise_key)(jnp.arange(n))
         t = spec.tune
         switching = {"law": law, "temperature": t.temperature, "vdot_scale": t.vdot_scale, "kernel": t.kernel}
-        return cls(t, spec.base.replace(switching=switching), sampler.plant, refs, models)
+        return cls(t, spec.base.replace(switching=switching), sampler.plant, refs, models, keys)
 
     def __call__(self, values: dict):
         exp = self.experiment
 
-        def one(ref, model):
+        def one(ref, model, key):
             params = exp.make_params(**values)
-            sol = exp.simulate(self.plant, exp.make_controller(model, params, kind="arfbl"), ref, params, throw=False)
+            ctrl = exp.make_controller(model, params, kind="arfbl")
+            sol = exp.simulate(self.plant, ctrl, ref, params, key=key, throw=False)
             m = sol.metrics
             return trajectory_cost(self.tune, m.mean_e2, m.mean_tau2, m.tv_per_s), sol.status
 
-        return jax.vmap(one)(self.refs, self.models)
+        return jax.vmap(one)(self.refs, self.models, self.keys)
 
 
 @eqx.filter_jit

@@ -8,7 +8,9 @@ of the same equations run in the same process:
 - ``scipy_loop``: SciPy ``solve_ivp`` (RK45, rtol 1e-6, atol 1e-9) per trajectory.
 
 ``arfbl_jax_sliding`` is the package's default treatment of the hard law (rho follows
-its sliding faces, one linearisation per evaluation), timed beside them.
+its sliding faces, one linearisation per evaluation), timed beside them, and
+``arfbl_jax_zoh`` the real-robot mode: the controller sampled at 1 kHz, its torque held
+over 4 plant steps of 0.25 ms (``arfbl_jax.Loop``).
 
 Figures are simulated seconds per wall-clock second; compile time is excluded and
 reported separately.  The last line printed is one JSON object.
@@ -242,6 +244,8 @@ def main():
 
     sim = jax.jit(jax.vmap(lambda r: aj.simulate(plant, ctrl, r, t1=T1)))
     sim_sliding = jax.jit(jax.vmap(lambda r: aj.simulate(plant, sliding, r, t1=T1).metrics))
+    zoh = dict(integrator=aj.Integrator(dt=DT / 4), loop=aj.Loop(control_dt=DT))
+    sim_zoh = jax.jit(jax.vmap(lambda r: aj.simulate(plant, ctrl, r, t1=T1, **zoh).metrics))
 
     def scan(omega, y0):
         f = lambda t, y: soa_field(jnp, t, y, P, Ph, omega, 0.25, Q)
@@ -263,11 +267,14 @@ def main():
         sol, c_sim, t_sim = _timed(sim, refs)
         y_scan, c_scan, t_scan = _timed(scan, *scan_args)
         _, c_sl, t_sl = _timed(sim_sliding, refs)
-        more = _best_interleaved([(sim, (refs,)), (scan, scan_args), (sim_sliding, (refs,))], args.repeat - 1)
-        t_sim, t_scan, t_sl = min(t_sim, more[0]), min(t_scan, more[1]), min(t_sl, more[2])
+        _, c_zoh, t_zoh = _timed(sim_zoh, refs)
+        calls = [(sim, (refs,)), (scan, scan_args), (sim_sliding, (refs,)), (sim_zoh, (refs,))]
+        more = _best_interleaved(calls, args.repeat - 1)
+        t_sim, t_scan, t_sl, t_zoh = min(t_sim, more[0]), min(t_scan, more[1]), min(t_sl, more[2]), min(t_zoh, more[3])
         row["arfbl_jax"] = (c_sim, t_sim)
         row["jax_scan"] = (c_scan, t_scan)
         row["arfbl_jax_sliding"] = (c_sl, t_sl)
+        row["arfbl_jax_zoh"] = (c_zoh, t_zoh)
         gap = float(np.max(np.abs(np.asarray(sol.obs.q[:, -1, 0]) - np.asarray(y_scan[0]))))
         assert gap < 1e-9, f"package and bare scan disagree by {gap}"
         if B <= 256 or not args.quick:
@@ -365,6 +372,8 @@ def main():
         "numpy_batched": results.get((B, "numpy_batched")),
         "scipy_loop": results[(1, "scipy_loop")],
     }
+    summary["arfbl_jax_zoh"] = results[(B, "arfbl_jax_zoh")]
+    summary["zoh_vs_continuous"] = summary["arfbl_jax_zoh"] / summary["arfbl_jax"]
     summary["slowdown_vs_scan"] = summary["jax_scan"] / summary["arfbl_jax"]
     summary["speedup_vs_numpy"] = summary["arfbl_jax"] / summary["numpy_batched"]
     summary["speedup_vs_scipy"] = summary["arfbl_jax"] / summary["scipy_loop"]
