@@ -258,3 +258,20 @@ def test_a_sweep_over_noise_levels_in_the_sampled_loop(tmp_path):
     params, ref, model = sampler.draw(0)
     one = exp.simulate(sampler.plant, exp.make_controller(model, kind="fbl"), ref, throw=False)
     np.testing.assert_allclose(quiet["ss_rms"].values[0], one.metrics.ss_rms, rtol=1e-12)
+
+
+def test_sampled_loop_on_a_chain():
+    """The sampled path on a chain's compact program (the Panda's first three joints):
+    noise, filtered velocity, saturation and friction run, and the limit holds."""
+    exp = aj.Experiment.from_dict(
+        {
+            "plant": {"robot": "urdf", "urdf": str(aj.robots.urdf_path("panda")), "tip_link": "panda_link3",
+                      "viscous": 0.2, "coulomb": 0.1},
+            "loop": {"control_dt": 1e-3, "q_noise": 1e-4, "velocity": "filtered", "torque_limit": 40.0},
+            "integrator": {"dt": 5e-4},
+            "run": {"t1": 0.05},
+        }
+    )
+    sol = exp.simulate(*exp.build(), throw=False)
+    assert int(sol.status) == 0 and sol.obs.q.shape == (6, 3)
+    assert np.all(np.abs(np.asarray(sol.obs.tau)) <= 40.0) and float(sol.metrics.ss_rms) < 0.01
