@@ -665,8 +665,7 @@ class Experiment(Section):
         kd = 2 * jnp.sqrt(p.kp) if p.kd is None else p.kd
         n = self.n_joints
         gains = Gains(jnp.broadcast_to(p.kp, (n,)), jnp.broadcast_to(kd, (n,)), p.p)
-        s = self.switching
-        switching = Switching(s.law, p.temperature, s.vdot_scale, s.kernel)
+        s, switching = self.switching, self.make_switching(p)
         if kind == "fbl":
             return FBL(model, gains)
         if kind == "rfbl":
@@ -717,7 +716,7 @@ class Experiment(Section):
         """``[loop]``, with the noise level of ``params``; its saturation smoothed as
         the switching law is."""
         p = self.make_params() if params is None else params
-        s, lp = self.switching, self.loop
+        lp = self.loop
         limit = None if lp.torque_limit is None else jnp.asarray(lp.torque_limit, dtype=float)
         return Loop(
             control_dt=lp.control_dt,
@@ -728,8 +727,13 @@ class Experiment(Section):
             velocity=lp.velocity,
             cutoff=lp.cutoff,
             torque_limit=limit,
-            switching=Switching(s.law, p.temperature, s.vdot_scale, s.kernel),
+            switching=self.make_switching(p),
         )
+
+    def make_switching(self, params: Params) -> Switching:
+        """``[switching]`` with the temperature of ``params``."""
+        s = self.switching
+        return Switching(s.law, params.temperature, s.vdot_scale, s.kernel)
 
     def build_controller(self, plant: AbstractModel, model: AbstractModel, reference) -> AbstractController:
         """``run.controller`` with ``model``, and RFBL's bounds for ``plant`` and ``reference``."""

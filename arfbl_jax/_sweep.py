@@ -295,12 +295,9 @@ class Sampler(eqx.Module):
         """Parameters, reference and (base-kind) model of trajectory ``index``."""
         params, key = self.params(index)
         k_ref, k_model = jax.random.split(jax.random.fold_in(key, 1))
-        ref, r = self.base_reference, self.spec.base.reference
+        ref, base = self.base_reference, self.spec.base
         if self.spec.sweep.random_reference:
-            n = ref.omega.shape[0]
-            ref = SinusoidReference.random(
-                k_ref, n_joints=n, n_terms=r.n_terms, omega_min=r.omega_min, omega_max=r.omega_max
-            )
+            ref = SinusoidReference.random(k_ref, n_joints=base.n_joints, **base.reference_distribution)
         ref = SinusoidReference(ref.omega, params.amplitude, self.base_reference.home)
         model = perturb(k_model, self.arm, params.delta) if self.spec.perturbed else self.base_model
         return params, ref, model
