@@ -33,13 +33,13 @@ from ._gp import GPModel as GPModel
 from ._gp import fit_gp as fit_gp
 from ._gp import identification_data as identification_data
 from ._gp import model_quality as model_quality
+from ._loop import Loop as Loop
 from ._references import SinusoidReference as SinusoidReference
 from ._report import claim_rows as claim_rows
 from ._report import report as report
 from ._schema import ConfigError as ConfigError
 from ._serial import SerialArm as SerialArm
 from ._simulate import RK4 as RK4
-from ._loop import Loop as Loop
 from ._simulate import Integrator as Integrator
 from ._simulate import Metrics as Metrics
 from ._simulate import Observation as Observation

@@ -26,6 +26,8 @@ from ._bounds import BoundsGrid, RobustBounds, joint_box, robust_bounds
 from ._controllers import ARFBL, FBL, RFBL, AbstractController, Gains, Switching
 from ._dynamics import FACTOR_NAMES, AbstractModel, RRArm, nominal_model, random_perturbation
 from ._gp import MIN_SAMPLES, GPData, GPFit, GPModel, fit_gp, identification_data
+from ._loop import Loop
+from ._misc import known_zero
 from ._references import SinusoidReference
 from ._schema import (
     NONNEGATIVE,
@@ -41,7 +43,6 @@ from ._schema import (
     to_toml,
 )
 from ._serial import SerialArm
-from ._loop import Loop
 from ._simulate import RK4, Integrator, Solution, simulate
 
 SOLVERS = {"rk4": RK4, "tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "dopri8": diffrax.Dopri8, "heun": diffrax.Heun}
@@ -96,7 +97,8 @@ class PlantSettings(Section):
         **NONNEGATIVE,
     )
     coulomb: float | tuple[float, ...] = setting(
-        0.0, "Coulomb friction unknown to the model (smoothed, tanh(qdot / 0.01)) [N m]; one or one per joint",
+        0.0,
+        "Coulomb friction unknown to the model (smoothed, tanh(qdot / 0.01)) [N m]; one or one per joint",
         **NONNEGATIVE,
     )
     m1: float = _arm_field("m1", "mass of link 1 [kg]")
@@ -191,8 +193,7 @@ class GPSettings(Section):
     data_seed: int = setting(0, "key of the generated identification trajectory", **SEED)
     data_file: str | None = setting(
         None,
-        "`.npz` (arrays X, y) or `.csv` (q1..qN, qd1..qdN, qdd1..qddN, tau1..tauN; one header line) "
-        "instead",
+        "`.npz` (arrays X, y) or `.csv` (q1..qN, qd1..qdN, qdd1..qddN, tau1..tauN; one header line) instead",
     )
     n_samples: int = setting(50, "samples of the identification trajectory", **at_least(MIN_SAMPLES))
     rate: float = setting(1.0, "sampling rate of the identification trajectory [Hz]", **POSITIVE)
@@ -277,8 +278,8 @@ class LoopSettings(Section):
     name = "loop"
     control_dt: float | None = setting(
         None,
-        "controller period [s], a multiple of integrator.dt dividing integrator.sample_dt; not given: "
-        "a continuous-time controller, evaluated at every integrator stage",
+        "controller period [s]: a multiple of integrator.dt that divides, or is a multiple of, "
+        "integrator.sample_dt; not given: a continuous-time controller, evaluated at every integrator stage",
         **POSITIVE,
     )
     delay: int = setting(0, "the torque is applied this many periods after it is computed", **NONNEGATIVE)
@@ -359,6 +360,8 @@ class Params(eqx.Module):
     amplitude: Float[Array, "*joint"] = eqx.field(converter=_as_float)
     delta: Float[Array, ""] = eqx.field(converter=_as_float)
     q_noise: Float[Array, "*joint"] = eqx.field(converter=_as_float)
+    viscous: Float[Array, "*joint"] = eqx.field(converter=_as_float)
+    coulomb: Float[Array, "*joint"] = eqx.field(converter=_as_float)
 
 
 PARAMS = tuple(f.name for f in dataclasses.fields(Params))
@@ -375,6 +378,8 @@ PARAM_SETTINGS = {
     "amplitude": ("reference", "amplitude"),
     "delta": ("model", "delta"),
     "q_noise": ("loop", "q_noise"),
+    "viscous": ("plant", "viscous"),
+    "coulomb": ("plant", "coulomb"),
 }
 
 
@@ -435,14 +440,15 @@ class Experiment(Section):
         if self.loop.control_dt is not None:
             cdt = self.loop.control_dt
             if integ.adaptive:
-                raise ConfigError("loop.control_dt: a sampled-data loop needs fixed steps (integrator.adaptive = false)")
-            for what, a, b in (("integrator.dt", cdt, integ.dt), ("integrator.sample_dt", integ.sample_dt, cdt)):
-                r = a / b
-                if abs(r - round(r)) > 1e-9 * r or round(r) < 1:
-                    raise ConfigError(
-                        f"loop.control_dt = {cdt} must be a whole multiple of integrator.dt = {integ.dt} and divide "
-                        f"integrator.sample_dt = {integ.sample_dt} ({what})"
-                    )
+                raise ConfigError(
+                    "loop.control_dt: a sampled-data loop needs fixed steps (integrator.adaptive = false)"
+                )
+            whole = lambda a, b: abs(a / b - round(a / b)) <= 1e-9 * a / b and round(a / b) >= 1
+            if not whole(cdt, integ.dt) or not (whole(integ.sample_dt, cdt) or whole(cdt, integ.sample_dt)):
+                raise ConfigError(
+                    f"loop.control_dt = {cdt} must be a whole multiple of integrator.dt = {integ.dt}, and divide "
+                    f"or be a whole multiple of integrator.sample_dt = {integ.sample_dt}"
+                )
         r = run.t1 / integ.save_dt
         if abs(r - round(r)) > 1e-9 * r:
             raise ConfigError(f"run.t1 = {run.t1} must be a whole multiple of integrator.save_dt = {integ.save_dt}")
@@ -487,18 +493,20 @@ class Experiment(Section):
             return RRArm(**{k: getattr(p, k) for k in (*FACTOR_NAMES, "gravity")})
         return _chain(p.robot, p.urdf, p.tip_link, p.gravity)
 
-    def make_plant(self) -> AbstractModel:
-        """The true arm: :meth:`make_arm` with the payload and the friction."""
+    def make_plant(self, params: Params | None = None) -> AbstractModel:
+        """The true arm: :meth:`make_arm` with the payload and the friction (of
+        ``params``, default ``[plant]``'s)."""
         arm, p = self.make_arm(), self.plant
+        viscous, coulomb = (p.viscous, p.coulomb) if params is None else (params.viscous, params.coulomb)
         if p.robot == "rr":
-            if p.viscous == 0 and p.coulomb == 0:
+            if known_zero(viscous) and known_zero(coulomb):
                 return arm  # the frictionless program
-            friction = [jnp.broadcast_to(jnp.asarray(x, dtype=float), (2,)) for x in (p.viscous, p.coulomb)]
+            friction = [jnp.broadcast_to(jnp.asarray(x, dtype=float), (2,)) for x in (viscous, coulomb)]
             return dataclasses.replace(arm, viscous=friction[0], coulomb=friction[1])
         arm = eqx.tree_at(  # added to the friction a URDF states (which the model knows)
             lambda a: (a.viscous, a.coulomb),
             arm,
-            (arm.viscous + jnp.asarray(p.viscous, dtype=float), arm.coulomb + jnp.asarray(p.coulomb, dtype=float)),
+            (arm.viscous + jnp.asarray(viscous, dtype=float), arm.coulomb + jnp.asarray(coulomb, dtype=float)),
         )
         if p.payload_mass > 0:
             arm = arm.with_payload(p.payload_mass, p.payload_com, jnp.diag(jnp.asarray(p.payload_inertia, dtype=float)))
@@ -640,6 +648,8 @@ class Experiment(Section):
             amplitude=self.amplitude,
             delta=self.model.delta,
             q_noise=self.loop.q_noise,
+            viscous=self.plant.viscous,
+            coulomb=self.plant.coulomb,
         )
         return Params(**{**values, **overrides})
 

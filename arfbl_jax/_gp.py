@@ -386,7 +386,9 @@ def fit_diagnostics(data: GPData, fit: GPFit, model: "GPModel") -> dict:
     return out
 
 
-def model_quality(model: GPModel, plant: AbstractModel, key: PRNGKeyArray, *, n_refs=4, t1=10.0, dt=0.01, **reference) -> dict:
+def model_quality(
+    model: GPModel, plant: AbstractModel, key: PRNGKeyArray, *, n_refs=4, t1=10.0, dt=0.01, **reference
+) -> dict:
     """Errors of the GP model on held-out states along fresh reference trajectories
     (``SinusoidReference.random`` with the keywords ``reference``: amplitude, home,
     n_terms, omega_min, omega_max): torque RMSE per joint, relative errors of

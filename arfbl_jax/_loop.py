@@ -8,11 +8,17 @@ from typing import Literal
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from ._controllers import Switching
-from ._misc import check_range
+from ._misc import check_range, known_zero, nonzero
+
+
+def _level(x):
+    # A noise level known to be 0 is None, part of the program's structure: its program
+    # draws nothing (the draws cost about 40 % of a noise-free 1 kHz loop).  Known
+    # means given as a number, not traced (a sweep's axis is always drawn).
+    return None if x is None or known_zero(x) else jnp.asarray(x)
 
 
 class Loop(eqx.Module):
@@ -46,8 +52,8 @@ class Loop(eqx.Module):
 
     control_dt: float | None = eqx.field(default=None, static=True)
     delay: int = eqx.field(default=0, static=True)
-    q_noise: Float[Array, "*joint"] = eqx.field(default=0.0, converter=jnp.asarray)
-    qdot_noise: Float[Array, "*joint"] = eqx.field(default=0.0, converter=jnp.asarray)
+    q_noise: Float[Array, "*joint"] | None = eqx.field(default=None, converter=_level)
+    qdot_noise: Float[Array, "*joint"] | None = eqx.field(default=None, converter=_level)
     encoder_counts: int | None = eqx.field(default=None, static=True)
     velocity: Literal["measured", "filtered"] = eqx.field(default="measured", static=True)
     cutoff: Float[Array, ""] = eqx.field(default=100.0, converter=jnp.asarray)
@@ -61,8 +67,9 @@ class Loop(eqx.Module):
             raise ValueError(f"control_dt must be > 0, got {self.control_dt}")
         if not (isinstance(self.delay, int) and self.delay >= 0):
             raise ValueError(f"delay must be a whole number of periods >= 0, got {self.delay}")
-        check_range("q_noise", self.q_noise, lambda v: v >= 0, ">= 0")
-        check_range("qdot_noise", self.qdot_noise, lambda v: v >= 0, ">= 0")
+        for name in ("q_noise", "qdot_noise"):
+            if getattr(self, name) is not None:
+                check_range(name, getattr(self, name), lambda v: v >= 0, ">= 0")
         check_range("cutoff", self.cutoff, lambda v: v > 0, "> 0")
         if self.encoder_counts is not None and not self.encoder_counts >= 1:
             raise ValueError(f"encoder_counts must be >= 1, got {self.encoder_counts}")
@@ -73,15 +80,15 @@ class Loop(eqx.Module):
         if self.control_dt is None:
             sampled_only = {
                 "delay": self.delay != 0,
-                "q_noise": _nonzero(self.q_noise),
-                "qdot_noise": _nonzero(self.qdot_noise),
+                "q_noise": self.q_noise is not None and nonzero(self.q_noise),
+                "qdot_noise": self.qdot_noise is not None and nonzero(self.qdot_noise),
                 "encoder_counts": self.encoder_counts is not None,
                 "velocity": self.velocity != "measured",
             }
             used = [k for k, v in sampled_only.items() if v]
             if used:
                 raise ValueError(f"{used[0]} needs a sampled-data loop (control_dt); the continuous loop has none")
-        if self.velocity == "filtered" and _nonzero(self.qdot_noise):
+        if self.velocity == "filtered" and self.qdot_noise is not None and nonzero(self.qdot_noise):
             raise ValueError("qdot_noise: the filtered velocity is estimated from q, not measured")
 
     @property
@@ -104,11 +111,9 @@ class Loop(eqx.Module):
     def measure(self, key: PRNGKeyArray, q, qdot) -> tuple[Array, Array]:
         """Measured ``q`` and, for ``velocity = "measured"``, ``qdot``."""
         q_m, v_m = q, qdot
-        # Noise levels known to be 0 draw nothing: the draws cost about 40 % of a
-        # noise-free 1 kHz loop.  Traced levels (a sweep's axis) are always drawn.
-        if not _known_zero(self.q_noise):
+        if self.q_noise is not None:
             q_m = q + self.q_noise * jax.random.normal(jax.random.fold_in(key, 0), q.shape)
-        if not _known_zero(self.qdot_noise):
+        if self.qdot_noise is not None:
             v_m = qdot + self.qdot_noise * jax.random.normal(jax.random.fold_in(key, 1), qdot.shape)
         if self.encoder_counts is not None:
             step = 2 * math.pi / self.encoder_counts
@@ -121,19 +126,3 @@ class Loop(eqx.Module):
             return v_measured
         a = 1.0 - jnp.exp(-2 * math.pi * self.cutoff * self.control_dt)
         return v_prev + a * ((q_m - q_prev) / self.control_dt - v_prev)
-
-
-def _concrete(x) -> np.ndarray | None:
-    """``x`` as NumPy, or ``None`` when it is traced (a sweep's value)."""
-    return None if isinstance(x, jax.core.Tracer) else np.asarray(x)
-
-
-def _known_zero(x) -> bool:
-    v = _concrete(x)
-    return v is not None and not np.any(v != 0)
-
-
-def _nonzero(x) -> bool:
-    """Known to be non-zero (a traced value is checked where it was set)."""
-    v = _concrete(x)
-    return v is not None and bool(np.any(v != 0))

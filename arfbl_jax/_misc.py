@@ -78,3 +78,14 @@ def check_range(name: str, value, ok, allowed: str) -> None:
     v = concrete(value)
     if v is not None and not (np.all(np.isfinite(v)) and np.all(ok(v))):
         raise ValueError(f"{name} must be {allowed}, got {v.tolist()}")
+
+
+def known_zero(x) -> bool:
+    v = concrete(x)
+    return v is not None and not np.any(v != 0)
+
+
+def nonzero(x) -> bool:
+    """Known to be non-zero (a traced value is checked where it was set)."""
+    v = concrete(x)
+    return v is not None and bool(np.any(v != 0))

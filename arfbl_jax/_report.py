@@ -3,6 +3,7 @@ store."""
 
 import csv
 import io
+import itertools
 
 import numpy as np
 import xarray as xr
@@ -204,33 +205,56 @@ def _joints(ds) -> Figure:
     return fig
 
 
-def _heatmap(ds, a, b) -> Figure:
+HEATMAP_METRICS = ("ss_rms", "tv_per_s")
+
+
+def _heatmap(ds, a, b, sel) -> Figure:
+    """Medians of :data:`HEATMAP_METRICS` over grid axes ``a`` x ``b``, for the
+    trajectories ``sel``: a row per metric, a column per controller."""
     lab = labels(ds)
-    ok = ds["status"].values == Status.SUCCESS
+    ok = sel & (ds["status"].values == Status.SUCCESS)
     kinds = list(dict.fromkeys(lab))
-    fig = Figure(figsize=(5 * len(kinds), 4), layout="tight")
-    for ax, k in zip(fig.subplots(1, len(kinds), squeeze=False)[0], kinds):
-        med = np.full((len(a.values), len(b.values)), np.nan)
-        for i, x in enumerate(a.values):
-            for j, y in enumerate(b.values):
-                sel = (lab == k) & ok & (ds[a.name].values == x) & (ds[b.name].values == y)
-                if sel.any():
-                    med[i, j] = np.median(ds["ss_rms"].values[sel])
-        im = ax.imshow(med, origin="lower", aspect="auto", cmap="viridis")
-        ax.set_xticks(range(len(b.values)), [f"{y:g}" for y in b.values])
-        ax.set_yticks(range(len(a.values)), [f"{x:g}" for x in a.values])
-        ax.set_xlabel(b.name)
-        ax.set_ylabel(a.name)
-        ax.set_title(f"{k}: median ss_rms [rad]")
-        fig.colorbar(im, ax=ax)
+    fig = Figure(figsize=(5 * len(kinds), 4 * len(HEATMAP_METRICS)), layout="tight")
+    axes = fig.subplots(len(HEATMAP_METRICS), len(kinds), squeeze=False)
+    for row, m in zip(axes, HEATMAP_METRICS):
+        unit = Metrics.__dataclass_fields__[m].metadata["unit"]
+        for ax, k in zip(row, kinds):
+            med = np.full((len(a.values), len(b.values)), np.nan)
+            for i, x in enumerate(a.values):
+                for j, y in enumerate(b.values):
+                    cell = (lab == k) & ok & (ds[a.name].values == x) & (ds[b.name].values == y)
+                    if cell.any():
+                        med[i, j] = np.median(ds[m].values[cell])
+            # TV/s spans decades between a smooth and a chattering torque.
+            im = ax.imshow(np.log10(med) if m == "tv_per_s" else med, origin="lower", aspect="auto", cmap="viridis")
+            ax.set_xticks(range(len(b.values)), [f"{y:g}" for y in b.values])
+            ax.set_yticks(range(len(a.values)), [f"{x:g}" for x in a.values])
+            ax.set_xlabel(b.name)
+            ax.set_ylabel(a.name)
+            ax.set_title(f"{k}: median {m} [{'log10 ' if m == 'tv_per_s' else ''}{unit}]")
+            fig.colorbar(im, ax=ax)
     return fig
+
+
+def _heatmaps(ds, grid) -> dict[str, Figure]:
+    """A heat map over the first two grid axes for each combination of the others'
+    values, by file name."""
+    a, b, rest = grid[0], grid[1], grid[2:]
+    out = {}
+    for values in itertools.product(*(r.values for r in rest)):
+        sel = np.ones(ds.sizes["trajectory"], bool)
+        for r, v in zip(rest, values):
+            sel &= ds[r.name].values == v
+        suffix = "".join(f"_{r.name}={v:g}" for r, v in zip(rest, values))
+        out[f"heatmap_{a.name}_{b.name}{suffix}.png"] = _heatmap(ds, a, b, sel)
+    return out
 
 
 def report(store, out) -> list[dict]:
     """Write ``summary.md``, ``summary.csv``, ``distributions.png`` (per-joint metrics
     at their largest joint), ``joints.png`` (per-joint metrics, a column per joint)
-    and a heatmap of median ss_rms over the first two grid axes for the sweep in
-    ``store``."""
+    and heat maps of median ss_rms and TV/s over the first two grid axes (one per
+    value of the other axes) for the sweep in ``store``."""
     ds = open_sweep(store)
     out = check_writable(out, folder=True)
     rows = summarise(ds)
@@ -245,5 +269,6 @@ def report(store, out) -> list[dict]:
     save_figure(_joints(ds), out / "joints.png")
     grid = stored_spec(ds).grid
     if len(grid) >= 2:
-        save_figure(_heatmap(ds, *grid[:2]), out / f"heatmap_{grid[0].name}_{grid[1].name}.png")
+        for name, fig in _heatmaps(ds, grid).items():
+            save_figure(fig, out / name)
     return rows

@@ -21,7 +21,7 @@ from ._simulate import simulate
 
 
 @eqx.filter_jit
-def _simulate(plant, controller, reference, e0, rho0, threshold, *, t1, integrator):
+def _simulate(plant, controller, reference, e0, rho0, threshold, loop, key, *, t1, integrator):
     return simulate(
         plant,
         controller,
@@ -31,6 +31,8 @@ def _simulate(plant, controller, reference, e0, rho0, threshold, *, t1, integrat
         integrator=integrator,
         rho0=rho0,
         divergence_threshold=threshold,
+        loop=loop,
+        key=key,
         throw=False,
     )
 
@@ -47,6 +49,8 @@ def _run(exp: Experiment, plant, controller, reference):
         reference,
         *values,
         jnp.asarray(exp.run.divergence_threshold, dtype=float),
+        exp.make_loop(),
+        jax.random.key(exp.loop.seed),
         t1=exp.run.t1,
         integrator=exp.make_integrator(),
     )
@@ -113,6 +117,59 @@ def claims_experiment3(exp) -> list[dict]:
     claims = claims_experiment1(exp)
     for c in claims:
         c["claim"] = f"{c['claim']}-panda"
+    return claims
+
+
+# Experiment 5: experiments 1 and 2 in the loop a real robot runs.  The controller at
+# 1 kHz (the Panda's rate), its torque held while the plant takes 4 steps of 0.25 ms;
+# positions with Gaussian noise of 1e-4 rad (about one count of a 16-bit encoder,
+# 2 pi / 2^16 = 9.6e-5 rad); velocities by differentiating them through a 100 Hz
+# first-order filter; motors saturating at 60 / 15 N m (above the peaks of experiment
+# 1's continuous runs, 51 / 4.3 N m); viscous (0.5 N m s/rad) and Coulomb (0.5 N m) friction that no
+# model knows.
+REAL_LOOP = {
+    "loop": {
+        "control_dt": 1e-3,
+        "q_noise": 1e-4,
+        "velocity": "filtered",
+        "cutoff": 100.0,
+        "torque_limit": [60.0, 15.0],
+    },
+    "plant": {"viscous": 0.5, "coulomb": 0.5},
+    "integrator": {"dt": 2.5e-4},
+}
+EPS_SCAN = (0.1, 0.3, 1.0, 3.0, 10.0, 30.0)  # the boundary layers of the chattering figure
+
+
+def experiment5(gp_model, exp: Experiment | None = None) -> dict:
+    """Experiment 5 (ours): experiment 1's runs in the real-robot loop (``REAL_LOOP``),
+    experiment 2's FBL and ARFBL with its GP ``gp_model`` (which knows no friction), and
+    ARFBL over the boundary layers ``EPS_SCAN``; hard law."""
+    base = exp or Experiment.from_dict(REAL_LOOP)
+    out = experiment1(base)
+    base = out["experiment"]
+    plant, reference = base.make_plant(), base.make_reference()
+    gp = base.replace(controller={"k_rho": 500.0})
+    for name, kind in (("FBL_gp", "fbl"), ("ARFBL_gp", "arfbl")):
+        out["runs"][name] = _run(gp, plant, gp.make_controller(gp_model, kind=kind), reference)
+    model = base.make_model(base.make_arm())
+    out["eps_scan"] = {
+        eps: _run(base, plant, base.make_controller(model, base.make_params(eps=eps), kind="arfbl"), reference)
+        for eps in EPS_SCAN
+    }
+    return out
+
+
+def claims_experiment5(exp) -> list[dict]:
+    eps = exp["experiment"].controller.eps
+    r = {k: s.metrics for k, s in exp["runs"].items()}
+    claims = [
+        decide_claim(1, r["ARFBL"], r["RFBL"], eps),
+        decide_claim(4, r["ARFBL_gp"], r["FBL_gp"], eps),
+        decide_claim(7, r["ARFBL_eps1"], None, eps),
+    ]
+    for c in claims:
+        c["claim"] = f"{c['claim']}-loop"
     return claims
 
 
@@ -228,6 +285,37 @@ def _figure_rho(runs, names, title) -> Figure:
     return fig
 
 
+def _figure_chattering(exp5, continuous) -> Figure:
+    """ARFBL's torque in the real-robot loop against the continuous loop's: over half a
+    second, its spectrum over [T/2, T], and TV/s and ss_rms against eps."""
+    loop, cont = exp5["runs"]["ARFBL"], continuous["ARFBL"]
+    t1 = float(loop.ts[-1])
+    fig = Figure(figsize=(15, 4), layout="tight")
+    ax_t, ax_f, ax_e = fig.subplots(1, 3)
+    for s, name in ((cont, "continuous"), (loop, "1 kHz loop")):
+        window = (s.ts >= t1 / 2) & (s.ts <= t1 / 2 + 0.5)
+        ax_t.plot(s.ts[window], s.obs.tau[window, 0], lw=0.8, label=name)
+        second = s.obs.tau[s.ts >= t1 / 2, 0]
+        dt = float(s.ts[1] - s.ts[0])
+        amp = np.abs(np.fft.rfft(second - second.mean())) * 2 / second.size
+        ax_f.loglog(np.fft.rfftfreq(second.size, dt)[1:], amp[1:], lw=0.6, label=name)
+    ax_t.set(xlabel="t [s]", ylabel="tau_1 [N m]", title="ARFBL: joint 1 torque")
+    ax_f.set(xlabel="f [Hz]", ylabel="|tau_1| amplitude [N m]", title="its spectrum on [T/2, T]")
+    scan = exp5["eps_scan"]
+    eps = list(scan)
+    ax_e.loglog(eps, [float(scan[e].metrics.tv_per_s) for e in eps], "o-", label="ARFBL TV/s")
+    ax_e.axhline(float(exp5["runs"]["FBL"].metrics.tv_per_s), color="k", ls="--", lw=1, label="FBL TV/s")
+    ax_e.set(xlabel="eps", ylabel="TV/s [N m/s]", title="1 kHz loop: chattering against eps")
+    ax_s = ax_e.twinx()
+    ax_s.loglog(eps, [float(scan[e].metrics.ss_rms) for e in eps], "s:", color="C3", label="ARFBL ss_rms")
+    ax_s.set_ylabel("ss_rms [rad]")
+    for ax in (ax_t, ax_f):
+        ax.legend(fontsize=8)
+    ax_e.legend(fontsize=8, loc="lower left")
+    ax_s.legend(fontsize=8, loc="center left")
+    return fig
+
+
 def reproduce(out_dir: str | Path = "results", *, progress=print) -> list[dict]:
     """Run the paper's experiments and write figures, ``claims.md`` and ``claims.json``
     to ``out_dir``.  Every file is written atomically."""
@@ -274,9 +362,23 @@ def reproduce(out_dir: str | Path = "results", *, progress=print) -> list[dict]:
         exp3["runs"], ["ARFBL", "RFBL", "FBL"], "Experiment 3: the Panda with an unknown payload"
     )
     figures["fig7_panda_rho.png"] = _figure_rho(exp3["runs"], ["ARFBL", "RFBL"], "Experiment 3: rho on the Panda")
+    progress(
+        "experiment 5: experiments 1 and 2 in a 1 kHz loop with noise, filtered velocities, torque limits "
+        "and friction (ARFBL, RFBL, FBL, ARFBL eq. 18; FBL and ARFBL with the GP)"
+    )
+    exp5 = experiment5(exp2["model"])
+    loop_claims = claims_experiment5(exp5)
+    tables["Experiment 5 runs (the real-robot loop)"] = {k: metrics_dict(s) for k, s in exp5["runs"].items()}
+    tables["Experiment 5: ARFBL over eps (the real-robot loop)"] = {
+        f"eps = {e:g}": metrics_dict(s) for e, s in exp5["eps_scan"].items()
+    }
+    figures["fig8_loop_tracking.png"] = _figure_tracking(
+        exp5["runs"], ["ARFBL", "RFBL", "FBL"], "Experiment 5: the 1 kHz loop with noise, saturation and friction"
+    )
+    figures["fig9_loop_chattering.png"] = _figure_chattering(exp5, exp1["runs"])
     for name, fig in figures.items():
         save_figure(fig, out / name, dpi=110)
-    claims = sorted(claims, key=lambda c: c["claim"]) + panda_claims
+    claims = sorted(claims, key=lambda c: c["claim"]) + panda_claims + loop_claims
     exp2["model"].save(out / "gp_model.npz", exp2["data"], fit)
     write_text(out / "claims.json", json.dumps(claims, indent=2) + "\n")
     write_text(out / "claims.md", claims_markdown(claims, tables) + _gp_markdown(exp2))

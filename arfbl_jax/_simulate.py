@@ -467,38 +467,55 @@ class _Memory(eqx.Module):
     v_prev: Array  # the last velocity estimate
     V_prev: Array  # the last measured V = xi^T Q xi
     held: Array  # torques computed but not yet applied (delay, oldest first)
+    applied: Array  # the torque being applied
+    rho: Array  # this period's rho, ||z|| and V_dot estimate (observed between periods)
+    z_norm: Array
+    V_dot: Array
 
 
 def _sampled(y0, args, key, n_samples, per_save, marks, integ):
     """The sampled-data loop (:class:`arfbl_jax.Loop`): the controller once per period
-    from measurements, its torque held while the plant takes fixed steps."""
+    from measurements, its torque held while the plant takes fixed steps.
+
+    The loop advances in ticks of ``min(control_dt, sample_dt)``.  A period longer than
+    a sample spans several ticks: the reference and the true state are observed at
+    every tick, but only a period's first tick measures and updates the controller."""
     plant, controller, reference, Q, loop = args
     tableau = (integ.solver or RK4()).tableau
     cdt = loop.control_dt
-    per_sample = _ratio("sample_dt", integ.sample_dt, "control_dt", cdt)
-    substeps = _ratio("control_dt", cdt, "dt", integ.dt)
+    tick = min(cdt, integ.sample_dt)
+    per_sample = _ratio("sample_dt", integ.sample_dt, "the tick", tick)
+    per_period = _ratio("control_dt", cdt, "the tick", tick)
+    substeps = _ratio("the tick", tick, "dt", integ.dt)
     compact = y0[0].shape[-1] > COMPACT_JOINTS
     Q11, Q12, _, Q22 = _blocks(Q)
 
     def control(k, y, mem):
-        """Period ``k``: what is observed, the torque to hold, the next rho and memory."""
+        """Tick ``k``: what is observed, the torque applied until the next tick, the next
+        rho and memory."""
         q, qdot, rho_state = y
-        t = k.astype(float) * cdt
-        q_m, v_measured = loop.measure(jax.random.fold_in(key, k), q, qdot)
+        period, first = (k, True) if per_period == 1 else (k // per_period, k % per_period == 0)
+        t = k.astype(float) * tick
+        q_m, v_measured = loop.measure(jax.random.fold_in(key, period), q, qdot)
         v = loop.velocity_estimate(q_m, mem.q_prev, mem.v_prev, v_measured)
-        (q_des, qdot_des, _), e, edot, _, z_norm, rho, tau = _control(t, q_m, v, rho_state, controller, reference, Q, loop)
+        (q_des, qdot_des, _), e, edot, _, z_norm, rho, tau = _control(
+            t, q_m, v, rho_state, controller, reference, Q, loop
+        )
         V = dot(e, matvec(Q11, e) + 2 * matvec(Q12, edot)) + dot(edot, matvec(Q22, edot))
         V_dot = jnp.where(k > 0, (V - mem.V_prev) / cdt, 0.0)
         rho_next = rho_state + cdt * controller.rho_dot(rho_state, V_dot, z_norm)
         held = jnp.concatenate([mem.held, tau[None]])
-        applied, held = held[0], held[1:]
-        obs = Observation(q, q_des, q_des - q, qdot_des - qdot, applied, rho, z_norm, V_dot)
-        return obs, applied, rho_next, _Memory(q_m, v, V, held)
+        new = _Memory(q_m, v, V, held[1:], held[0], rho, z_norm, V_dot)
+        if per_period > 1:
+            new = jax.tree.map(lambda a, b: jnp.where(first, a, b), new, mem)
+            rho_next = jnp.where(first, rho_next, rho_state)
+        obs = Observation(q, q_des, q_des - q, qdot_des - qdot, new.applied, new.rho, new.z_norm, new.V_dot)
+        return obs, new.applied, rho_next, new
 
-    def period(k, y, mem):
+    def advance(k, y, mem):
         obs, tau, rho_next, mem = control(k, y, mem)
         field = lambda t, x: (x[1], plant.forward_dynamics(x[0], x[1], tau))
-        t0 = k.astype(float) * cdt
+        t0 = k.astype(float) * tick
 
         def step(j, x):
             tj = t0 + j * integ.dt
@@ -512,9 +529,9 @@ def _sampled(y0, args, key, n_samples, per_save, marks, integ):
 
     def sample(carry):
         i, k, y, mem, acc = carry
-        y, mem, obs = period(k, y, mem)
+        y, mem, obs = advance(k, y, mem)
         if per_sample > 1:
-            y, mem = jax.lax.fori_loop(1, per_sample, lambda j, c: period(k + j, *c)[:2], (y, mem))
+            y, mem = jax.lax.fori_loop(1, per_sample, lambda j, c: advance(k + j, *c)[:2], (y, mem))
         return (i + 1, k + per_sample, y, mem, acc.update(obs, i, marks)), obs
 
     @jax.checkpoint
@@ -528,7 +545,8 @@ def _sampled(y0, args, key, n_samples, per_save, marks, integ):
     q0, qdot0, _ = y0
     q_m0 = loop.measure(jax.random.fold_in(key, 0), q0, qdot0)[0]
     n = q0.shape[-1]
-    mem0 = _Memory(q_m0 - cdt * qdot0, qdot0, jnp.zeros(()), jnp.zeros((loop.delay, n)))
+    zero = jnp.zeros(())
+    mem0 = _Memory(q_m0 - cdt * qdot0, qdot0, zero, jnp.zeros((loop.delay, n)), jnp.zeros(n), zero, zero, zero)
     if loop.delay:
         tau0 = control(jnp.asarray(0), y0, mem0)[3].held[-1]
         mem0 = eqx.tree_at(lambda m: m.held, mem0, jnp.broadcast_to(tau0, (loop.delay, n)))

@@ -45,7 +45,7 @@ import numpy as np
 import xarray as xr
 
 from ._dynamics import AbstractModel
-from ._experiment import PARAMS, Controller, Experiment, Params, perturb
+from ._experiment import PARAM_SETTINGS, PARAMS, Controller, Experiment, Params, perturb
 from ._gp import MIN_SAMPLES, GPModel, fit_gp
 from ._io import METRICS, PER_JOINT, atomic_write, to_netcdf
 from ._references import SinusoidReference
@@ -62,6 +62,12 @@ from ._schema import (
 )
 
 MAX_TRAJECTORIES = 10**9
+# Grid axes that change a program's structure, not a traced value: each value compiles
+# its own programs.  Name -> the setting it overrides.
+STATIC_AXES = {"control_dt": ("loop", "control_dt")}
+# Params whose value, when known, selects a cheaper program (no noise draws, no friction
+# terms): kept concrete unless they are an axis.
+_CONCRETE_UNLESS_AXIS = ("q_noise", "viscous", "coulomb")
 
 
 class SweepError(ValueError):
@@ -147,19 +153,28 @@ class SweepSpec:
     schema_notes = f"""
 `[grid]` and `[random]`: the axes are {", ".join(f"`{p}`" for p in PARAMS)}
 (`arfbl_jax.Params`); a value must pass the check of the setting it overrides (`k_rho`
-that of `controller.k_rho`, `delta` that of `model.delta`, ...). Random axes are drawn
+that of `controller.k_rho`, `delta` that of `model.delta`, ...). `[grid]` also takes
+{", ".join(f"`{k}` (`{'.'.join(v)}`)" for k, v in STATIC_AXES.items())}: each of its
+values compiles programs of its own. Random axes are drawn
 in the order of their names, axis n from `fold_in(key, 1000 + n)` of the draw's key."""
 
     def __post_init__(self):
         sw, base = self.sweep, self.base
         grid_names = [a.name for a in self.grid]
         for a in self.grid:
-            if a.name not in PARAMS:
-                raise ConfigError(f"unknown grid axis grid.{a.name}; allowed: {', '.join(PARAMS)}")
+            if a.name not in PARAMS and a.name not in STATIC_AXES:
+                raise ConfigError(f"unknown grid axis grid.{a.name}; allowed: {', '.join((*PARAMS, *STATIC_AXES))}")
             if not a.values:
                 raise ConfigError(f"grid.{a.name}: expected a non-empty list of numbers")
             for v in a.values:
-                base.check_param(a.name, v, f"grid.{a.name}")
+                if a.name in STATIC_AXES:
+                    section, key = STATIC_AXES[a.name]
+                    try:
+                        base.replace(**{section: {key: v}})
+                    except ConfigError as err:
+                        raise ConfigError(f"grid.{a.name} = {v}: {err}") from None
+                else:
+                    base.check_param(a.name, v, f"grid.{a.name}")
         for a in self.random:
             if a.name not in PARAMS:
                 raise ConfigError(f"unknown random axis random.{a.name}; allowed: {', '.join(PARAMS)}")
@@ -241,6 +256,18 @@ in the order of their names, axis n from `fold_in(key, 1000 + n)` of the draw's 
     def axis_names(self) -> tuple[str, ...]:
         return tuple(a.name for a in (*self.grid, *self.random))
 
+    def static(self, index) -> np.ndarray:
+        """Per trajectory ``index`` (NumPy), the position of its value on each static
+        grid axis: shape ``(*index.shape, n_static)``."""
+        _, g, _ = self.split(np.asarray(index))
+        pos = np.unravel_index(g, tuple(len(a.values) for a in self.grid)) if self.grid else ()
+        return np.stack([p for a, p in zip(self.grid, pos) if a.name in STATIC_AXES] or [0 * g], -1)
+
+    def static_values(self, pos) -> tuple[tuple[str, float], ...]:
+        """The static axes' ``(name, value)`` at positions ``pos`` (a row of :meth:`static`)."""
+        axes = [a for a in self.grid if a.name in STATIC_AXES]
+        return tuple((a.name, a.values[int(i)]) for a, i in zip(axes, pos))
+
     def split(self, index):
         """``(variant, grid point, draw)`` of trajectory ``index`` (NumPy or JAX)."""
         n_var = len(self.variants)
@@ -273,7 +300,7 @@ class Sampler(eqx.Module):
     """The draws of a sweep: trajectory index -> parameters, reference, model."""
 
     spec: SweepSpec = eqx.field(static=True)
-    plant: AbstractModel
+    plant: AbstractModel  # [plant]'s true arm: the GP data (a friction axis makes its own per trajectory)
     arm: AbstractModel  # the plant as its model knows it (no payload, no friction)
     base_model: AbstractModel
     base_reference: SinusoidReference
@@ -285,7 +312,7 @@ class Sampler(eqx.Module):
         values = {}
         if spec.grid:
             idx = jnp.unravel_index(g, tuple(len(a.values) for a in spec.grid))
-            values = {a.name: jnp.asarray(a.values)[i] for a, i in zip(spec.grid, idx)}
+            values = {a.name: jnp.asarray(a.values)[i] for a, i in zip(spec.grid, idx) if a.name in PARAMS}
         key = jax.random.fold_in(jax.random.key(spec.sweep.seed), r)
         for n, a in enumerate(spec.random):
             values[a.name] = a.sample(jax.random.uniform(jax.random.fold_in(key, 1000 + n)))
@@ -318,16 +345,29 @@ class Sampler(eqx.Module):
         fit = fit_gp(data, key=k_fit, n_restarts=gp.n_restarts, max_iters=gp.max_iters, gtol=gp.gtol)
         return GPModel.from_fit(data, fit), jnp.sum(fit.nmll)
 
-    def trajectory(self, kind, params, ref, model, bounds, key) -> dict:
-        """Simulate one drawn trajectory with controller ``kind`` (static) and noise
-        key ``key``; its record."""
-        spec, base = self.spec, self.spec.base
-        if "q_noise" not in spec.axis_names:  # a known 0 draws no noise (Loop.measure)
-            params = eqx.tree_at(lambda p: p.q_noise, params, jnp.asarray(base.loop.q_noise, dtype=float))
-        ctrl = base.make_controller(model, params, kind=kind, bounds=bounds)
-        sol = base.simulate(self.plant, ctrl, ref, params, key=key, throw=False)
+    def known(self, exp: Experiment, params: Params) -> Params:
+        """``params`` with ``exp``'s values, known at trace time, in place of the fields
+        that select a cheaper program when they are 0 (no noise draws, no friction
+        terms) and are not an axis."""
+        for name in _CONCRETE_UNLESS_AXIS:
+            if name not in self.spec.axis_names:
+                section, key = PARAM_SETTINGS[name]
+                value = np.asarray(getattr(getattr(exp, section), key), dtype=float)
+                params = eqx.tree_at(lambda p, name=name: getattr(p, name), params, value)
+        return params
+
+    def trajectory(self, kind, exp: Experiment, params, ref, model, bounds, key) -> dict:
+        """Simulate one drawn trajectory with controller ``kind`` under ``exp`` (the base
+        experiment with the static axes' values; both static) and noise key ``key``;
+        its record."""
+        spec = self.spec
+        params = self.known(exp, params)
+        ctrl = exp.make_controller(model, params, kind=kind, bounds=bounds)
+        sol = exp.simulate(exp.make_plant(params), ctrl, ref, params, key=key, throw=False)
         rec = {name: getattr(sol.metrics, name) for name in METRICS}
-        rec.update(status=sol.status, omega=ref.omega, **{a: getattr(params, a) for a in spec.axis_names})
+        rec.update(
+            status=sol.status, omega=ref.omega, **{a: getattr(params, a) for a in spec.axis_names if a in PARAMS}
+        )
         if spec.store.time_series:
             d = spec.store.decimate
             rec.update(ts_e=sol.obs.e[::d], ts_tau=sol.obs.tau[::d], ts_rho=sol.obs.rho[::d])
@@ -341,9 +381,10 @@ def _fit_chunk(sampler: Sampler, idx, n_samples: int):
 
 
 @eqx.filter_jit
-def _run_chunk(sampler: Sampler, variant: tuple, idx, gp):
-    """Records of trajectories ``idx`` of ``variant``; ``gp = (models, nmll)``: their GP
-    models, one per trajectory (fitted once per draw for all its controllers)."""
+def _run_chunk(sampler: Sampler, variant: tuple, exp: Experiment, idx, gp):
+    """Records of trajectories ``idx`` of ``variant`` under ``exp`` (the base experiment
+    with their static axes' values); ``gp = (models, nmll)``: their GP models, one per
+    trajectory (fitted once per draw for all its controllers)."""
     kind, model_kind, n_samples = variant
     params, ref, model = jax.vmap(sampler.draw)(idx)
     nmll = jnp.full(idx.shape, jnp.nan)
@@ -351,10 +392,10 @@ def _run_chunk(sampler: Sampler, variant: tuple, idx, gp):
         model, nmll = gp
     bounds = None
     if kind == "rfbl":  # the search grids are large: batches of 16 keep memory at O(grid)
-        make = lambda mr: sampler.spec.base.make_bounds(sampler.plant, *mr)
-        bounds = jax.lax.map(make, (model, ref), batch_size=16)
+        make = lambda pmr: exp.make_bounds(exp.make_plant(sampler.known(exp, pmr[0])), *pmr[1:])
+        bounds = jax.lax.map(make, (params, model, ref), batch_size=16)
     keys = jax.vmap(sampler.noise_key)(idx)
-    rec = jax.vmap(lambda *a: sampler.trajectory(kind, *a))(params, ref, model, bounds, keys)
+    rec = jax.vmap(lambda *a: sampler.trajectory(kind, exp, *a))(params, ref, model, bounds, keys)
     return {**rec, "gp_samples": jnp.full(idx.shape, n_samples), "gp_nmll": nmll}
 
 
@@ -392,17 +433,20 @@ def _run(sampler: Sampler, indices: np.ndarray) -> dict:
         if j.size:  # a fit depends on the draw and grid point of j only
             fitted[n] = (j, batches(lambda i, _: _fit_chunk(sampler, i, n), j * n_var + ks[0]))
     parts = []
+    pos = spec.static(indices)
     for k, variant in enumerate(spec.variants):
-        idx = indices[s == k]
-        if idx.size == 0:
-            continue
-        gp = None
-        if variant[1] == "gp":
-            j, fits = fitted[variant[2]]
-            gp = jax.tree.map(lambda a: a[np.searchsorted(j, idx // n_var)], fits)
-        rec = batches(lambda i, g: _run_chunk(sampler, variant, i, g), idx, gp)
-        rec.update(index=idx, controller=np.full(idx.size, variant[0]), model=np.full(idx.size, variant[1]))
-        parts.append(rec)
+        for row in np.unique(pos[s == k], axis=0):
+            sel = (s == k) & np.all(pos == row, axis=-1)
+            idx, static = indices[sel], spec.static_values(row)
+            exp = spec.base.replace(**{STATIC_AXES[k][0]: {STATIC_AXES[k][1]: v} for k, v in static})
+            gp = None
+            if variant[1] == "gp":
+                j, fits = fitted[variant[2]]
+                gp = jax.tree.map(lambda a: a[np.searchsorted(j, idx // n_var)], fits)
+            rec = batches(lambda i, g: _run_chunk(sampler, variant, exp, i, g), idx, gp)
+            rec.update(index=idx, controller=np.full(idx.size, variant[0]), model=np.full(idx.size, variant[1]))
+            rec.update({name: np.full(idx.size, v) for name, v in static})
+            parts.append(rec)
     out = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
     order = np.argsort(out["index"])
     return {k: v[order] for k, v in out.items()}

@@ -47,7 +47,9 @@ def main():
             "status": int(sol.status),
         }
         out.append(row)
-        print(f"{name:36s} {row['ss_rms']:12.4g} {row['tv_per_s']:13.4g} {row['final_rho']:8.4g} {row['max_z_q4']:12.3g}")
+        print(
+            f"{name:36s} {row['ss_rms']:12.4g} {row['tv_per_s']:13.4g} {row['final_rho']:8.4g} {row['max_z_q4']:12.3g}"
+        )
     print(json.dumps(out))
 
 

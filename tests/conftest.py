@@ -1,4 +1,7 @@
+import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 import jax
@@ -36,3 +39,22 @@ def reference():
 @pytest.fixture(scope="session")
 def gains():
     return aj.Gains.default()
+
+
+def pytest_configure(config):
+    """One persistent compilation cache for the whole run, made by the first process:
+    the xdist workers, the notebooks' kernels and the command-line subprocesses inherit
+    it through the environment, and compile many of the same closed loops."""
+    if "JAX_COMPILATION_CACHE_DIR" in os.environ:
+        return
+    config._arfbl_cache = tempfile.mkdtemp(prefix="arfbl-jax-cache-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = config._arfbl_cache
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    jax.config.update("jax_compilation_cache_dir", config._arfbl_cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+
+
+def pytest_unconfigure(config):
+    cache = getattr(config, "_arfbl_cache", None)
+    if cache is not None:
+        shutil.rmtree(cache, ignore_errors=True)

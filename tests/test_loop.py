@@ -98,16 +98,24 @@ def setup():
     [
         dict(h=1e-3, substeps=1),
         dict(h=2e-3, substeps=4, delay=2, limit=20.0, cutoff=50.0, friction=(0.5, 0.3)),
+        dict(h=4e-3, substeps=4, delay=1, cutoff=50.0, sample_dt=1e-3),  # a period spans 4 samples
     ],
-    ids=["plain", "effects"],
+    ids=["plain", "effects", "slow"],
 )
 def test_sampled_loop_matches_an_independent_numpy_zoh_loop(setup, kw):
     plant, model, ref, gains = setup
+    kw = dict(kw)
     h, substeps = kw["h"], kw["substeps"]
+    sample_dt = kw.pop("sample_dt", h)
+    every = round(h / sample_dt)
     friction = kw.get("friction")
     if friction is not None:
-        plant = eqx.tree_at(lambda a: (a.viscous, a.coulomb), plant, tuple(jnp.full(2, f) for f in friction),
-                            is_leaf=lambda x: x is None)
+        plant = eqx.tree_at(
+            lambda a: (a.viscous, a.coulomb),
+            plant,
+            tuple(jnp.full(2, f) for f in friction),
+            is_leaf=lambda x: x is None,
+        )
     loop = Loop(
         control_dt=h,
         delay=kw.get("delay", 0),
@@ -116,12 +124,16 @@ def test_sampled_loop_matches_an_independent_numpy_zoh_loop(setup, kw):
         torque_limit=kw.get("limit"),
     )
     ctrl = aj.ARFBL(model, gains, k_rho=K_RHO, eps=EPS)
-    integ = aj.Integrator(dt=h / substeps, sample_dt=h, save_dt=h)
+    integ = aj.Integrator(dt=h / substeps, sample_dt=sample_dt, save_dt=sample_dt)
     sol = aj.simulate(plant, ctrl, ref, t1=T1, integrator=integ, loop=loop)
     q, rho = numpy_zoh(plant, model, ref, gains, gains.Q(), t1=T1, **kw)
     assert rho[-1] > 0  # the adaptation acted
-    np.testing.assert_allclose(np.asarray(sol.obs.q), q, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(np.asarray(sol.obs.rho), rho, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(sol.obs.q)[::every], q, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(sol.obs.rho)[::every], rho, rtol=1e-12, atol=1e-9)
+    if every > 1:  # between periods the torque is held and rho frozen
+        tau = np.asarray(sol.obs.tau)[:-1].reshape(-1, every, 2)
+        np.testing.assert_array_equal(tau, np.broadcast_to(tau[:, :1], tau.shape))
+        np.testing.assert_array_equal(np.diff(np.asarray(sol.obs.rho)[:-1].reshape(-1, every), axis=1), 0.0)
     if "limit" in kw:
         assert np.all(np.abs(np.asarray(sol.obs.tau)) <= kw["limit"])
         assert np.any(np.abs(np.asarray(sol.obs.tau)) == kw["limit"])  # the limit binds
@@ -224,7 +236,10 @@ def test_noise_is_reproducible_from_the_key(setup):
     "raw, match",
     [
         ({"loop": {"control_dt": 1.5e-3}}, "loop.control_dt = 0.0015 must be a whole multiple of integrator.dt"),
-        ({"loop": {"control_dt": 2e-3}}, "divide integrator.sample_dt"),
+        (
+            {"loop": {"control_dt": 1.5e-3}, "integrator": {"dt": 5e-4}},
+            "or be a whole multiple of integrator.sample_dt",
+        ),
         ({"loop": {"control_dt": 1e-3, "q_noise": -1e-4}}, "loop.q_noise: must be >= 0"),
         ({"loop": {"control_dt": 1e-3, "cutoff": 0.0}}, "loop.cutoff: must be > 0"),
         ({"loop": {"q_noise": 1e-4}}, "loop.q_noise: needs a sampled-data loop"),
@@ -238,26 +253,42 @@ def test_bad_loop_settings_are_refused(raw, match):
         aj.Experiment.from_dict(raw)
 
 
-def test_a_sweep_over_noise_levels_in_the_sampled_loop(tmp_path):
-    """q_noise as a grid axis: each draw sees its own noise, the same for every
-    controller and level (paired); level 0 is the noise-free loop."""
+def test_a_sweep_over_noise_level_control_rate_and_friction(tmp_path):
+    """q_noise, control_dt (a static axis) and viscous friction as grid axes: each draw
+    sees its own noise, the same for every level and rate (paired); level 0 is the
+    noise-free loop, and a grid point is the single run with its settings."""
     from arfbl_jax._cli import main
 
-    spec = tmp_path / "noise.toml"
+    spec = tmp_path / "loop.toml"
     spec.write_text(
-        "[sweep]\ntrajectories = 8\nbatch = 4\ncontrollers = ['fbl']\n[grid]\nq_noise = [0.0, 1e-3]\n"
+        "[sweep]\ntrajectories = 16\nbatch = 4\ncontrollers = ['fbl']\n"
+        "[grid]\nq_noise = [0.0, 1e-3]\ncontrol_dt = [1e-3, 2e-3]\nviscous = [0.0, 2.0]\n"
         "[base.loop]\ncontrol_dt = 1e-3\nvelocity = 'filtered'\n[base.run]\nt1 = 0.05\n"
     )
     assert main(["sweep", str(spec), "--out", str(tmp_path / "s")]) == 0
     ds = aj.open_sweep(tmp_path / "s")
+    assert sorted(set(ds["control_dt"].values)) == [1e-3, 2e-3]
     quiet, noisy = (ds.where(ds["q_noise"] == v, drop=True) for v in (0.0, 1e-3))
     np.testing.assert_array_equal(quiet["omega"].values, noisy["omega"].values)
     assert np.all(noisy["tv_per_s"].values > 2 * quiet["tv_per_s"].values)  # noise reaches the torques
-    exp = aj.Experiment.from_dict({"loop": {"control_dt": 1e-3, "velocity": "filtered"}, "run": {"t1": 0.05, "controller": "fbl"}})
-    sampler = aj.SweepSpec.load(spec).sampler()
-    params, ref, model = sampler.draw(0)
-    one = exp.simulate(sampler.plant, exp.make_controller(model, kind="fbl"), ref, throw=False)
-    np.testing.assert_allclose(quiet["ss_rms"].values[0], one.metrics.ss_rms, rtol=1e-12)
+    # Trajectory 3: grid point (q_noise 0, control_dt 2 ms, viscous 2) of draw 0.
+    assert (ds["q_noise"][3], ds["control_dt"][3], ds["viscous"][3]) == (0.0, 2e-3, 2.0)
+    exp = aj.Experiment.from_dict(
+        {
+            "loop": {"control_dt": 2e-3, "velocity": "filtered"},
+            "plant": {"viscous": 2.0},
+            "run": {"t1": 0.05, "controller": "fbl"},
+        }
+    )
+    _, ref, model = aj.SweepSpec.load(spec).sampler().draw(3)
+    one = exp.simulate(exp.make_plant(), exp.make_controller(model), ref)
+    np.testing.assert_allclose(ds["ss_rms"].values[3], one.metrics.ss_rms, rtol=1e-12)
+    assert abs(ds["ss_rms"].values[3] / ds["ss_rms"].values[0] - 1) > 1e-3  # rate and friction act
+    # The report: a heat map over the first two axes per value of the third.
+    assert main(["report", str(tmp_path / "s"), "--out", str(tmp_path / "r")]) == 0
+    maps = sorted(p.name for p in (tmp_path / "r").glob("heatmap_*.png"))
+    assert maps == ["heatmap_q_noise_control_dt_viscous=0.png", "heatmap_q_noise_control_dt_viscous=2.png"]
+    assert "| fbl | control_dt | 0.002 |" in (tmp_path / "r" / "summary.md").read_text()
 
 
 def test_sampled_loop_on_a_chain():
@@ -265,8 +296,13 @@ def test_sampled_loop_on_a_chain():
     noise, filtered velocity, saturation and friction run, and the limit holds."""
     exp = aj.Experiment.from_dict(
         {
-            "plant": {"robot": "urdf", "urdf": str(aj.robots.urdf_path("panda")), "tip_link": "panda_link3",
-                      "viscous": 0.2, "coulomb": 0.1},
+            "plant": {
+                "robot": "urdf",
+                "urdf": str(aj.robots.urdf_path("panda")),
+                "tip_link": "panda_link3",
+                "viscous": 0.2,
+                "coulomb": 0.1,
+            },
             "loop": {"control_dt": 1e-3, "q_noise": 1e-4, "velocity": "filtered", "torque_limit": 40.0},
             "integrator": {"dt": 5e-4},
             "run": {"t1": 0.05},

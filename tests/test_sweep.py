@@ -250,6 +250,8 @@ def test_failures_are_flagged_not_averaged(tmp_path):
         ("[grid]\nk_rho = [1000.0, -1000.0]\n", "grid.k_rho"),
         ("[grid]\ndelta = [1.5]\n", "grid.delta: must be in"),
         ("[grid]\ntemperature = [0.0]\n", "grid.temperature"),
+        ("[grid]\ncontrol_dt = [1e-3, 1.5e-3]\n", "grid.control_dt = 0.0015: loop.control_dt"),
+        ("[grid]\nviscous = [-1.0]\n", "grid.viscous: must be >= 0"),
         ("[random]\nk_rho = {uniform = [-10.0, 10.0]}\n", "random.k_rho: must be > 0"),
         ("[random]\namplitude = {uniform = [0.1]}\n", "random.amplitude"),
         ("[base.run]\ndivergence_threshold = -1.0\n", "run.divergence_threshold"),
@@ -404,9 +406,7 @@ t1 = 0.02
     assert len(np.unique(fbl["ss_rms"].values)) == 4  # every draw its own arm and reference
     np.testing.assert_array_equal(fbl["omega"].values, rfbl["omega"].values)  # paired draws
     assert np.all(rfbl["final_rho"].values > 0) and len(np.unique(rfbl["final_rho"].values)) == 4  # bounds per draw
-    np.testing.assert_allclose(
-        np.sqrt(np.sum(ds["ss_rms_joint"].values ** 2, -1)), ds["ss_rms"].values, rtol=1e-12
-    )
+    np.testing.assert_allclose(np.sqrt(np.sum(ds["ss_rms_joint"].values ** 2, -1)), ds["ss_rms"].values, rtol=1e-12)
     rows = aj.report(tmp_path / "s", tmp_path / "rep")
     assert [r["n_ok"] for r in rows if r["axis"] == "all"] == [4, 4]
     assert (tmp_path / "rep" / "joints.png").exists()
