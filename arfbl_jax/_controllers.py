@@ -243,6 +243,18 @@ class ARFBL(AbstractController):
       in quanta of ``k_rho dt / 6`` and overshoots the sliding solution.
 
     The smoothed law (``switching.law = "smooth"``) ignores ``sliding``.
+
+    ``decrease`` lets rho fall (docs/theory.md gives each law's argument): the growth
+    above, minus
+
+    - ``"none"`` (the paper's): nothing;
+    - ``"leakage"`` (sigma-modification): ``sigma (rho - rho_min)``, always;
+    - ``"layer"``: ``k_dec (rho - rho_min)`` while ``||z|| < gamma eps`` and
+      ``V_dot < -eps1``: deep inside the boundary layer and with V falling.  Between
+      ``gamma eps`` and ``eps`` rho is frozen, a hysteresis band that the state must
+      cross between decay and growth.
+
+    With ``sigma = 0`` or ``k_dec = 0`` either is the paper's law, bit for bit.
     """
 
     model: AbstractModel
@@ -253,6 +265,11 @@ class ARFBL(AbstractController):
     switching: Switching = Switching()
     sliding: Literal["equivalent", "pointwise"] = eqx.field(default="equivalent", static=True)
     relaxation: Float[Array, ""] = eqx.field(default=5e-4, converter=jnp.asarray)
+    decrease: Literal["none", "leakage", "layer"] = eqx.field(default="none", static=True)
+    sigma: Float[Array, ""] = eqx.field(default=0.0, converter=jnp.asarray)
+    k_dec: Float[Array, ""] = eqx.field(default=0.0, converter=jnp.asarray)
+    gamma: Float[Array, ""] = eqx.field(default=0.5, converter=jnp.asarray)
+    rho_min: Float[Array, ""] = eqx.field(default=0.0, converter=jnp.asarray)
 
     def __check_init__(self):
         check_range("k_rho", self.k_rho, lambda v: v > 0, "> 0")
@@ -261,6 +278,12 @@ class ARFBL(AbstractController):
         check_range("relaxation", self.relaxation, lambda v: v > 0, "> 0")
         if self.sliding not in ("equivalent", "pointwise"):
             raise ValueError(f"sliding must be 'equivalent' or 'pointwise', got {self.sliding!r}")
+        if self.decrease not in ("none", "leakage", "layer"):
+            raise ValueError(f"decrease must be 'none', 'leakage' or 'layer', got {self.decrease!r}")
+        check_range("sigma", self.sigma, lambda v: v >= 0, ">= 0")
+        check_range("k_dec", self.k_dec, lambda v: v >= 0, ">= 0")
+        check_range("gamma", self.gamma, lambda v: (v > 0) & (v <= 1), "in (0, 1]")
+        check_range("rho_min", self.rho_min, lambda v: v >= 0, ">= 0")
 
     def rho(self, rho_state, xi_norm):
         return rho_state
@@ -276,6 +299,19 @@ class ARFBL(AbstractController):
         return self.switching.law == "hard" and self.sliding == "equivalent"
 
     def rho_dot(self, rho_state, V_dot, z_norm, surfaces=None):
+        return self._growth(V_dot, z_norm, surfaces) - self._decay(rho_state, V_dot, z_norm)
+
+    def _decay(self, rho_state, V_dot, z_norm):
+        s = self.switching
+        if self.decrease == "leakage":
+            return self.sigma * (rho_state - self.rho_min)
+        if self.decrease == "layer":
+            inside = s.indicator(self.gamma * self.eps - z_norm, self.eps)
+            falling = s.indicator(-V_dot - self.eps1, s.vdot_scale)
+            return self.k_dec * (rho_state - self.rho_min) * inside * falling
+        return 0.0
+
+    def _growth(self, V_dot, z_norm, surfaces):
         s = self.switching
         outside = s.indicator(z_norm - self.eps, self.eps)
         below = s.indicator(V_dot + self.eps1, s.vdot_scale)

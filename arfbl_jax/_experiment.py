@@ -249,6 +249,20 @@ class ControllerSettings(Section):
     k_rho: float = setting(1000.0, "ARFBL: growth rate of rho (eqs. 15, 18)", **POSITIVE)
     eps: float = setting(0.5, "boundary-layer width of w (eq. 12)", **POSITIVE)
     eps1: float = setting(0.0, "ARFBL: eq. 18's margin on V_dot (0 is eq. 15)", **NONNEGATIVE)
+    decrease: Literal["none", "leakage", "layer"] = setting(
+        "none",
+        "ARFBL: how rho may fall (docs/theory.md): `none` (the paper's), `leakage` "
+        "(-sigma (rho - rho_min), always), `layer` (-k_dec (rho - rho_min) while ||z|| < gamma eps and V_dot < -eps1)",
+    )
+    sigma: float = setting(0.0, "ARFBL, `leakage`: rho's leakage rate [1/s]", **NONNEGATIVE)
+    k_dec: float = setting(0.0, "ARFBL, `layer`: rho's decay rate inside the inner layer [1/s]", **NONNEGATIVE)
+    gamma: float = setting(
+        0.5,
+        "ARFBL, `layer`: the inner layer ||z|| < gamma eps (hysteresis)",
+        check=lambda v: 0 < v <= 1,
+        allowed="in (0, 1]",
+    )
+    rho_min: float = setting(0.0, "ARFBL, `leakage` and `layer`: the value rho decays toward", **NONNEGATIVE)
     margin: float = setting(1e-3, "RFBL: rho of eq. 11 times (1 + margin)", **NONNEGATIVE)
     velocity_factor: float = setting(1.5, "RFBL: Phi's box |qdot_i| <= this x max_t |qdot^d_i|", **POSITIVE)
 
@@ -362,6 +376,8 @@ class Params(eqx.Module):
     q_noise: Float[Array, "*joint"] = eqx.field(converter=_as_float)
     viscous: Float[Array, "*joint"] = eqx.field(converter=_as_float)
     coulomb: Float[Array, "*joint"] = eqx.field(converter=_as_float)
+    sigma: Float[Array, ""] = eqx.field(converter=_as_float)
+    k_dec: Float[Array, ""] = eqx.field(converter=_as_float)
 
 
 PARAMS = tuple(f.name for f in dataclasses.fields(Params))
@@ -380,6 +396,8 @@ PARAM_SETTINGS = {
     "q_noise": ("loop", "q_noise"),
     "viscous": ("plant", "viscous"),
     "coulomb": ("plant", "coulomb"),
+    "sigma": ("controller", "sigma"),
+    "k_dec": ("controller", "k_dec"),
 }
 
 
@@ -650,6 +668,8 @@ class Experiment(Section):
             q_noise=self.loop.q_noise,
             viscous=self.plant.viscous,
             coulomb=self.plant.coulomb,
+            sigma=c.sigma,
+            k_dec=c.k_dec,
         )
         return Params(**{**values, **overrides})
 
@@ -692,6 +712,11 @@ class Experiment(Section):
             switching=switching,
             sliding=s.sliding,
             relaxation=relaxation,
+            decrease=self.controller.decrease,
+            sigma=p.sigma,
+            k_dec=p.k_dec,
+            gamma=self.controller.gamma,
+            rho_min=self.controller.rho_min,
         )
 
     def simulate(

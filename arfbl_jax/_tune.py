@@ -24,7 +24,7 @@ import numpy as np
 import optax
 from matplotlib.figure import Figure
 
-from ._experiment import Experiment
+from ._experiment import PARAM_SETTINGS, Experiment
 from ._io import check_writable, save_figure, write_text
 from ._schema import (
     NONNEGATIVE,
@@ -48,8 +48,10 @@ BOX = {  # name: (lower, upper) of the search box; all positive, optimised in lo
     "kp": (1.0, 1e4),
     "kd": (0.1, 1e3),
     "p": (1e-1, 1e6),
+    "sigma": (1e-3, 1e3),
+    "k_dec": (1e-3, 1e3),
 }
-Tunable = Literal["k_rho", "eps", "eps1", "kp", "kd", "p"]
+Tunable = Literal["k_rho", "eps", "eps1", "kp", "kd", "p", "sigma", "k_dec"]
 
 
 class TuneError(ValueError):
@@ -134,6 +136,16 @@ search box: """
                 lo, hi = BOX[name]
                 if not lo <= value <= hi:
                     raise ConfigError(f"tune.starts[{i}].{name}: a number in [{lo:g}, {hi:g}], got {value!r}")
+        defaults = self.base.make_params()
+        for name in t.parameters:
+            lo, hi = BOX[name]
+            value = getattr(defaults, name)
+            if value is not None and not np.all((lo <= np.asarray(value)) & (np.asarray(value) <= hi)):
+                where = ".".join(PARAM_SETTINGS[name])
+                raise ConfigError(
+                    f"tune.parameters: {name} starts at base.{where} = {np.asarray(value).tolist()}, "
+                    f"outside its box [{lo:g}, {hi:g}]; set base.{where}"
+                )
         if {a.name for a in self.grid} != set(t.parameters) or len(self.grid) != len(t.parameters):
             raise ConfigError(f"[grid] must give values for exactly the tuned parameters {list(t.parameters)}")
         self.draws(0, self.grid)  # the grid's values pass the run's checks

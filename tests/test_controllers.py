@@ -1,3 +1,4 @@
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -64,6 +65,12 @@ def test_smoothstep_kernel_has_compact_support():
         ({"eps1": -0.1}, "eps1"),
         ({"relaxation": 0.0}, "relaxation"),
         ({"sliding": "exact"}, "sliding"),
+        ({"decrease": "fast"}, "decrease"),
+        ({"sigma": -1.0}, "sigma"),
+        ({"k_dec": -1.0}, "k_dec"),
+        ({"gamma": 0.0}, "gamma"),
+        ({"gamma": 1.5}, "gamma"),
+        ({"rho_min": -1.0}, "rho_min"),
     ],
 )
 def test_arfbl_rejects_out_of_range(model, gains, kwargs, field):
@@ -114,3 +121,76 @@ def test_equivalent_rate_follows_the_sliding_faces(model, gains):
     # The pointwise law and the smoothed law read the indicators only.
     assert not aj.ARFBL(model, gains, sliding="pointwise").uses_surfaces
     assert not aj.ARFBL(model, gains, switching=aj.Switching("smooth")).uses_surfaces
+
+
+def test_decreasing_laws_pointwise(model, gains):
+    """The laws' right-hand sides, case by case (hard law): growth outside the layer
+    while V_dot >= -eps1; the layer law's decay only inside gamma eps with V falling,
+    and rho frozen in the band between."""
+    kw = dict(k_rho=100.0, eps=1.0, eps1=0.1, rho_min=1.0)
+    leak = aj.ARFBL(model, gains, decrease="leakage", sigma=2.0, **kw)
+    layer = aj.ARFBL(model, gains, decrease="layer", k_dec=3.0, gamma=0.5, **kw)
+    rho = jnp.asarray(5.0)
+    cases = {  # (V_dot, ||z||): (leakage, layer)
+        (0.0, 2.0): (100.0 - 8.0, 100.0),  # outside, V not falling: growth
+        (-1.0, 2.0): (-8.0, 0.0),  # outside, V falling
+        (-1.0, 0.7): (-8.0, 0.0),  # in the band: frozen
+        (-1.0, 0.3): (-8.0, -12.0),  # deep inside, V falling: decay
+        (0.0, 0.3): (-8.0, 0.0),  # deep inside, V not falling
+    }
+    for (V_dot, z), (want_leak, want_layer) in cases.items():
+        args = (rho, jnp.asarray(V_dot), jnp.asarray(z))
+        assert float(leak.rho_dot(*args)) == want_leak
+        assert float(layer.rho_dot(*args)) == want_layer
+
+
+@pytest.fixture(scope="module")
+def runs():
+    @eqx.filter_jit
+    def run(controller, t1=1.0, rho0=0.0):
+        exp = aj.Experiment()
+        plant, reference = exp.make_plant(), exp.make_reference()
+        return aj.simulate(plant, controller, reference, t1=t1, rho0=rho0)
+
+    return run
+
+
+def test_decreasing_laws_at_rate_zero_are_the_papers(model, gains, runs):
+    """Bit for bit, on the paper's hard law.  (Under the smoothed law XLA fuses the
+    sigmoids with the zero decay term into other loops, whose vectorised exp rounds
+    differently: equal to about 1e-15 only.)"""
+    paper = runs(aj.ARFBL(model, gains))
+    assert float(paper.metrics.final_rho) > 0
+    for kw in ({"decrease": "leakage", "sigma": 0.0}, {"decrease": "layer", "k_dec": 0.0}):
+        other = runs(aj.ARFBL(model, gains, rho_min=0.5, **kw))
+        np.testing.assert_array_equal(other.obs.q, paper.obs.q)
+        np.testing.assert_array_equal(other.obs.rho, paper.obs.rho)
+
+
+def test_leakage_decays_exponentially_when_tracking_is_exact(plant, gains, runs):
+    """An exact model keeps xi = 0 inside the layer, where nothing grows: the leakage
+    law is then rho_dot = -sigma (rho - rho_min), solved by an exponential."""
+    ctrl = aj.ARFBL(plant, gains, decrease="leakage", sigma=2.0, rho_min=1.0)
+    sol = runs(ctrl, rho0=5.0)
+    want = 1.0 + 4.0 * np.exp(-2.0 * np.asarray(sol.ts))
+    np.testing.assert_allclose(np.asarray(sol.obs.rho), want, rtol=1e-10)
+
+
+@pytest.mark.parametrize("decrease, rate", [("leakage", "sigma"), ("layer", "k_dec")])
+def test_decay_rate_gradient_matches_finite_differences(model, gains, decrease, rate):
+    """d ss_rms / d rate through the smoothed law (forward mode), against central
+    differences; rho starts high, so the decay acts from the start."""
+    exp = aj.Experiment()
+    plant, reference = exp.make_plant(), exp.make_reference()
+    switching = aj.Switching("smooth", 0.1)
+
+    @jax.jit
+    def cost(value):
+        ctrl = aj.ARFBL(model, gains, switching=switching, decrease=decrease, **{rate: value})
+        return aj.simulate(plant, ctrl, reference, t1=1.0, rho0=20.0).metrics.ss_rms
+
+    x, h = 2.0, 1e-4
+    grad = jax.jacfwd(cost)(x)
+    fd = (cost(x + h) - cost(x - h)) / (2 * h)
+    assert abs(float(grad)) > 1e-6  # the rate matters
+    np.testing.assert_allclose(float(grad), float(fd), rtol=1e-5)

@@ -67,6 +67,10 @@ def test_tune_improves_and_writes_everything(tmp_path):
         ("[tune]\nstarts = [{k_rho = -1.0}]\n[grid]\nk_rho = [1.0]\neps = [1.0]\n", r"tune.starts\[0\].k_rho"),
         ("[tune]\neffort_weight = -1.0\n[grid]\nk_rho = [1.0]\neps = [1.0]\n", "tune.effort_weight"),
         ("[tune]\nlearning_rate = inf\n[grid]\nk_rho = [1.0]\neps = [1.0]\n", "tune.learning_rate"),
+        (
+            "[tune]\nparameters = ['sigma']\n[grid]\nsigma = [1.0]\n[base.controller]\ndecrease = 'leakage'\n",
+            "tune.parameters: sigma starts at base.controller.sigma = 0.0, outside its box",
+        ),
         ("[grid]\nk_rho = [1.0]\neps = [-1.0]\n", "grid.eps"),
     ],
 )
