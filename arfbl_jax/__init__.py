@@ -19,6 +19,7 @@ from ._controllers import FBL as FBL
 from ._controllers import RFBL as RFBL
 from ._controllers import AbstractController as AbstractController
 from ._controllers import Gains as Gains
+from ._controllers import SlidingMode as SlidingMode
 from ._controllers import Surfaces as Surfaces
 from ._controllers import Switching as Switching
 from ._dynamics import AbstractModel as AbstractModel

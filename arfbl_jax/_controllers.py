@@ -1,5 +1,6 @@
-"""Feedback-linearisation controllers: FBL (eq. 7), RFBL (eqs. 11, 12, 14) and ARFBL
-(eqs. 14, 12 with the update law of eq. 15 or eq. 18), with hard or smoothed switching.
+"""Feedback-linearisation controllers: FBL (eq. 7), RFBL (eqs. 11, 12, 14), sliding mode
+with a fixed gain and ARFBL (eqs. 14, 12 with the update law of eq. 15 or eq. 18, or a
+law that lets rho decrease), with hard or smoothed switching.
 """
 
 import abc
@@ -208,6 +209,35 @@ class RFBL(AbstractController):
 
     def feasible(self):
         return self.bounds.alpha < 1
+
+
+class SlidingMode(AbstractController):
+    """Classical sliding-mode control with a boundary layer and a fixed gain: eq. 14 with
+    ``w`` of eq. 12 and a constant ``rho = k``.  The sliding variable is ``z = D^T Q xi``,
+    and ``k`` must exceed ``||eta||`` on the trajectory, as RFBL's rho does, but it is
+    chosen by hand, not derived from bounds (a baseline: ARFBL adapts it instead)."""
+
+    model: AbstractModel
+    gains: Gains
+    k: Float[Array, ""] = eqx.field(default=50.0, converter=jnp.asarray)
+    eps: Float[Array, ""] = eqx.field(default=0.5, converter=jnp.asarray)
+    switching: Switching = Switching()
+
+    def __check_init__(self):
+        check_range("k", self.k, lambda v: v > 0, "> 0")
+        check_range("eps", self.eps, lambda v: v > 0, "> 0")
+
+    def rho(self, rho_state, xi_norm):
+        return self.k + jnp.zeros_like(rho_state)
+
+    def w(self, rho, z, z_norm):
+        return _boundary_layer(self.switching, self.eps, rho, z, z_norm)
+
+    def rho_dot(self, rho_state, V_dot, z_norm, surfaces=None):
+        return jnp.zeros_like(V_dot)
+
+    def feasible(self):
+        return jnp.asarray(True)
 
 
 class ARFBL(AbstractController):

@@ -23,7 +23,7 @@ from jaxtyping import Array, Float, PRNGKeyArray
 
 from . import robots
 from ._bounds import BoundsGrid, RobustBounds, joint_box, robust_bounds
-from ._controllers import ARFBL, FBL, RFBL, AbstractController, Gains, Switching
+from ._controllers import ARFBL, FBL, RFBL, AbstractController, Gains, SlidingMode, Switching
 from ._dynamics import FACTOR_NAMES, AbstractModel, RRArm, nominal_model, random_perturbation
 from ._gp import MIN_SAMPLES, GPData, GPFit, GPModel, fit_gp, identification_data
 from ._loop import Loop
@@ -46,7 +46,7 @@ from ._serial import SerialArm
 from ._simulate import RK4, Integrator, Solution, simulate
 
 SOLVERS = {"rk4": RK4, "tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "dopri8": diffrax.Dopri8, "heun": diffrax.Heun}
-Controller = Literal["fbl", "rfbl", "arfbl"]
+Controller = Literal["fbl", "rfbl", "arfbl", "smc"]
 
 
 @dataclass(frozen=True)
@@ -263,6 +263,7 @@ class ControllerSettings(Section):
         allowed="in (0, 1]",
     )
     rho_min: float = setting(0.0, "ARFBL, `leakage` and `layer`: the value rho decays toward", **NONNEGATIVE)
+    k_smc: float = setting(50.0, "sliding mode (`smc`): its fixed gain, the rho of eq. 12 [rad/s^2]", **POSITIVE)
     margin: float = setting(1e-3, "RFBL: rho of eq. 11 times (1 + margin)", **NONNEGATIVE)
     velocity_factor: float = setting(1.5, "RFBL: Phi's box |qdot_i| <= this x max_t |qdot^d_i|", **POSITIVE)
 
@@ -378,6 +379,7 @@ class Params(eqx.Module):
     coulomb: Float[Array, "*joint"] = eqx.field(converter=_as_float)
     sigma: Float[Array, ""] = eqx.field(converter=_as_float)
     k_dec: Float[Array, ""] = eqx.field(converter=_as_float)
+    k_smc: Float[Array, ""] = eqx.field(converter=_as_float)
 
 
 PARAMS = tuple(f.name for f in dataclasses.fields(Params))
@@ -398,6 +400,7 @@ PARAM_SETTINGS = {
     "coulomb": ("plant", "coulomb"),
     "sigma": ("controller", "sigma"),
     "k_dec": ("controller", "k_dec"),
+    "k_smc": ("controller", "k_smc"),
 }
 
 
@@ -670,6 +673,7 @@ class Experiment(Section):
             coulomb=self.plant.coulomb,
             sigma=c.sigma,
             k_dec=c.k_dec,
+            k_smc=c.k_smc,
         )
         return Params(**{**values, **overrides})
 
@@ -698,6 +702,8 @@ class Experiment(Section):
         s, switching = self.switching, self.make_switching(p)
         if kind == "fbl":
             return FBL(model, gains)
+        if kind == "smc":
+            return SlidingMode(model, gains, k=p.k_smc, eps=p.eps, switching=switching)
         if kind == "rfbl":
             if bounds is None:
                 raise ValueError("make_controller: RFBL needs its bounds (make_bounds)")

@@ -186,7 +186,7 @@ in the order of their names, axis n from `fold_in(key, 1000 + n)` of the draw's 
                 base.check_param(a.name, v, f"random.{a.name}")
         if not sw.controllers or len(set(sw.controllers)) < len(sw.controllers):
             raise ConfigError(
-                f"sweep.controllers: a non-empty list of distinct fbl, rfbl, arfbl, got {list(sw.controllers)}"
+                f"sweep.controllers: a non-empty list of distinct fbl, rfbl, arfbl, smc, got {list(sw.controllers)}"
             )
         if not sw.models or len(set(sw.models)) < len(sw.models):
             raise ConfigError(f"sweep.models: a non-empty list of distinct 'base', 'gp', got {list(sw.models)}")

@@ -76,6 +76,8 @@ def test_smoothstep_kernel_has_compact_support():
 def test_arfbl_rejects_out_of_range(model, gains, kwargs, field):
     with pytest.raises(ValueError, match=field):
         aj.ARFBL(model, gains, **kwargs)
+    with pytest.raises(ValueError, match="k must be > 0"):
+        aj.SlidingMode(model, gains, k=0.0)
 
 
 def test_switching_rejects_bad_values():
@@ -194,3 +196,12 @@ def test_decay_rate_gradient_matches_finite_differences(model, gains, decrease, 
     fd = (cost(x + h) - cost(x - h)) / (2 * h)
     assert abs(float(grad)) > 1e-6  # the rate matters
     np.testing.assert_allclose(float(grad), float(fd), rtol=1e-5)
+
+
+def test_sliding_mode_gain_decides_whether_xi_reaches_the_layer(model, gains, runs):
+    """A fixed gain above ||eta|| on the trajectory brings ||z|| into the boundary
+    layer (experiment 1's setup); one far below does not.  One program: k is traced."""
+    m = {k: runs(aj.SlidingMode(model, gains, k=k, eps=0.5), t1=4.0).metrics for k in (0.5, 50.0)}
+    assert float(m[50.0].max_z_ss) < 0.5 < float(m[0.5].max_z_ss)
+    assert float(m[50.0].ss_rms) < 0.2 * float(m[0.5].ss_rms)
+    assert float(m[50.0].final_rho) == 50.0

@@ -137,3 +137,12 @@ def test_chain_experiment_builds_the_unknown_payload_into_the_plant_only():
     np.testing.assert_array_equal(controller.gains.kp, [100.0] * 4 + [50.0] * 3)
     ref = exp.make_reference()
     np.testing.assert_allclose(ref(jnp.asarray(0.0))[0], aj.robots.HOME["panda"], atol=1e-15)
+
+
+def test_sliding_mode_from_settings():
+    exp = aj.Experiment.from_dict({"run": {"controller": "smc"}, "controller": {"k_smc": 30.0, "eps": 0.2}})
+    ctrl = exp.build()[1]
+    assert isinstance(ctrl, aj.SlidingMode) and float(ctrl.k) == 30.0 and float(ctrl.eps) == 0.2
+    assert float(exp.make_controller(ctrl.model, exp.make_params(k_smc=5.0)).k) == 5.0
+    with pytest.raises(aj.ConfigError, match="controller.k_smc"):
+        aj.Experiment.from_dict({"controller": {"k_smc": 0.0}})
