@@ -35,6 +35,7 @@ from ._gp import fit_gp as fit_gp
 from ._gp import identification_data as identification_data
 from ._gp import model_quality as model_quality
 from ._loop import Loop as Loop
+from ._payload import TimedPayload as TimedPayload
 from ._references import SinusoidReference as SinusoidReference
 from ._report import claim_rows as claim_rows
 from ._report import report as report

@@ -99,6 +99,17 @@ class RRArm(AbstractModel):
     def n_joints(self) -> int:
         return 2
 
+    def with_payload(self, mass, com=None, inertia=None) -> "RRArm":
+        """This arm holding a point mass ``mass`` [kg] at the tip of link 2 (``l2`` from
+        joint 2): link 2's mass, centre of mass and inertia about it combined (parallel
+        axes).  ``com`` and ``inertia`` are for chains; differentiable in ``mass``."""
+        if com is not None or inertia is not None:
+            raise ValueError("RRArm.with_payload: a point mass at the tip; com and inertia are for chains")
+        m = self.m2 + mass
+        lc = (self.m2 * self.lc2 + mass * self.l2) / m
+        inertia_2 = self.I2 + self.m2 * (lc - self.lc2) ** 2 + mass * (self.l2 - lc) ** 2
+        return eqx.tree_at(lambda a: (a.m2, a.lc2, a.I2), self, (m, lc, inertia_2))
+
     def _terms(self, q, qdot):
         # Scalar closed forms (M11, M12, M22, n1, n2): the hot path builds no 2x2
         # arrays, which under vmap would be materialised and transposed by XLA.

@@ -28,6 +28,7 @@ from ._dynamics import FACTOR_NAMES, AbstractModel, RRArm, nominal_model, random
 from ._gp import MIN_SAMPLES, GPData, GPFit, GPModel, fit_gp, identification_data
 from ._loop import Loop
 from ._misc import known_zero
+from ._payload import TimedPayload
 from ._references import SinusoidReference
 from ._schema import (
     NONNEGATIVE,
@@ -69,7 +70,7 @@ def _arm_field(name, doc):
 
 
 ROBOTS = ("rr", *(r for r in robots.ROBOTS if r != "rr"), "urdf")
-CHAIN_ONLY = ("payload_mass", "payload_com", "payload_inertia")
+CHAIN_ONLY = ("payload_com", "payload_inertia")
 
 
 @dataclass(frozen=True)
@@ -86,7 +87,16 @@ class PlantSettings(Section):
     )
     urdf: str | None = setting(None, '`robot = "urdf"`: the URDF file')
     tip_link: str | None = setting(None, "`urdf`: the chain's last link (not given: the URDF's one leaf)")
-    payload_mass: float = setting(0.0, "chains: a payload at the tip, unknown to the model [kg]", **NONNEGATIVE)
+    payload_mass: float = setting(
+        0.0, "a payload at the tip, unknown to the model (`rr`: a point mass at the tip of link 2) [kg]", **NONNEGATIVE
+    )
+    payload_t_on: float | None = setting(
+        None, "the payload is picked up at this time [s] (over payload_ramp); not given: held throughout", **NONNEGATIVE
+    )
+    payload_t_off: float | None = setting(
+        None, "and released at this time [s] (over payload_ramp); not given: never released", **NONNEGATIVE
+    )
+    payload_ramp: float = setting(0.05, "duration of the pick-up and of the release (a C2 ramp) [s]", **POSITIVE)
     payload_com: tuple[float, ...] = setting((0.0, 0.0, 0.0), "its centre of mass in the tip frame [m]")
     payload_inertia: tuple[float, ...] = setting(
         (0.0, 0.0, 0.0), "its principal moments about its centre of mass, along the tip axes [kg m^2]", **NONNEGATIVE
@@ -120,6 +130,16 @@ class PlantSettings(Section):
         for key, size in (("payload_com", 3), ("payload_inertia", 3)):
             if len(getattr(self, key)) != size:
                 raise ConfigError(f"plant.{key}: expected {size} values, got {list(getattr(self, key))}")
+        if self.payload_t_off is not None and self.payload_t_on is None:
+            raise ConfigError("plant.payload_t_off: a release needs a pick-up time (plant.payload_t_on)")
+        if self.payload_t_on is not None:
+            if not self.payload_mass > 0:
+                raise ConfigError("plant.payload_t_on: needs a payload (plant.payload_mass > 0)")
+            if self.payload_t_off is not None and not self.payload_t_off >= self.payload_t_on + self.payload_ramp:
+                raise ConfigError(
+                    f"plant.payload_t_off: must be >= payload_t_on + payload_ramp = "
+                    f"{self.payload_t_on + self.payload_ramp}, got {self.payload_t_off}"
+                )
         defaults = PlantSettings.__dataclass_fields__
         if self.robot == "rr":
             chain = [k for k in CHAIN_ONLY if getattr(self, k) != defaults[k].default]
@@ -380,6 +400,9 @@ class Params(eqx.Module):
     sigma: Float[Array, ""] = eqx.field(converter=_as_float)
     k_dec: Float[Array, ""] = eqx.field(converter=_as_float)
     k_smc: Float[Array, ""] = eqx.field(converter=_as_float)
+    payload_mass: Float[Array, ""] = eqx.field(converter=_as_float)
+    t_on: Float[Array, ""] | None = eqx.field(converter=_as_float)
+    t_off: Float[Array, ""] | None = eqx.field(converter=_as_float)
 
 
 PARAMS = tuple(f.name for f in dataclasses.fields(Params))
@@ -401,6 +424,9 @@ PARAM_SETTINGS = {
     "sigma": ("controller", "sigma"),
     "k_dec": ("controller", "k_dec"),
     "k_smc": ("controller", "k_smc"),
+    "payload_mass": ("plant", "payload_mass"),
+    "t_on": ("plant", "payload_t_on"),
+    "t_off": ("plant", "payload_t_off"),
 }
 
 
@@ -458,6 +484,10 @@ class Experiment(Section):
             self.make_integrator()
         except ValueError as err:
             raise ConfigError(f"integrator: {err}") from None
+        if self.model.kind == "gp" and self.plant.payload_t_on is not None:
+            raise ConfigError(
+                "model.kind = gp: its identification data need a plant fixed in time (plant.payload_t_on)"
+            )
         if self.loop.control_dt is not None:
             cdt = self.loop.control_dt
             if integ.adaptive:
@@ -514,23 +544,36 @@ class Experiment(Section):
             return RRArm(**{k: getattr(p, k) for k in (*FACTOR_NAMES, "gravity")})
         return _chain(p.robot, p.urdf, p.tip_link, p.gravity)
 
-    def make_plant(self, params: Params | None = None) -> AbstractModel:
-        """The true arm: :meth:`make_arm` with the payload and the friction (of
-        ``params``, default ``[plant]``'s)."""
-        arm, p = self.make_arm(), self.plant
-        viscous, coulomb = (p.viscous, p.coulomb) if params is None else (params.viscous, params.coulomb)
+    def make_plant(self, params: Params | None = None) -> AbstractModel | TimedPayload:
+        """The true arm: :meth:`make_arm` with the friction and the payload (of
+        ``params``, default ``[plant]``'s); a :class:`TimedPayload` when the payload is
+        picked up at ``payload_t_on``."""
+        p = self.plant
+        names = ("viscous", "coulomb", "payload_mass", "t_on", "t_off")
+        if params is None:  # the settings' numbers: known at trace time (no friction terms for 0)
+            viscous, coulomb, mass, t_on, t_off = (getattr(p, PARAM_SETTINGS[k][1]) for k in names)
+        else:
+            viscous, coulomb, mass, t_on, t_off = (getattr(params, k) for k in names)
+        arm = self.make_arm()
         if p.robot == "rr":
-            if known_zero(viscous) and known_zero(coulomb):
-                return arm  # the frictionless program
-            friction = [jnp.broadcast_to(jnp.asarray(x, dtype=float), (2,)) for x in (viscous, coulomb)]
-            return dataclasses.replace(arm, viscous=friction[0], coulomb=friction[1])
-        arm = eqx.tree_at(  # added to the friction a URDF states (which the model knows)
-            lambda a: (a.viscous, a.coulomb),
-            arm,
-            (arm.viscous + jnp.asarray(viscous, dtype=float), arm.coulomb + jnp.asarray(coulomb, dtype=float)),
-        )
-        if p.payload_mass > 0:
-            arm = arm.with_payload(p.payload_mass, p.payload_com, jnp.diag(jnp.asarray(p.payload_inertia, dtype=float)))
+            if not (known_zero(viscous) and known_zero(coulomb)):  # else the frictionless program
+                friction = [jnp.broadcast_to(jnp.asarray(x, dtype=float), (2,)) for x in (viscous, coulomb)]
+                arm = dataclasses.replace(arm, viscous=friction[0], coulomb=friction[1])
+            payload = {}
+        else:
+            arm = eqx.tree_at(  # added to the friction a URDF states (which the model knows)
+                lambda a: (a.viscous, a.coulomb),
+                arm,
+                (arm.viscous + jnp.asarray(viscous, dtype=float), arm.coulomb + jnp.asarray(coulomb, dtype=float)),
+            )
+            payload = {
+                "com": jnp.asarray(p.payload_com, dtype=float),
+                "inertia": jnp.diag(jnp.asarray(p.payload_inertia, dtype=float)),
+            }
+        if t_on is not None:
+            return TimedPayload(arm, mass, t_on, t_off, p.payload_ramp, **payload)
+        if not known_zero(mass):
+            arm = arm.with_payload(mass, **payload)
         return arm
 
     def make_model(self, arm: AbstractModel) -> AbstractModel:
@@ -674,15 +717,28 @@ class Experiment(Section):
             sigma=c.sigma,
             k_dec=c.k_dec,
             k_smc=c.k_smc,
+            payload_mass=self.plant.payload_mass,
+            t_on=self.plant.payload_t_on,
+            t_off=self.plant.payload_t_off,
         )
         return Params(**{**values, **overrides})
 
-    def make_bounds(self, plant: AbstractModel, model: AbstractModel, reference: SinusoidReference) -> RobustBounds:
-        """RFBL's bounds for this experiment's horizon, velocity box and search grid."""
+    def make_bounds(self, plant, model: AbstractModel, reference: SinusoidReference) -> RobustBounds:
+        """RFBL's bounds for this experiment's horizon, velocity box and search grid; for
+        a :class:`TimedPayload`, the larger of each bound with and without the payload."""
         grid = BoundsGrid(**dataclasses.asdict(self.bounds))  # the same fields
-        return robust_bounds(
-            plant, model, reference, t1=self.run.t1, velocity_factor=self.controller.velocity_factor, grid=grid
+        bounds = functools.partial(
+            robust_bounds,
+            model=model,
+            reference=reference,
+            t1=self.run.t1,
+            velocity_factor=self.controller.velocity_factor,
+            grid=grid,
         )
+        if isinstance(plant, TimedPayload):
+            held = plant.at(plant.t_on + plant.ramp)
+            return jax.tree.map(jnp.maximum, bounds(plant.plant), bounds(held))
+        return bounds(plant)
 
     def make_controller(
         self,

@@ -120,6 +120,86 @@ def claims_experiment3(exp) -> list[dict]:
     return claims
 
 
+# Experiment 4: uncertainty that changes in time.  Experiment 1's arm and nominal model;
+# a 2 kg point mass (0.44 of link 2's mass) is picked up at the tip at t = 2 s and
+# released at t = 5 s, over 0.1 s each.  The paper's ARFBL, ARFBL with each law that
+# lets rho decrease (leakage sigma = 1 /s; decay inside the layer k_dec = 1 /s,
+# gamma = 0.5), and sliding mode with the fixed gain 50.
+PAYLOAD = {"plant": {"payload_mass": 2.0, "payload_t_on": 2.0, "payload_t_off": 5.0, "payload_ramp": 0.1}}
+DECREASING = {
+    "ARFBL_leakage": {"decrease": "leakage", "sigma": 1.0},
+    "ARFBL_layer": {"decrease": "layer", "k_dec": 1.0, "gamma": 0.5},
+}
+AFTER_RELEASE = 2.0  # [s] claim D1: rho below half its peak this long after the release
+TV_CUT, SS_SLACK = 0.1, 1.2  # claim D3: TV/s after the release >= 10 % lower, ss_rms <= 1.2x
+DECREASE_CLAIMS = {
+    "D1": f"Exp. 4: after the release rho falls below half its peak within {AFTER_RELEASE:g} s; the paper's stays",
+    "D2": "Exp. 4: with the decreasing law ||z|| < eps on [0.75 T, T]",
+    "D3": f"Exp. 4: TV/s after the release >= {TV_CUT:.0%} lower, ss_rms <= {SS_SLACK} x the paper's law's",
+}
+
+
+def experiment4(exp: Experiment | None = None) -> dict:
+    """Experiment 4 (ours): a payload picked up and released (``PAYLOAD``); ARFBL with
+    the paper's law and each of ``DECREASING``, and sliding mode; hard law."""
+    base = (exp or Experiment.from_dict(PAYLOAD)).replace(switching={"law": "hard"}, model={"kind": "nominal"})
+    plant, reference = base.make_plant(), base.make_reference()
+    model = base.make_model(base.make_arm())
+    runs = {"ARFBL": _run(base, plant, base.make_controller(model, kind="arfbl"), reference)}
+    for name, law in DECREASING.items():
+        e = base.replace(controller=law)
+        runs[name] = _run(e, plant, e.make_controller(model, kind="arfbl"), reference)
+    runs["SMC"] = _run(base, plant, base.make_controller(model, kind="smc"), reference)
+    return {"experiment": base, "runs": runs, "plant": plant}
+
+
+def _after(sol, t):
+    return sol.ts >= t - 1e-9
+
+
+def claims_experiment4(exp) -> list[dict]:
+    base = exp["experiment"]
+    pl, eps = base.plant, base.controller.eps
+    released = pl.payload_t_off + pl.payload_ramp
+    paper = exp["runs"]["ARFBL"]
+
+    def rho_drop(sol):  # rho a while after the release, against its peak until then
+        until = sol.ts <= released + AFTER_RELEASE + 1e-9
+        return float(sol.obs.rho[until][-1]), float(sol.obs.rho[until].max())
+
+    def tv_after(sol):
+        tau = sol.obs.tau[_after(sol, released)]
+        return float(np.abs(np.diff(tau, axis=0)).sum() / (sol.ts[-1] - released))
+
+    p_now, p_peak = rho_drop(paper)
+    claims = []
+    for name in DECREASING:
+        law = name.split("_")[1]
+        sol = exp["runs"][name]
+        now, peak = rho_drop(sol)
+        claims.append(
+            {
+                "claim": f"D1-{law}",
+                "holds": bool(now < 0.5 * peak and p_now >= 0.99 * p_peak),
+                "evidence": {"rho_after": now, "rho_peak": peak, "paper_rho_after": p_now, "paper_rho_peak": p_peak},
+            }
+        )
+        z4 = float(sol.metrics.max_z_q4)
+        claims.append(
+            {"claim": f"D2-{law}", "holds": z4 < eps, "evidence": {"max_z_norm_last_quarter": z4, "eps": eps}}
+        )
+        tv, tv_p = tv_after(sol), tv_after(paper)
+        ss, ss_p = float(sol.metrics.ss_rms), float(paper.metrics.ss_rms)
+        claims.append(
+            {
+                "claim": f"D3-{law}",
+                "holds": bool(tv <= (1 - TV_CUT) * tv_p and ss <= SS_SLACK * ss_p),
+                "evidence": {"tv_per_s_after": tv, "paper_tv_per_s_after": tv_p, "ss_rms": ss, "paper_ss_rms": ss_p},
+            }
+        )
+    return claims
+
+
 # Experiment 5: experiments 1 and 2 in the loop a real robot runs.  The controller at
 # 1 kHz (the Panda's rate), its torque held while the plant takes 4 steps of 0.25 ms;
 # positions with Gaussian noise of 1e-4 rad (about one count of a 16-bit encoder,
@@ -206,7 +286,8 @@ def claims_markdown(claims, tables) -> str:
     ]
     for c in claims:
         ev = "; ".join(f"{k} = {_fmt(v)}" for k, v in c["evidence"].items())
-        text = BY_NUMBER[int(str(c["claim"]).split("-")[0])].statement.replace("|", "\\|")
+        key = str(c["claim"]).split("-")[0]
+        text = (DECREASE_CLAIMS[key] if key in DECREASE_CLAIMS else BY_NUMBER[int(key)].statement).replace("|", "\\|")
         lines.append(f"| {c['claim']} | {text} | {'yes' if c['holds'] else '**no**'} | {ev} |")
     for title, rows in tables.items():
         lines += [
@@ -282,6 +363,29 @@ def _figure_rho(runs, names, title) -> Figure:
     ax.set_ylabel("rho [rad/s^2]")
     ax.set_title(title)
     ax.legend()
+    return fig
+
+
+def _figure_payload(exp4) -> Figure:
+    """rho, ||z|| and joint 1's torque of every run of experiment 4, with the payload's
+    fraction."""
+    runs, plant = exp4["runs"], exp4["plant"]
+    eps = exp4["experiment"].controller.eps
+    fig = Figure(figsize=(9, 8), layout="tight")
+    axes = fig.subplots(3, 1, sharex=True)
+    ts = runs["ARFBL"].ts
+    held = np.asarray(jax.vmap(plant.fraction)(jnp.asarray(ts)))
+    for name, s in runs.items():
+        axes[0].plot(s.ts, s.obs.rho, lw=1, label=name)
+        axes[1].plot(s.ts, s.obs.z_norm, lw=0.8, label=name)
+        axes[2].plot(s.ts, s.obs.tau[:, 0], lw=0.8, label=name)
+    axes[1].axhline(eps, color="k", ls="--", lw=1, label="eps")
+    for ax in axes:
+        ax.fill_between(ts, 0, 1, where=held > 0.5, color="0.9", transform=ax.get_xaxis_transform(), zorder=0)
+    axes[0].set(ylabel="rho [rad/s^2]", title="Experiment 4: a 2 kg payload held from 2 to 5 s (shaded)")
+    axes[1].set(ylabel="||z||", yscale="log")
+    axes[2].set(ylabel="tau_1 [N m]", xlabel="t [s]")
+    axes[0].legend(fontsize=8)
     return fig
 
 
@@ -363,6 +467,13 @@ def reproduce(out_dir: str | Path = "results", *, progress=print) -> list[dict]:
     )
     figures["fig7_panda_rho.png"] = _figure_rho(exp3["runs"], ["ARFBL", "RFBL"], "Experiment 3: rho on the Panda")
     progress(
+        "experiment 4: a payload picked up and released (ARFBL: the paper's law, leakage, decay in the layer; SMC)"
+    )
+    exp4 = experiment4()
+    payload_claims = claims_experiment4(exp4)
+    tables["Experiment 4 runs (payload from 2 to 5 s)"] = {k: metrics_dict(s) for k, s in exp4["runs"].items()}
+    figures["fig10_payload.png"] = _figure_payload(exp4)
+    progress(
         "experiment 5: experiments 1 and 2 in a 1 kHz loop with noise, filtered velocities, torque limits "
         "and friction (ARFBL, RFBL, FBL, ARFBL eq. 18; FBL and ARFBL with the GP)"
     )
@@ -378,7 +489,7 @@ def reproduce(out_dir: str | Path = "results", *, progress=print) -> list[dict]:
     figures["fig9_loop_chattering.png"] = _figure_chattering(exp5, exp1["runs"])
     for name, fig in figures.items():
         save_figure(fig, out / name, dpi=110)
-    claims = sorted(claims, key=lambda c: c["claim"]) + panda_claims + loop_claims
+    claims = sorted(claims, key=lambda c: c["claim"]) + panda_claims + payload_claims + loop_claims
     exp2["model"].save(out / "gp_model.npz", exp2["data"], fit)
     write_text(out / "claims.json", json.dumps(claims, indent=2) + "\n")
     write_text(out / "claims.md", claims_markdown(claims, tables) + _gp_markdown(exp2))

@@ -14,6 +14,7 @@ from ._controllers import AbstractController, Surfaces
 from ._dynamics import AbstractModel
 from ._loop import Loop
 from ._misc import check_range, dot, materialised, matvec, safe_norm
+from ._payload import TimedPayload
 from ._references import SinusoidReference
 
 
@@ -111,12 +112,17 @@ def _control(t, q, qdot, rho_state, controller, reference, Q, loop):
     return (q_des, qdot_des, qdd_des), e, edot, z, z_norm, rho, tau
 
 
+def _at(plant, t) -> AbstractModel:
+    """The plant at time ``t`` (a :class:`arfbl_jax.TimedPayload` changes in time)."""
+    return plant.at(t) if isinstance(plant, TimedPayload) else plant
+
+
 def _evaluate(t, q, qdot, rho_state, plant, controller, reference, Q, loop):
     """The plant's acceleration, what is observed at ``(t, q, qdot, rho_state)``, and
     ``d||z||/dt``."""
     (q_des, _, qdd_des), e, edot, z, z_norm, rho, tau = _control(t, q, qdot, rho_state, controller, reference, Q, loop)
     Q11, Q12, Q21, Q22 = _blocks(Q)
-    qdd = plant.forward_dynamics(q, qdot, tau)
+    qdd = _at(plant, t).forward_dynamics(q, qdot, tau)
     r = qdd_des - qdd  # xidot = [edot; r]
     V_dot = 2 * (dot(e, matvec(Q11, edot) + matvec(Q12, r)) + dot(edot, matvec(Q21, edot) + matvec(Q22, r)))
     z_rate = dot(z, matvec(Q21, edot) + matvec(Q22, r)) / jnp.where(z_norm > 0, z_norm, 1.0)
@@ -296,7 +302,7 @@ def _ratio(name_a, a, name_b, b) -> int:
 
 
 def simulate(
-    plant: AbstractModel,
+    plant: AbstractModel | TimedPayload,
     controller: AbstractController,
     reference: SinusoidReference,
     *,
@@ -514,7 +520,7 @@ def _sampled(y0, args, key, n_samples, per_save, marks, integ):
 
     def advance(k, y, mem):
         obs, tau, rho_next, mem = control(k, y, mem)
-        field = lambda t, x: (x[1], plant.forward_dynamics(x[0], x[1], tau))
+        field = lambda t, x: (x[1], _at(plant, t).forward_dynamics(x[0], x[1], tau))
         t0 = k.astype(float) * tick
 
         def step(j, x):

@@ -67,7 +67,7 @@ MAX_TRAJECTORIES = 10**9
 STATIC_AXES = {"control_dt": ("loop", "control_dt")}
 # Params whose value, when known, selects a cheaper program (no noise draws, no friction
 # terms): kept concrete unless they are an axis.
-_CONCRETE_UNLESS_AXIS = ("q_noise", "viscous", "coulomb")
+_CONCRETE_UNLESS_AXIS = ("q_noise", "viscous", "coulomb", "payload_mass", "t_on", "t_off")
 
 
 class SweepError(ValueError):
@@ -196,6 +196,8 @@ in the order of their names, axis n from `fold_in(key, 1000 + n)` of the draw's 
             raise ConfigError(
                 "sweep.perturbation_delta: model perturbations need an analytic model, not base.model.kind = gp"
             )
+        if "gp" in sw.models and (base.plant.payload_t_on is not None or {"t_on", "t_off"} & set(self.axis_names)):
+            raise ConfigError("sweep.models = gp: identification data need a plant fixed in time (no payload_t_on)")
         for key in ("data_file", "model_file"):
             if "gp" in sw.models and getattr(base.gp, key) is not None:
                 raise ConfigError(f"sweep.models = gp draws a data set per draw: base.gp.{key} cannot be used")
@@ -352,8 +354,9 @@ class Sampler(eqx.Module):
         for name in _CONCRETE_UNLESS_AXIS:
             if name not in self.spec.axis_names:
                 section, key = PARAM_SETTINGS[name]
-                value = np.asarray(getattr(getattr(exp, section), key), dtype=float)
-                params = eqx.tree_at(lambda p, name=name: getattr(p, name), params, value)
+                value = getattr(getattr(exp, section), key)
+                value = None if value is None else np.asarray(value, dtype=float)
+                params = eqx.tree_at(lambda p, name=name: getattr(p, name), params, value, is_leaf=lambda x: x is None)
         return params
 
     def trajectory(self, kind, exp: Experiment, params, ref, model, bounds, key) -> dict:

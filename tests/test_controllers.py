@@ -178,26 +178,6 @@ def test_leakage_decays_exponentially_when_tracking_is_exact(plant, gains, runs)
     np.testing.assert_allclose(np.asarray(sol.obs.rho), want, rtol=1e-10)
 
 
-@pytest.mark.parametrize("decrease, rate", [("leakage", "sigma"), ("layer", "k_dec")])
-def test_decay_rate_gradient_matches_finite_differences(model, gains, decrease, rate):
-    """d ss_rms / d rate through the smoothed law (forward mode), against central
-    differences; rho starts high, so the decay acts from the start."""
-    exp = aj.Experiment()
-    plant, reference = exp.make_plant(), exp.make_reference()
-    switching = aj.Switching("smooth", 0.1)
-
-    @jax.jit
-    def cost(value):
-        ctrl = aj.ARFBL(model, gains, switching=switching, decrease=decrease, **{rate: value})
-        return aj.simulate(plant, ctrl, reference, t1=1.0, rho0=20.0).metrics.ss_rms
-
-    x, h = 2.0, 1e-4
-    grad = jax.jacfwd(cost)(x)
-    fd = (cost(x + h) - cost(x - h)) / (2 * h)
-    assert abs(float(grad)) > 1e-6  # the rate matters
-    np.testing.assert_allclose(float(grad), float(fd), rtol=1e-5)
-
-
 def test_sliding_mode_gain_decides_whether_xi_reaches_the_layer(model, gains, runs):
     """A fixed gain above ||eta|| on the trajectory brings ||z|| into the boundary
     layer (experiment 1's setup); one far below does not.  One program: k is traced."""

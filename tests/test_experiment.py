@@ -22,6 +22,8 @@ ROOT = Path(__file__).parent.parent
         ("[controller]\nsigma = -1.0\n", "controller.sigma: must be >= 0"),
         ("[controller]\ngamma = 0.0\n", "controller.gamma: must be in"),
         ("[controller]\ndecrease = 'fast'\n", "controller.decrease"),
+        ("[plant]\npayload_mass = 1.0\npayload_t_on = 3.0\npayload_t_off = 2.0\n", "plant.payload_t_off: must be >="),
+        ("[plant]\npayload_t_on = 3.0\n", "plant.payload_t_on: needs a payload"),
         ("[run]\ncontroller = 'pid'\n", "run.controller"),
         ("[run]\ndivergence_threshold = nan\n", "run.divergence_threshold"),
         ("[integrator]\nadaptive = 1\n", "integrator.adaptive"),
@@ -105,7 +107,7 @@ def test_sample_step_from_toml():
     "raw, match",
     [
         ({"plant": {"robot": "panda", "m1": 3.0}}, "plant.m1: a parameter of the RR arm"),
-        ({"plant": {"payload_mass": 1.0}}, "plant.payload_mass: needs a serial-chain robot"),
+        ({"plant": {"payload_com": [0.0, 0.0, 0.1]}}, "plant.payload_com: needs a serial-chain robot"),
         ({"plant": {"robot": "panda"}, "reference": {"amplitude": 0.5}}, "joint 'panda_joint2' would leave its limits"),
         ({"plant": {"robot": "urdf"}}, "plant.urdf: give a URDF file exactly when"),
         ({"plant": {"robot": "urdf", "urdf": "/nonexistent.urdf"}}, "plant.urdf: .*cannot read the URDF file"),

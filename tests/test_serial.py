@@ -282,3 +282,14 @@ def test_branching_urdf_needs_a_tip(tmp_path):
     path.write_text("<robot name='x'><link name='a'>")
     with pytest.raises(ValueError, match="not a valid URDF"):
         aj.SerialArm.from_urdf(path)
+
+
+def test_rr_payload_is_the_chain_holding_it(strict_promotion):
+    """The closed form's tip point mass (link 2's parameters combined) against the
+    chain's barycentric payload at its tip frame."""
+    chain, closed = ARMS["rr"].with_payload(1.3), aj.RRArm().with_payload(1.3)
+    q, qd, qdd, tau = (jnp.asarray(x) for x in random_states(chain, 50, seed=3))
+    got, ref = dynamics_terms(chain, q, qd, qdd, tau), dynamics_terms(closed, q, qd, qdd, tau)
+    for key in ref:
+        np.testing.assert_allclose(got[key], ref[key], rtol=ROUNDING, atol=ROUNDING, err_msg=key)
+    assert not np.allclose(ref["M"], dynamics_terms(aj.RRArm(), q, qd, qdd, tau)["M"])

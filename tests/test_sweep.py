@@ -269,7 +269,7 @@ def test_bad_specs(text, match):
 
 def test_shipped_specs_are_valid():
     sweeps = Path(__file__).parent.parent / "sweeps"
-    for name in ("exp1_monte_carlo", "gain_grid", "calibration", "gp_data_sets", "real_loop"):
+    for name in ("exp1_monte_carlo", "gain_grid", "calibration", "gp_data_sets", "real_loop", "payload"):
         aj.SweepSpec.load(sweeps / f"{name}.toml")
     spec = aj.TuneSpec.load(sweeps / "tune_default.toml")
     # The budget: at most a tenth of the grid's trajectories, in the worst case (every
