@@ -240,13 +240,29 @@ def experiment5(gp_model, exp: Experiment | None = None) -> dict:
     return out
 
 
+def _unless_failed(claim: dict, *sols) -> dict:
+    """A claim decided on a run that failed (diverged, non-finite, ...) does not hold,
+    whatever its numbers say; the statuses join the evidence."""
+    statuses = [int(s.status) for s in sols]
+    if any(statuses):
+        claim["holds"] = False
+        claim["evidence"]["failed_status"] = statuses
+    return claim
+
+
+def _decide(number, runs, arfbl, partner, eps, **context) -> dict:
+    """Claim ``number`` on the runs named ``arfbl`` and ``partner`` (None: none)."""
+    sols = [runs[arfbl]] + ([runs[partner]] if partner else [])
+    metrics = [s.metrics for s in sols] + [None] * (partner is None)
+    return _unless_failed(decide_claim(number, *metrics, eps, **context), *sols)
+
+
 def claims_experiment5(exp) -> list[dict]:
-    eps = exp["experiment"].controller.eps
-    r = {k: s.metrics for k, s in exp["runs"].items()}
+    eps, runs = exp["experiment"].controller.eps, exp["runs"]
     claims = [
-        decide_claim(1, r["ARFBL"], r["RFBL"], eps),
-        decide_claim(4, r["ARFBL_gp"], r["FBL_gp"], eps),
-        decide_claim(7, r["ARFBL_eps1"], None, eps),
+        _decide(1, runs, "ARFBL", "RFBL", eps),
+        _decide(4, runs, "ARFBL_gp", "FBL_gp", eps),
+        _decide(7, runs, "ARFBL_eps1", None, eps),
     ]
     for c in claims:
         c["claim"] = f"{c['claim']}-loop"
@@ -254,17 +270,17 @@ def claims_experiment5(exp) -> list[dict]:
 
 
 def claims_experiment1(exp) -> list[dict]:
-    eps = exp["experiment"].controller.eps
-    a, r = exp["runs"]["ARFBL"].metrics, exp["runs"]["RFBL"].metrics
-    eq18 = exp["runs"]["ARFBL_eps1"].metrics
-    return [decide_claim(1, a, r, eps), decide_claim(2, a, r, eps), decide_claim(7, eq18, None, eps)]
+    eps, runs = exp["experiment"].controller.eps, exp["runs"]
+    return [
+        _decide(1, runs, "ARFBL", "RFBL", eps),
+        _decide(2, runs, "ARFBL", "RFBL", eps),
+        _decide(7, runs, "ARFBL_eps1", None, eps),
+    ]
 
 
 def claims_experiment2(exp) -> list[dict]:
-    g = exp["experiment"].gp
-    eps = exp["experiment"].controller.eps
-    a, f = exp["runs"]["ARFBL"].metrics, exp["runs"]["FBL"].metrics
-    return [decide_claim(n, a, f, eps, data_seed=g.data_seed, fit_seed=g.fit_seed) for n in (3, 4, 5, 6)]
+    g, eps, runs = exp["experiment"].gp, exp["experiment"].controller.eps, exp["runs"]
+    return [_decide(n, runs, "ARFBL", "FBL", eps, data_seed=g.data_seed, fit_seed=g.fit_seed) for n in (3, 4, 5, 6)]
 
 
 def _fmt(v):

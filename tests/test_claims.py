@@ -68,3 +68,17 @@ def test_statements_state_their_thresholds():
 def test_unknown_claim_is_refused():
     with pytest.raises(KeyError):
         aj.decide_claim(8, metrics(), metrics(), 0.5)
+
+
+def test_a_claim_on_a_failed_run_does_not_hold():
+    """reproduce's claims: numbers that would decide a claim do not count when a run
+    they come from failed (here ARFBL diverged while its ss_rms looks excellent)."""
+    from arfbl_jax._reproduce import claims_experiment2
+
+    run = lambda m, status: aj.Solution(np.zeros(1), None, m, np.asarray(status))
+    runs = {"ARFBL": run(metrics(ss_rms=0.1), aj.Status.DIVERGED), "FBL": run(metrics(ss_rms=1.0), aj.Status.SUCCESS)}
+    by = {c["claim"]: c for c in claims_experiment2({"experiment": aj.Experiment(), "runs": runs})}
+    assert by[4]["evidence"]["ratio"] == pytest.approx(0.1)  # the numbers alone would hold
+    assert not by[4]["holds"] and by[4]["evidence"]["failed_status"] == [int(aj.Status.DIVERGED), 0]
+    runs["ARFBL"] = run(metrics(ss_rms=0.1), aj.Status.SUCCESS)
+    assert {c["claim"]: c for c in claims_experiment2({"experiment": aj.Experiment(), "runs": runs})}[4]["holds"]
