@@ -153,10 +153,6 @@ def experiment4(exp: Experiment | None = None) -> dict:
     return {"experiment": base, "runs": runs, "plant": plant}
 
 
-def _after(sol, t):
-    return sol.ts >= t - 1e-9
-
-
 def claims_experiment4(exp) -> list[dict]:
     base = exp["experiment"]
     pl, eps = base.plant, base.controller.eps
@@ -168,7 +164,7 @@ def claims_experiment4(exp) -> list[dict]:
         return float(sol.obs.rho[until][-1]), float(sol.obs.rho[until].max())
 
     def tv_after(sol):
-        tau = sol.obs.tau[_after(sol, released)]
+        tau = sol.obs.tau[sol.ts >= released - 1e-9]
         return float(np.abs(np.diff(tau, axis=0)).sum() / (sol.ts[-1] - released))
 
     p_now, p_peak = rho_drop(paper)
