@@ -63,6 +63,7 @@ from ._sweep import open_sweep as open_sweep
 from ._sweep import run_sweep as run_sweep
 from ._tune import TuneError as TuneError
 from ._tune import TuneSpec as TuneSpec
+from ._tune import black_box as black_box
 from ._tune import evaluate as evaluate
 from ._tune import grid_search as grid_search
 from ._tune import paired_ratio as paired_ratio

@@ -74,11 +74,18 @@ def _tune(args):
     from ._tune import TuneSpec, run_tune
 
     ev = run_tune(TuneSpec.load(args.spec), args.out)
-    print(
-        f"wrote {args.out}/: held-out cost default {ev['default_cost']:.6g}, grid best {ev['grid_best_cost']:.6g} "
-        f"({ev['grid_trajectories']} trajectories), tuned {ev['tuned_cost']:.6g} ({ev['tune_trajectories']} trajectories); "
-        f"tuned / grid best {ev['tuned_vs_grid_best']:.4f} +- {ev['tuned_vs_grid_best_se']:.4f}"
-    )
+    print(f"wrote {args.out}/: held-out {ev['objective']} cost, defaults {ev['default_cost']:.6g}")
+    for method, m in ev["methods"].items():
+        print(
+            f"  {method}: {m['cost']:.6g} +- {m['cost_std']:.2g} over {len(m['runs'])} run(s), "
+            f"{m['reduction']:.3f}x lower than the defaults (tracking {m['tracking_reduction']:.3f}x), "
+            f"{m['trajectories']:.0f} trajectories"
+        )
+    if "tuned_vs_grid_best" in ev:
+        print(
+            f"  grid best {ev['grid_best_cost']:.6g} ({ev['grid_trajectories']} trajectories); gradient / grid best "
+            f"{ev['tuned_vs_grid_best']:.4f} +- {ev['tuned_vs_grid_best_se']:.4f}"
+        )
     return 0
 
 
@@ -109,7 +116,7 @@ def main(argv=None) -> int:
     p.add_argument("store", help="sweep store folder")
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=_report)
-    p = sub.add_parser("tune", help="tune k_rho and eps by gradient, evaluate on held-out draws")
+    p = sub.add_parser("tune", help="tune gains by gradient or black-box tuners, evaluate on held-out draws")
     p.add_argument("spec", help="tuning spec (TOML)")
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=_tune)

@@ -122,7 +122,7 @@ def test_command_line_exit_code(tmp_path):
     assert not (tmp_path / "x.nc").exists()
 
 
-@pytest.mark.slow
+@pytest.mark.reproduce
 def test_reproduce_writes_claims_and_the_readme_reports_them(tmp_path):
     assert main(["reproduce", "--out", str(tmp_path)]) == 0
     by = {c["claim"]: c for c in json.loads((tmp_path / "claims.json").read_text())}

@@ -9,6 +9,9 @@ from arfbl_jax._cli import main
 
 SPEC = """
 [tune]
+method = ["gradient", "cmaes", "random", "bayes"]
+budget = 30  # 2 iterations of 4 candidates on 3 draws
+population = 4
 train_trajectories = 3
 check_trajectories = 4  # as many as test_trajectories: one compiled hard-law batch serves both
 test_trajectories = 4
@@ -45,13 +48,48 @@ def test_tune_improves_and_writes_everything(tmp_path):
     starts = ev["starts"]
     assert [s["start"] for s in starts] == [0, 1]
     chosen = min(starts, key=lambda s: s["hard_cost"])
-    assert ev["parameters"]["tuned"] == {"k_rho": chosen["k_rho"], "eps": chosen["eps"]}
+    tuned = ev["parameters"]["gradient 0"]
+    assert tuned == pytest.approx({"k_rho": chosen["k_rho"], "eps": chosen["eps"]}, rel=1e-14)
+    assert ev["methods"]["gradient"]["runs"][0]["cost"] == ev["tuned_cost"]
     assert min(losses) < losses[0]  # the training loss went down
     # The tuned fragment is a valid piece of a simulate configuration.
     fragment = tomllib.loads((tmp_path / "out" / "tuned.toml").read_text())
     exp = aj.Experiment.from_dict(fragment)
-    assert exp.controller.k_rho == pytest.approx(ev["parameters"]["tuned"]["k_rho"])
+    assert exp.controller.k_rho == tuned["k_rho"]
     assert (tmp_path / "out" / "loss.png").read_bytes()[:4] == b"\x89PNG"
+    _check_black_box_runs(aj.TuneSpec.from_dict(tomllib.loads(SPEC)), ev, tmp_path / "out")
+
+
+def _check_black_box_runs(spec, ev, out):
+    """Each black-box run's reported training objective is its tuned point's,
+    recomputed; the tuners that try the defaults first end no worse than them; every
+    trajectory is counted; the held-out reduction is the defaults' cost over the
+    tuner's; the best so far never rises."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from arfbl_jax._tune import BatchCost, _costs, aggregate
+
+    t = spec.tune
+    assert set(ev["methods"]) == {"gradient", "cmaes", "random", "bayes"}
+    train = BatchCost.make(spec, t.seed, t.check_trajectories, "hard")  # the first 3 are the training draws
+    first = lambda c: np.asarray(c)[: t.train_trajectories]
+    objective = lambda p: float(aggregate(t, first(_costs(train, {k: jnp.asarray(v) for k, v in p.items()})[0])))
+    default = objective(spec.defaults())
+    for method, m in ev["methods"].items():
+        (run,) = m["runs"]
+        assert m["reduction"] == pytest.approx(ev["default_cost"] / run["cost"], rel=1e-12)
+        if method != "gradient":
+            assert run["iterations"] == 2 and run["trajectories"] == 2 * 4 * 3 <= t.budget
+            assert run["train_objective"] == pytest.approx(objective(run["parameters"]), rel=1e-9)
+        if method in ("random", "bayes"):
+            assert run["train_objective"] <= default * (1 + 1e-9)
+    with open(out / "progress.csv") as f:
+        rows = list(csv.DictReader(f))
+    for method in ev["methods"]:
+        best = [float(r["train_objective"]) for r in rows if r["method"] == method]
+        assert best and best == sorted(best, reverse=True)
+    assert (out / "progress.png").read_bytes()[:4] == b"\x89PNG"
 
 
 @pytest.mark.parametrize(
@@ -116,7 +154,7 @@ def test_tuning_gradient_matches_central_differences(text, mode):
     cost = BatchCost.make(spec, 0, spec.tune.train_trajectories, "smooth")
 
     def value_and_grad(x):
-        costs, per_draw = _costs_and_gradients(cost, ("k_rho", "eps"), x, mode)
+        costs, per_draw = _costs_and_gradients(cost, spec.space(), x, mode)
         return float(jnp.mean(costs)), np.asarray(per_draw).mean(0)
 
     x = jnp.log(jnp.array([2000.0, 0.3]))
@@ -159,7 +197,7 @@ def test_descent_takes_steps_with_many_screened_draws_only_if_the_loss_fell(clif
     import jax.numpy as jnp
     import numpy as np
 
-    from arfbl_jax._tune import TuneSettings, _descend
+    from arfbl_jax._tune import Space, TuneSettings, _descend
 
     def grad_fn(x):
         u = float(x[0])
@@ -170,7 +208,8 @@ def test_descent_takes_steps_with_many_screened_draws_only_if_the_loss_fell(clif
         return costs, grads
 
     t = TuneSettings(learning_rate=0.2, steps=40, patience=40, max_log_gradient=10.0)
-    log, best_x, _ = _descend(t, ["eps"], grad_fn, jnp.zeros(1), 0, False)
+    space = Space(names=("eps",), sizes=(1,), log=(True,), lo=(1e-3,), hi=(10.0,))
+    log, best_x, _ = _descend(t, space, grad_fn, jnp.zeros(1), 0, False)
     past = [r for r in log if np.log(r["eps"]) > 0.5]
     assert past and all(r["screened"] == 3 for r in past)  # it did step past 0.5
     if cliff:
@@ -210,3 +249,109 @@ def test_grid_store_of_more_draws_gives_the_grid_of_these(tmp_path):
     fresh = aj.grid_search(two, tmp_path / "fresh")
     assert reused["trajectories"] == fresh["trajectories"] == 8
     assert reused["costs"] == fresh["costs"] and reused["best"] == fresh["best"]
+
+
+def test_search_space_maps_values_both_ways():
+    import numpy as np
+
+    spec = aj.TuneSpec.from_dict(
+        tomllib.loads(
+            "[tune]\nparameters = ['kp', 'k_rho', 'eps1']\nlinear = ['eps1']\n"
+            "[tune.bounds]\neps1 = [0.0, 2.0]\nkp = [10.0, 1000.0]\n[base.gains]\nkp = [50.0, 200.0]\n"
+        )
+    )
+    space = spec.space()
+    assert space.labels == ("kp[0]", "kp[1]", "k_rho", "eps1") and space.dimension == 4
+    x = space.coordinates(spec.defaults())
+    np.testing.assert_allclose(x, [np.log(50.0), np.log(200.0), np.log(1000.0), 0.001 / 0.2], rtol=1e-15)
+    values = space.values(x)
+    np.testing.assert_allclose(values["kp"], [50.0, 200.0], rtol=1e-15)
+    assert float(values["eps1"]) == pytest.approx(0.001, rel=1e-15)
+    np.testing.assert_allclose(space.from_native(space.native(x)), x, rtol=1e-15)
+    lo, hi = space.bounds()
+    np.testing.assert_allclose(space.native(lo), [10.0, 10.0, 1.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(space.native(hi), [1000.0, 1000.0, 1e6, 2.0], rtol=1e-14)
+
+
+def test_cvar_and_its_gradient_weights():
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from arfbl_jax._tune import TuneSettings, _draw_weights, aggregate
+
+    costs = np.random.default_rng(1).lognormal(size=10)
+    t = TuneSettings(objective="cvar", cvar_alpha=0.25)  # the worst ceil(2.5) = 3
+    assert aggregate(t, costs) == pytest.approx(np.sort(costs)[-3:].mean(), rel=1e-15)
+    assert float(aggregate(t, jnp.asarray(costs))) == pytest.approx(aggregate(t, costs), rel=1e-15)
+    # The weights the per-draw gradients are averaged with are CVaR's gradient.
+    grad = jax.grad(lambda c: aggregate(t, c))(jnp.asarray(costs))
+    w = _draw_weights(t, costs)
+    np.testing.assert_allclose(np.asarray(grad), w / w.sum(), rtol=1e-15)
+    assert aggregate(TuneSettings(objective="cvar", cvar_alpha=1.0), costs) == pytest.approx(costs.mean())
+    assert np.isnan(aggregate(t, np.append(costs, np.nan)))  # a failed draw is not averaged away
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("[tune]\n[tune.bounds]\nkp = [1.0, 10.0]\n", "tune.bounds.kp: bounds for a tuned parameter"),
+        ("[tune]\n[tune.bounds]\neps = [0.0, 1.0]\n", "tune.bounds.eps:.*log: 0 < lower"),
+        ("[tune]\n[tune.bounds]\neps = [1.0, 0.5]\n", "tune.bounds.eps"),
+        ("[tune]\nlinear = ['kp']\n", "tune.linear"),
+        ("[tune]\nmethod = ['cmaes']\nbudget = 10\n", "tune.budget: at least population x train_trajectories = 128"),
+        ("[tune]\nmethod = 'annealing'\n", "tune.method"),
+        ("[tune]\ntorque_weight = 1.0\n", "tune.torque_limit: needed"),
+        ("[tune]\ntorque_weight = 1.0\ntorque_limit = [1.0, 2.0, 3.0]\n", "tune.torque_limit: a number or 2"),
+        ("[tune]\ncvar_alpha = 0.0\n", "tune.cvar_alpha"),
+        ("[tune]\nparameters = ['kp']\nstarts = [{kp = [1.0, 2.0, 3.0]}]\n", r"tune.starts\[0\].kp: a number or 2"),
+        ("[tune]\nparameters = ['kp']\n[grid]\nkp = [1.0]\n", "scalar parameters only"),
+        ("[tune]\n[tune.bounds]\neps = [0.01, 0.1]\n", "eps starts at base.controller.eps = 0.5, outside"),
+    ],
+)
+def test_bad_tuner_specs(text, match):
+    with pytest.raises(aj.ConfigError, match=match):
+        aj.TuneSpec.from_dict(tomllib.loads(text))
+
+
+PER_JOINT = """
+[tune]
+parameters = ["kp", "kd", "k_rho", "eps"]
+train_trajectories = 3
+objective = "cvar"
+cvar_alpha = 0.5
+tv_weight = 1e-7
+torque_weight = 1.0
+torque_limit = [1.0, 1.0]
+layer_weight = 1e-2
+
+[base.run]
+t1 = 0.3
+"""
+
+
+@pytest.mark.slow
+def test_per_joint_cvar_gradient_with_penalties_matches_reverse_mode_and_differences():
+    """The gradient of the CVaR objective with both penalties active, in 6 coordinates:
+    forward mode's per-draw gradients weighted as the descent weights them, reverse
+    mode's gradient of the objective, and central differences of the objective agree."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from arfbl_jax._tune import BatchCost, _costs, _costs_and_gradients, _draw_weights, aggregate
+
+    spec = aj.TuneSpec.from_dict(tomllib.loads(PER_JOINT))
+    space, t = spec.space(), spec.tune
+    cost = BatchCost.make(spec, 0, t.train_trajectories, "smooth")
+    x = jnp.log(jnp.array([150.0, 60.0, 18.0, 9.0, 2000.0, 0.3]))
+    costs, per_draw = map(np.asarray, _costs_and_gradients(cost, space, x, "forward"))
+    assert np.all(costs > 1.0)  # tracking costs ~1e-4: the torque penalty (1 N m limits) is on
+    w = _draw_weights(t, costs)
+    forward = (w[:, None] * per_draw).sum(0) / w.sum()
+    _, reverse = _costs_and_gradients(cost, space, x, "reverse")
+    objective = lambda x: float(aggregate(t, np.asarray(_costs(cost, space.values(x))[0])))
+    h = 1e-5
+    fd = np.array([(objective(x.at[i].add(h)) - objective(x.at[i].add(-h))) / (2 * h) for i in range(6)])
+    np.testing.assert_allclose(forward, np.asarray(reverse)[0], rtol=1e-8, atol=1e-14)
+    np.testing.assert_allclose(forward, fd, rtol=2e-4, atol=1e-10)
+    assert np.all(np.abs(forward) > 0)
