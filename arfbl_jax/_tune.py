@@ -421,15 +421,20 @@ def aggregate(t: CostTerms | TuneSettings, costs, axis=-1):
     xp = jnp if isinstance(costs, jax.Array) else np
     if t.objective == "mean":
         return xp.mean(costs, axis=axis)
-    k = max(1, math.ceil(t.cvar_alpha * costs.shape[axis] - 1e-9))
+    k = _cvar_count(t, costs.shape[axis])
     return xp.mean(xp.take(xp.sort(costs, axis=axis), xp.arange(-k, 0), axis=axis), axis=axis)
+
+
+def _cvar_count(t, n: int) -> int:
+    """How many of ``n`` draws CVaR averages: ``ceil(alpha n)`` (alpha n = 2.0000001 is 2)."""
+    return max(1, math.ceil(t.cvar_alpha * n - 1e-9))
 
 
 def _draw_weights(t: TuneSettings, costs: np.ndarray) -> np.ndarray:
     """Each draw's weight in the objective's gradient (its subgradient for CVaR)."""
     if t.objective == "mean":
         return np.ones(len(costs))
-    k = max(1, math.ceil(t.cvar_alpha * len(costs) - 1e-9))
+    k = _cvar_count(t, len(costs))
     w = np.zeros(len(costs))
     w[np.argsort(np.nan_to_num(costs, nan=np.inf))[-k:]] = 1.0
     return w
@@ -786,17 +791,17 @@ def run_tune(spec: TuneSpec, out_dir, *, progress=True) -> dict:
             {
                 "run": m["run"],
                 "seed": m["seed"],
-                "cost": ev[f"{method} {m['run']}"]["cost"],
-                "reduction": default / ev[f"{method} {m['run']}"]["cost"],
-                "tracking_reduction": ev["default"]["tracking"] / ev[f"{method} {m['run']}"]["tracking"],
+                "cost": e["cost"],
+                "reduction": default / e["cost"],
+                "tracking_reduction": ev["default"]["tracking"] / e["tracking"],
                 "trajectories": m["train_trajectories"],
                 "iterations": m["iterations"],
                 "seconds": m["seconds"],
                 "train_objective": m["train_cost"],
-                "failed": ev[f"{method} {m['run']}"]["failed"],
+                "failed": e["failed"],
                 "parameters": m["tuned"],
             }
-            for m in mine
+            for m, e in ((m, ev[f"{method} {m['run']}"]) for m in mine)
         ]
         costs = np.array([r["cost"] for r in per_run])
         methods[method] = {
