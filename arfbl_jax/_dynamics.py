@@ -7,6 +7,7 @@ Gaussian-process model of :mod:`arfbl_jax._gp`.
 """
 
 import abc
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -40,7 +41,11 @@ class AbstractModel(eqx.Module):
 
     Abstract: every method is implemented by the final model classes (:class:`RRArm`,
     :class:`arfbl_jax.GPModel`), each in the form that is fastest for it.
+    ``float32_safe``: whether the model's arithmetic survives
+    ``Integrator(precision="float32")``.
     """
+
+    float32_safe: ClassVar[bool] = True
 
     @property
     @abc.abstractmethod

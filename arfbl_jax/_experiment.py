@@ -45,7 +45,7 @@ from ._schema import (
     to_toml,
 )
 from ._serial import SerialArm
-from ._simulate import RK4, Integrator, Solution, simulate
+from ._simulate import GP_IN_FLOAT32, RK4, Integrator, Solution, simulate
 
 SOLVERS = {"rk4": RK4, "tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "dopri8": diffrax.Dopri8, "heun": diffrax.Heun}
 Controller = Literal["fbl", "rfbl", "arfbl", "smc", "gprfbl", "slotine_li"]
@@ -367,6 +367,9 @@ class IntegratorSettings(Section):
     rtol: float = setting(1e-8, "adaptive: relative tolerance", **POSITIVE)
     atol: float = setting(1e-10, "adaptive: absolute tolerance", **POSITIVE)
     max_steps: int = setting(1_000_000, "adaptive: step limit (beyond it: status solver failure)", **POSITIVE)
+    precision: Literal["float64", "float32"] = setting(
+        "float64", "arithmetic of the closed loop; float32 for throughput (claims are decided in float64)"
+    )
 
 
 @dataclass(frozen=True)
@@ -505,6 +508,8 @@ class Experiment(Section):
         except ValueError as err:
             raise ConfigError(f"integrator: {err}") from None
         gp, kind = self.model.kind == "gp", run.controller
+        if gp and integ.precision == "float32":
+            raise ConfigError(f"integrator.precision = float32: {GP_IN_FLOAT32}")
         if kind == "gprfbl" and not gp:
             raise ConfigError("run.controller = gprfbl: needs model.kind = gp (the GP's posterior variance)")
         if kind == "gprfbl" and self.controller.beta <= 0:
@@ -722,6 +727,7 @@ class Experiment(Section):
             rtol=i.rtol,
             atol=i.atol,
             max_steps=i.max_steps,
+            precision=i.precision,
         )
 
     def make_params(self, **overrides) -> Params:

@@ -12,6 +12,7 @@ Everything is generic in the number of joints N: the inputs are ``(q, qdot, qdd)
 import math
 import zipfile
 from pathlib import Path
+from typing import ClassVar
 
 import equinox as eqx
 import gpjax as gpx
@@ -255,6 +256,7 @@ class GPModel(AbstractModel):
     noise level is not known) gives :meth:`posterior_std`.
     """
 
+    float32_safe: ClassVar[bool] = False  # see GP_IN_FLOAT32 in _simulate.py
     X: Float[Array, "sample 3*joint"]
     lengthscale: Float[Array, "joint 3*joint"]
     variance: Float[Array, " joint"]

@@ -2,6 +2,7 @@
 
 import enum
 import math
+from typing import Literal
 
 import diffrax
 import equinox as eqx
@@ -17,6 +18,14 @@ from ._loop import Loop
 from ._misc import check_range, dot, materialised, matvec, safe_norm
 from ._payload import TimedPayload
 from ._references import SinusoidReference
+
+# The GP's torque is a sum of representer weights whose magnitudes add up to 1e6-1e7
+# times the torque itself (experiment 2's fit): float32's 6e-8 leaves errors of newton
+# metres.
+GP_IN_FLOAT32 = (
+    "a GP model's posterior mean cancels weights 1e6-1e7 times the torque, which float32 cannot "
+    "resolve (torque errors up to 2 N m on experiment 2's GP); use float64"
+)
 
 
 class Status(enum.IntEnum):
@@ -280,6 +289,11 @@ class Integrator(eqx.Module):
     the grid ``sample_dt`` (1 ms); the time series on ``save_dt``.
     The hard switching law stalls adaptive solvers (it is a sliding mode): use a fixed
     step or the smoothed law with them.
+
+    ``precision="float32"`` runs the whole closed loop (plant, controller, reference,
+    metrics) in single precision for throughput; the :class:`Solution` still comes
+    back in float64 (its values carry float32's accuracy).  Claims are decided in
+    float64; docs/usage.md says where float32 agrees with it.
     """
 
     dt: float = eqx.field(default=1e-3, static=True)
@@ -290,8 +304,11 @@ class Integrator(eqx.Module):
     rtol: float = eqx.field(default=1e-8, static=True)
     atol: float = eqx.field(default=1e-10, static=True)
     max_steps: int = eqx.field(default=1_000_000, static=True)
+    precision: Literal["float64", "float32"] = eqx.field(default="float64", static=True)
 
     def __check_init__(self):
+        if self.precision not in ("float64", "float32"):
+            raise ValueError(f"precision must be 'float64' or 'float32', got {self.precision!r}")
         for name in ("dt", "sample_dt", "save_dt", "rtol", "atol"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
@@ -347,6 +364,21 @@ def simulate(
     not ``SUCCESS``; batches that must go on (sweeps, tuning) pass ``throw=False``
     and read the status.
     """
+    args = (plant, controller, reference, e0, rho0, divergence_threshold, loop)
+    run = lambda *a: _simulate(*a, key, t1, integrator, throw)
+    if integrator.precision == "float64":
+        return run(*args)
+    models = jax.tree.leaves(args, is_leaf=lambda x: isinstance(x, AbstractModel))
+    if not all(getattr(x, "float32_safe", True) for x in models):
+        raise ValueError(f"precision float32: {GP_IN_FLOAT32}")
+    # Inputs cast to float32, and every constant made while tracing is float32 too.
+    to32 = lambda x: jnp.asarray(x, jnp.float32) if eqx.is_inexact_array(x) else x
+    with jax.enable_x64(False):
+        sol = run(*jax.tree.map(to32, args))
+    return jax.tree.map(lambda x: x.astype(float if jnp.issubdtype(x.dtype, jnp.floating) else int), sol)
+
+
+def _simulate(plant, controller, reference, e0, rho0, divergence_threshold, loop, key, t1, integrator, throw):
     n_samples = _ratio("t1", t1, "sample_dt", integrator.sample_dt)
     per_save = _ratio("save_dt", integrator.save_dt, "sample_dt", integrator.sample_dt)
     _ratio("t1", t1, "save_dt", integrator.save_dt)

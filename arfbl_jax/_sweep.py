@@ -61,6 +61,7 @@ from ._schema import (
     read_toml,
     setting,
 )
+from ._simulate import GP_IN_FLOAT32
 
 MAX_TRAJECTORIES = 10**9
 # Grid axes that change a program's structure, not a traced value: each value compiles
@@ -206,6 +207,8 @@ in the order of their names, axis n from `fold_in(key, 1000 + n)` of the draw's 
             raise ConfigError("sweep.controllers: gprfbl and controller.beta need GP models (sweep.models = ['gp'])")
         if "gprfbl" in sw.controllers and base.controller.beta <= 0 and "beta" not in self.axis_names:
             raise ConfigError("base.controller.beta: must be > 0 for sweep.controllers = gprfbl (or an axis)")
+        if "gp" in sw.models and base.integrator.precision == "float32":
+            raise ConfigError(f"sweep.models = gp: base.integrator.precision = float32: {GP_IN_FLOAT32}")
         if "slotine_li" in sw.controllers and ("gp" in sw.models or base.model.kind == "gp"):
             raise ConfigError("sweep.controllers: slotine_li needs a model linear in its parameters, not a GP")
         for key in ("data_file", "model_file"):

@@ -121,6 +121,41 @@ def test_integrator_rejects_incommensurate_grids():
         aj.Integrator(save_dt=1.5e-3)
     with pytest.raises(ValueError, match="dt"):
         aj.Integrator(dt=-1e-3)
+    with pytest.raises(ValueError, match="precision"):
+        aj.Integrator(precision="float16")
+
+
+def test_float32_runs_in_single_precision(plant, model, reference, gains):
+    """precision="float32": every operation of the closed loop is float32 (the inputs
+    cast once, the solution cast back to float64), and the trajectory is float64's to
+    float32's accuracy."""
+    ctrl = aj.ARFBL(model, gains, switching=SMOOTH)
+
+    def run(precision):
+        integ = aj.Integrator(precision=precision)
+        return lambda c: aj.simulate(plant, c, reference, t1=1.0, integrator=integ)
+
+    program = str(jax.make_jaxpr(run("float32"))(ctrl))
+    wide = [
+        line.strip()
+        for line in program.splitlines()
+        if " = " in line and "f64" in line.split(" = ")[0] and "convert_element_type" not in line.split(" = ")[1]
+    ]
+    assert wide == [], wide[:3]
+    single, double = jax.jit(run("float32"))(ctrl), jax.jit(run("float64"))(ctrl)
+    assert single.obs.q.dtype == double.obs.q.dtype == jnp.float64
+    gap = float(jnp.max(jnp.abs(single.obs.q - double.obs.q)))
+    assert 1e-12 < gap < 1e-5  # float32's rounding, not float64's, and no more
+    np.testing.assert_allclose(single.obs.rho, double.obs.rho, rtol=1e-4, atol=1e-4)
+
+
+def test_float32_refuses_gp_models(plant, reference, gains):
+    X = jax.random.normal(jax.random.key(0), (5, 6))
+    gp = aj.GPModel(X, jnp.ones((2, 6)), jnp.ones(2), jnp.ones((2, 5)))
+    with pytest.raises(ValueError, match="float32.*GP model"):
+        aj.simulate(plant, aj.ARFBL(gp, gains), reference, t1=0.1, integrator=aj.Integrator(precision="float32"))
+    with pytest.raises(aj.ConfigError, match="integrator.precision = float32.*GP model"):
+        aj.Experiment.from_dict({"model": {"kind": "gp"}, "integrator": {"precision": "float32"}})
 
 
 def test_status_names_what_went_wrong(plant, model, reference, gains):

@@ -299,6 +299,7 @@ def test_failures_are_flagged_not_averaged(tmp_path):
         ("[sweep]\ncontrollers = ['pid']\n", "sweep.controllers"),
         ("[sweep]\ncontrollers = ['gprfbl']\n", "gprfbl and controller.beta need GP models"),
         ("[sweep]\ncontrollers = ['slotine_li']\nmodels = ['gp']\ngp_samples = [10]\n", "slotine_li needs a model"),
+        ("[sweep]\nmodels = ['gp']\n[base.integrator]\nprecision = 'float32'\n", "precision = float32: a GP model"),
         ("[base.controller]\neps = -1.0\n", "controller.eps"),
         # Axis values pass the check of the setting they override.
         ("[grid]\nkd = [-20.0]\n", "grid.kd: must be > 0"),
