@@ -44,7 +44,8 @@ def _reproduce(args):
 def _sweep(args):
     from ._sweep import SweepSpec, run_sweep
 
-    counts = run_sweep(SweepSpec.load(args.spec), args.out, trajectories=args.trajectories, shard=args.shard)
+    spec = SweepSpec.load(args.spec)
+    counts = run_sweep(spec, args.out, trajectories=args.trajectories, shard=args.shard, jobs=args.jobs)
     print(
         f"{args.out}: {counts['trajectories']} trajectories ({counts['already_done']} were done, "
         f"{counts['simulated']} simulated now)"
@@ -110,6 +111,9 @@ def main(argv=None) -> int:
         default=None,
         metavar="K/N",
         help="run shard K of N (0 <= K < N; e.g. a SLURM array task) into a shared store",
+    )
+    p.add_argument(
+        "--jobs", type=int, default=1, help="run the sweep as this many shards in processes pinned to a core each"
     )
     p.set_defaults(func=_sweep)
     p = sub.add_parser("report", help="summary tables and plots of a sweep store")

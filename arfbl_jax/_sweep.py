@@ -31,6 +31,8 @@ import dataclasses
 import hashlib
 import json
 import math
+import multiprocessing
+import os
 import re
 import sys
 import time
@@ -588,6 +590,7 @@ def run_sweep(
     trajectories: int | None = None,
     chunk_size: int | None = None,
     shard: tuple[int, int] | None = None,
+    jobs: int = 1,
     progress=True,
 ) -> dict:
     """Run (or resume) the sweep into ``store``; returns counts.  Chunks whose checksum
@@ -598,8 +601,14 @@ def run_sweep(
     array, with no coordinator) or process ``k`` of ``n`` under ``jax.distributed``
     takes the chunks with ``c % n == k``; all write to the same store (a shared file
     system), each its own files, and together they make the store one process makes,
-    bit for bit.
+    bit for bit.  ``jobs = n`` runs the ``n`` shards here, in processes pinned to a
+    core each (XLA spreads one batch over several cores poorly: two pinned processes
+    run about twice one process on a 2-core CPU, docs/usage.md).
     """
+    if jobs < 1:
+        raise ConfigError(f"--jobs: need at least 1, got {jobs}")
+    if jobs > 1 and (shard is not None or jax.process_count() > 1):
+        raise ConfigError("--jobs: runs the shards itself; leave --shard out, and not under jax.distributed")
     if shard is not None:
         k, n_shards = shard
         if not 0 <= k < n_shards:
@@ -615,6 +624,8 @@ def run_sweep(
         spec = dataclasses.replace(spec, sweep=sw)
     chunk = chunk_size or spec.sweep.chunk_size
     _open_store(store, spec)
+    if jobs > 1:
+        return _run_jobs(spec, store, chunk, jobs, progress)
     n = spec.sweep.trajectories
     for stale in (store / "chunks").glob(".*.tmp"):  # a write is renamed within seconds: older ones were killed
         with contextlib.suppress(FileNotFoundError):  # renamed meanwhile by another writer
@@ -643,6 +654,42 @@ def run_sweep(
                 bar.update(part.size)
             finished += idx.size
     return {"trajectories": n, "already_done": int(n_done), "simulated": int(finished)}
+
+
+def _shard_worker(spec, store, chunk, shard, cpu):
+    if cpu is not None:  # before the first computation starts XLA's thread pool
+        os.sched_setaffinity(0, {cpu})
+    run_sweep(spec, store, chunk_size=chunk, shard=shard, progress=False)
+
+
+def _run_jobs(spec, store, chunk, jobs, progress) -> dict:
+    """``run_sweep`` over ``jobs`` shards in child processes, with one progress bar."""
+    n = spec.sweep.trajectories
+    count = lambda: sum(max(min(b, n) - a, 0) for a, b, _ in _chunks(store))
+    n_done = count()
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [None]
+    context = multiprocessing.get_context("spawn")  # no fork of a process that runs XLA
+    procs = [
+        context.Process(target=_shard_worker, args=(spec, store, chunk, (k, jobs), cpus[k % len(cpus)]))
+        for k in range(jobs)
+    ]
+    bar = tqdm(total=n, initial=n_done, unit="traj", disable=not progress, file=sys.stderr, smoothing=0.1)
+    try:
+        with bar:
+            for p in procs:
+                p.start()
+            while any(p.is_alive() for p in procs):
+                time.sleep(1.0)
+                bar.update(count() - bar.n)
+    finally:  # interrupted: the shards stop too; their finished chunks stay
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+            p.join()
+    failed = [k for k, p in enumerate(procs) if p.exitcode != 0]
+    if failed:
+        raise SweepError(f"--jobs: shards {failed} of {jobs} failed (their messages above); run again to resume")
+    return {"trajectories": n, "already_done": int(n_done), "simulated": int(count() - n_done)}
 
 
 def open_sweep(store) -> xr.Dataset:

@@ -210,6 +210,20 @@ def test_shards_make_the_one_process_store(tmp_path, reference_run):
     assert bad.value.code == 2
 
 
+def test_jobs_make_the_one_process_store(tmp_path, reference_run, capsys):
+    """``--jobs 2``: the shards in two child processes, pinned to a core each, make the
+    store of one process, bit for bit; bad counts are refused."""
+    spec, store = _spec(tmp_path), tmp_path / "jobs"
+    assert main(["sweep", str(spec), "--out", str(store), "--jobs", "2"]) == 0
+    assert "12 trajectories (0 were done, 12 simulated now)" in capsys.readouterr().out
+    for k, v in _records(reference_run).items():
+        np.testing.assert_array_equal(aj.open_sweep(store)[k].values, v)
+    assert main(["sweep", str(spec), "--out", str(store), "--jobs", "0"]) == 2
+    assert main(["sweep", str(spec), "--out", str(store), "--jobs", "2", "--shard", "0/2"]) == 2
+    err = capsys.readouterr().err
+    assert "--jobs: need at least 1, got 0" in err and "--jobs: runs the shards itself" in err
+
+
 DISTRIBUTED = """
 import sys
 import jax
