@@ -1,22 +1,26 @@
-"""Throughput of the ARFBL experiment-1 closed loop (T = 10 s, dt = 1 ms, float64,
+"""Throughput of the ARFBL experiment-1 closed loop (T = 1 s, dt = 1 ms, float64,
 classical RK4, the paper's hard switching law evaluated pointwise), against baselines
 of the same equations run in the same process:
 
 - ``jax_scan``: a bare ``jax.lax.scan`` RK4 over a hand-fused structure-of-arrays
   vector field (no metrics, no outputs);
 - ``numpy_batched``: the same structure-of-arrays RK4 in NumPy over the batch;
-- ``scipy_loop``: SciPy ``solve_ivp`` (RK45, rtol 1e-6, atol 1e-9) per trajectory.
+- ``scipy_loop``: SciPy ``solve_ivp`` (RK45, rtol 1e-6, atol 1e-9) per trajectory, over
+  the first 0.01 s (the hard law's chattering takes it over 10^5 steps per second).
 
 ``arfbl_jax_sliding`` is the package's default treatment of the hard law (rho follows
 its sliding faces, one linearisation per evaluation), timed beside them, and
 ``arfbl_jax_zoh`` the real-robot mode: the controller sampled at 1 kHz, its torque held
-over 4 plant steps of 0.25 ms (``arfbl_jax.Loop``).
+over 4 plant steps of 0.25 ms (``arfbl_jax.Loop``), ``arfbl_jax_f32`` the same loop as
+``arfbl_jax`` with ``Integrator(precision="float32")``, ``arfbl_jax_1core`` the same
+program in a process pinned to one core (``taskset -c 0``), and ``arfbl_jax_2proc`` two
+such processes at once, one per core (what ``arfbl-jax sweep --jobs 2`` does).
 
 Figures are simulated seconds per wall-clock second; compile time is excluded and
 reported separately.  The last line printed is one JSON object.
 
-    python sweeps/benchmark.py            # B = 1, 256, 4096
-    python sweeps/benchmark.py --quick    # B = 1, 64 (a smoke run)
+    python sweeps/benchmark.py            # B = 256, 4096 (about 5 minutes on 2 cores)
+    python sweeps/benchmark.py --quick    # B = 64, none of the separate processes (a smoke run)
 """
 
 import argparse
@@ -31,7 +35,8 @@ from scipy.integrate import solve_ivp
 
 import arfbl_jax as aj
 
-T1, DT = 10.0, 1e-3
+T1, DT = 1.0, 1e-3
+T_SCIPY = 0.01
 K_RHO, EPS, KP, KD = 1000.0, 0.5, 100.0, 20.0
 
 
@@ -39,11 +44,14 @@ def _params(arm):
     return {k: float(getattr(arm, k)) for k in ("m1", "m2", "l1", "lc1", "lc2", "I1", "I2", "gravity")}
 
 
-def soa_field(xp, t, y, plant, model, omega, A, Q):
+def soa_field(xp, t, y, plant, model, omega, A, Q, ref_trig=None, arm_trig=None):
     """ARFBL closed loop (hard law) on a structure of arrays: every entry of ``y`` is a
-    batch vector; ``omega`` has shape (2, K, batch)."""
+    batch vector; ``omega`` has shape (2, K, batch).  ``ref_trig`` / ``arm_trig``
+    replace the reference's / the arm's ``x -> (sin x, cos x)`` (for timing only)."""
     q1, q2, v1, v2, rho = y
-    s, c = xp.sin(omega * t), xp.cos(omega * t)
+    sincos = lambda x: (xp.sin(x), xp.cos(x))
+    ref_trig, arm_trig = ref_trig or sincos, arm_trig or sincos
+    s, c = ref_trig(omega * t)
     qd, vd, ad = A * s.sum(1), A * (omega * c).sum(1), -A * (omega**2 * s).sum(1)
     e1, e2, ed1, ed2 = qd[0] - q1, qd[1] - q2, vd[0] - v1, vd[1] - v2
     xi = (e1, e2, ed1, ed2)
@@ -53,7 +61,7 @@ def soa_field(xp, t, y, plant, model, omega, A, Q):
     den = xp.maximum(zn, EPS)
     u1 = ad[0] + KP * e1 + KD * ed1 + rho * z1 / den
     u2 = ad[1] + KP * e2 + KD * ed2 + rho * z2 / den
-    c2, s2, c1, c12 = xp.cos(q2), xp.sin(q2), xp.cos(q1), xp.cos(q1 + q2)
+    (s2, c2), c1, c12 = arm_trig(q2), arm_trig(q1)[1], arm_trig(q1 + q2)[1]
 
     def terms(p):
         a = p["m2"] * p["l1"] * p["lc2"]
@@ -125,14 +133,14 @@ def sweep_worker(store, trajectories, t1, chunk):
     spec = aj.SweepSpec.from_dict(
         {
             "sweep": {"trajectories": trajectories, "chunk_size": chunk, "batch": chunk, "controllers": ["arfbl"]},
-            "base": {"run": {"t1": t1}},
+            "base": {"run": {"t1": t1}, "switching": {"sliding": "pointwise"}},
         }
     )
     plant, gains = aj.RRArm(), aj.Gains.default()
-    ctrl = aj.ARFBL(aj.nominal_model(plant), gains, k_rho=K_RHO, eps=EPS)
+    ctrl = aj.ARFBL(aj.nominal_model(plant), gains, k_rho=K_RHO, eps=EPS, sliding="pointwise")
     refs = jax.vmap(aj.SinusoidReference.random)(jax.random.split(jax.random.key(1), chunk))
     sim = jax.jit(jax.vmap(lambda r: aj.simulate(plant, ctrl, r, t1=t1).metrics))
-    _, _, t_raw = _timed(sim, refs, repeat=2)
+    _, _, t_raw = _timed(sim, refs)
     shutil.rmtree(store, ignore_errors=True)
     aj.run_sweep(spec, store, trajectories=chunk, progress=False)
     t0, cpu0 = time.perf_counter(), os.times()
@@ -141,10 +149,9 @@ def sweep_worker(store, trajectories, t1, chunk):
     rate = (trajectories - chunk) * t1 / wall
     shutil.rmtree(store, ignore_errors=True)
     out = {
-        "devices": jax.device_count(),
         "sim_s_per_s": rate,
         "simulate_sim_s_per_s": chunk * t1 / t_raw,
-        "cores_busy": (cpu1.user + cpu1.system - cpu0.user - cpu0.system) / wall,
+        "cores_busy": sum(b - a for a, b in zip(cpu0[:4], cpu1[:4])) / wall,  # children's too
         "peak_rss_mb": _peak_rss_mb(),
     }
     print(json.dumps(out))
@@ -157,13 +164,17 @@ def _peak_rss_mb():
         return next(int(line.split()[1]) for line in f if line.startswith("VmHWM")) / 1024
 
 
-def grad_worker(mode, B=16, repeat=7):
+def grad_worker(mode, B=16, repeat=5):
     """Time (and peak memory) of one gradient of the tuning batch cost w.r.t.
     (k_rho, eps), relative to one forward evaluation of the same batch."""
     from arfbl_jax._tune import BatchCost
 
     spec = aj.TuneSpec.from_dict(
-        {"tune": {"train_trajectories": B, "tv_weight": 1e-7}, "grid": {"k_rho": [1000.0], "eps": [0.5]}}
+        {
+            "tune": {"train_trajectories": B, "tv_weight": 1e-7},
+            "grid": {"k_rho": [1000.0], "eps": [0.5]},
+            "base": {"run": {"t1": T1}},
+        }
     )
     cost = BatchCost.make(spec, 0, B, "smooth")
 
@@ -189,31 +200,49 @@ def grad_worker(mode, B=16, repeat=7):
     print(json.dumps({"mode": mode, "ratio": t / t_val, "seconds": t, "value_seconds": t_val, "peak_rss_mb": rss}))
 
 
-def _worker(args, devices=1, timeout=900):
-    """A sweep worker's result, or None if it hung (no result in ``timeout`` s)."""
-    import os
+def sim_worker(B, repeat=2):
+    """Throughput of the ``arfbl_jax`` row's program at batch ``B`` (best of ``repeat``)."""
+    plant = aj.RRArm()
+    ctrl = aj.ARFBL(aj.nominal_model(plant), aj.Gains.default(), k_rho=K_RHO, eps=EPS, sliding="pointwise")
+    refs = jax.vmap(aj.SinusoidReference.random)(jax.random.split(jax.random.key(1), B))
+    sim = jax.jit(jax.vmap(lambda r: aj.simulate(plant, ctrl, r, t1=T1).metrics))
+    _, _, t = _timed(sim, refs, repeat=repeat)
+    print(json.dumps({"sim_s_per_s": B * T1 / t}))
+
+
+def _pinned(B, cores):
+    """The total throughput of ``sim_worker`` processes run at once, one pinned to each
+    of ``cores``; None without taskset."""
+    import shutil
+    import subprocess
+    import sys
+
+    if shutil.which("taskset") is None:
+        print("taskset not found: no pinned rows")
+        return None
+    cmd = lambda c: ["taskset", "-c", str(c), sys.executable, __file__, "--sim-worker", str(B)]
+    procs = [subprocess.Popen(cmd(c), stdout=subprocess.PIPE, text=True) for c in cores]
+    outs = [p.communicate()[0] for p in procs]
+    return sum(json.loads(o.strip().splitlines()[-1])["sim_s_per_s"] for o in outs)
+
+
+def _worker(args, timeout=300):
+    """A sweep worker's result, or None if it gave none in ``timeout`` s."""
     import subprocess
     import sys
     import tempfile
 
-    # multi_thread_eigen=false: with it on, 2 forced host devices deadlocked intermittently;
-    # with it off they still did in 2 of 4 runs (docs/usage.md).  One device runs
-    # with XLA's defaults (with these flags it hung once, in chunk 3).
-    env = dict(os.environ)
-    if devices > 1:
-        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices} --xla_cpu_multi_thread_eigen=false"
     with tempfile.TemporaryDirectory() as tmp:
         try:
             out = subprocess.run(
                 [sys.executable, __file__, "--sweep-worker", f"{tmp}/store", *map(str, args)],
-                env=env,
                 check=True,
                 capture_output=True,
                 text=True,
                 timeout=timeout,
             ).stdout
         except subprocess.TimeoutExpired:
-            print(f"sweep worker on {devices} device(s) hung: no result in {timeout} s, killed")
+            print(f"sweep worker: no result in {timeout} s, killed")
             return None
     return json.loads(out.strip().splitlines()[-1])
 
@@ -224,13 +253,17 @@ def main():
     parser.add_argument("--repeat", type=int, default=2, help="timed runs per method (best kept)")
     parser.add_argument("--sweep-worker", nargs=4, metavar=("STORE", "N", "T1", "CHUNK"), help=argparse.SUPPRESS)
     parser.add_argument("--grad-worker", help=argparse.SUPPRESS)
+    parser.add_argument("--sim-worker", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.sim_worker:
+        return sim_worker(args.sim_worker)
     if args.grad_worker:
         return grad_worker(args.grad_worker)
     if args.sweep_worker:
         store, n, t1, chunk = args.sweep_worker
         return sweep_worker(store, int(n), float(t1), int(chunk))
-    batches = [1, 64] if args.quick else [1, 256, 4096]
+    start = time.perf_counter()
+    batches = [64] if args.quick else [256, 4096]
     plant, model = aj.RRArm(), aj.nominal_model(aj.RRArm())
     gains = aj.Gains.default()
     ctrl = aj.ARFBL(model, gains, k_rho=K_RHO, eps=EPS, sliding="pointwise")
@@ -240,23 +273,36 @@ def main():
     n_steps = round(T1 / DT)
     print(f"device: {jax.devices()[0].device_kind}, {jax.device_count()} device(s); T = {T1} s, dt = {DT} s, float64")
     print(f"{'B':>6} {'method':>14} {'compile [s]':>12} {'run [s]':>9} {'sim-s/s':>10}")
-    results = {}
+    results, f32_gap = {}, {}
 
     sim = jax.jit(jax.vmap(lambda r: aj.simulate(plant, ctrl, r, t1=T1)))
     sim_sliding = jax.jit(jax.vmap(lambda r: aj.simulate(plant, sliding, r, t1=T1).metrics))
     zoh = dict(integrator=aj.Integrator(dt=DT / 4), loop=aj.Loop(control_dt=DT))
     sim_zoh = jax.jit(jax.vmap(lambda r: aj.simulate(plant, ctrl, r, t1=T1, **zoh).metrics))
+    f32 = aj.Integrator(precision="float32")
+    sim_f32 = jax.jit(jax.vmap(lambda r: aj.simulate(plant, ctrl, r, t1=T1, integrator=f32)))
 
-    def scan(omega, y0):
-        f = lambda t, y: soa_field(jnp, t, y, P, Ph, omega, 0.25, Q)
+    def make_scan(**trig):
+        def scan(omega, y0):
+            f = lambda t, y: soa_field(jnp, t, y, P, Ph, omega, 0.25, Q, **trig)
 
-        def step(carry, _):
-            k, y = carry
-            return (k + 1, rk4_step(f, k * DT, y, DT)), None
+            def step(carry, _):
+                k, y = carry
+                return (k + 1, rk4_step(f, k * DT, y, DT)), None
 
-        return jax.lax.scan(step, (0, y0), length=n_steps)[0][1]
+            return jax.lax.scan(step, (0, y0), length=n_steps)[0][1]
 
-    scan = jax.jit(scan)
+        return jax.jit(scan)
+
+    # Where the bare scan's time goes: the same program with the sines and cosines
+    # replaced by a bounded sawtooth (three cheap operations; wrong values, same data flow).
+    def sawtooth(x):
+        f = x - jnp.round(x)
+        return f, 1 - 2 * jnp.abs(f)
+
+    scan = make_scan()
+    scan_no_ref_trig = make_scan(ref_trig=sawtooth)
+    scan_no_trig = make_scan(ref_trig=sawtooth, arm_trig=sawtooth)
     for B in batches:
         refs = jax.vmap(aj.SinusoidReference.random)(jax.random.split(jax.random.key(1), B))
         omega = np.moveaxis(np.asarray(refs.omega), 0, -1)
@@ -268,15 +314,20 @@ def main():
         y_scan, c_scan, t_scan = _timed(scan, *scan_args)
         _, c_sl, t_sl = _timed(sim_sliding, refs)
         _, c_zoh, t_zoh = _timed(sim_zoh, refs)
-        calls = [(sim, (refs,)), (scan, scan_args), (sim_sliding, (refs,)), (sim_zoh, (refs,))]
+        sol32, c_32, t_32 = _timed(sim_f32, refs)
+        calls = [(sim, (refs,)), (scan, scan_args), (sim_sliding, (refs,)), (sim_zoh, (refs,)), (sim_f32, (refs,))]
         more = _best_interleaved(calls, args.repeat - 1)
-        t_sim, t_scan, t_sl, t_zoh = min(t_sim, more[0]), min(t_scan, more[1]), min(t_sl, more[2]), min(t_zoh, more[3])
+        firsts = (t_sim, t_scan, t_sl, t_zoh, t_32)
+        t_sim, t_scan, t_sl, t_zoh, t_32 = (min(a, b) for a, b in zip(firsts, more))
         row["arfbl_jax"] = (c_sim, t_sim)
         row["jax_scan"] = (c_scan, t_scan)
         row["arfbl_jax_sliding"] = (c_sl, t_sl)
         row["arfbl_jax_zoh"] = (c_zoh, t_zoh)
+        row["arfbl_jax_f32"] = (c_32, t_32)
         gap = float(np.max(np.abs(np.asarray(sol.obs.q[:, -1, 0]) - np.asarray(y_scan[0]))))
         assert gap < 1e-9, f"package and bare scan disagree by {gap}"
+        f32_gap[B] = float(np.max(np.abs(np.asarray(sol.obs.q) - np.asarray(sol32.obs.q))))
+        print(f"{B:>6} float32 against float64: max |q| difference {f32_gap[B]:.1e} rad")
         if B <= 256 or not args.quick:
             y = y0
             t0 = time.perf_counter()
@@ -285,29 +336,41 @@ def main():
             for k in range(steps):
                 y = rk4_step(f, k * DT, y, DT)
             row["numpy_batched"] = (0.0, (time.perf_counter() - t0) * n_steps / steps)
+        if B == batches[-1]:
+            ablations = [(scan, scan_args), (scan_no_ref_trig, scan_args), (scan_no_trig, scan_args)]
+            _wall(scan_no_ref_trig, *scan_args), _wall(scan_no_trig, *scan_args)  # compile
+            t_full, t_ref, t_none = _best_interleaved(ablations, 1)
+            print(
+                f"{B:>6} bare scan without the reference's sin/cos: {t_ref / t_full:.0%} of its time; "
+                f"without any sin/cos: {t_none / t_full:.0%}"
+            )
+            trig_share = {"reference": 1 - t_ref / t_full, "all": 1 - t_none / t_full}
         for name, (c, t) in row.items():
             results[(B, name)] = B * T1 / t
             print(f"{B:>6} {name:>14} {c:>12.2f} {t:>9.2f} {B * T1 / t:>10.1f}")
 
-    # SciPy: per trajectory, 5 trajectories, adaptive RK45 on the same field.
-    n_scipy = 1 if args.quick else 5
+    # SciPy: one trajectory, adaptive RK45 on the same field, over the first T_SCIPY s.
+    n_scipy = 1
     refs = jax.vmap(aj.SinusoidReference.random)(jax.random.split(jax.random.key(1), n_scipy))
     omega_all = np.moveaxis(np.asarray(refs.omega), 0, -1)
     t0 = time.perf_counter()
     for i in range(n_scipy):
         om = omega_all[..., i : i + 1]
         rhs = lambda t, y, om=om: np.concatenate(soa_field(np, t, tuple(y[:, None]), P, Ph, om, 0.25, Q))
-        sol = solve_ivp(rhs, (0, T1), np.concatenate(_initial(om)), method="RK45", rtol=1e-6, atol=1e-9)
+        sol = solve_ivp(rhs, (0, T_SCIPY), np.concatenate(_initial(om)), method="RK45", rtol=1e-6, atol=1e-9)
     t_scipy = (time.perf_counter() - t0) / n_scipy
-    results[(1, "scipy_loop")] = T1 / t_scipy
-    print(f"{1:>6} {'scipy_loop':>14} {0.0:>12.2f} {t_scipy:>9.2f} {T1 / t_scipy:>10.1f}   ({sol.t.size} RK45 steps)")
+    results[(1, "scipy_loop")] = T_SCIPY / t_scipy
+    print(
+        f"{1:>6} {'scipy_loop':>14} {0.0:>12.2f} {t_scipy:>9.2f} {T_SCIPY / t_scipy:>10.1f}   "
+        f"(T = {T_SCIPY} s, {sol.t.size} RK45 steps)"
+    )
 
     # The GP model (experiment 2) in the same closed loop, and the cost of one
     # right-hand-side evaluation against the analytic model's.
     data = aj.identification_data(jax.random.key(0), plant)
     gp = aj.GPModel.from_fit(data, jax.jit(lambda d, k: aj.fit_gp(d, key=k))(data, jax.random.key(0)))
-    ctrl_gp = aj.ARFBL(gp, gains, k_rho=500.0, eps=EPS)
-    B_gp = 64 if args.quick else 1024
+    ctrl_gp = aj.ARFBL(gp, gains, k_rho=500.0, eps=EPS, sliding="pointwise")
+    B_gp = 64 if args.quick else 256
     refs = jax.vmap(aj.SinusoidReference.random)(jax.random.split(jax.random.key(1), B_gp))
     sim_gp = jax.jit(jax.vmap(lambda r: aj.simulate(plant, ctrl_gp, r, t1=T1)))
     _, c_gp, t_gp = _timed(sim_gp, refs)
@@ -320,50 +383,21 @@ def main():
         f = jax.jit(jax.vmap(lambda y, c=c: aj.closed_loop(0.3, y, plant, c, ref0, gains.Q())[0]))
         _, _, t = _timed(f, states, repeat=20)
         rhs_ns[name] = t / 4096 * 1e9
+    # The GP loop's floor: its exponentials alone (two kernel factors, q and qdot, per
+    # joint and training point), as one elementwise exp over the same number of values.
+    n_exp = 2 * gp.X.shape[0] * gp.n_joints
+    x = -jnp.abs(jax.random.normal(jax.random.key(0), (4096, n_exp)))
+    _, _, t = _timed(jax.jit(jnp.exp), x, repeat=20)
+    rhs_ns["gp_exp_floor"] = t / 4096 * 1e9
     print(
         f"right-hand side, per state (batch 4096): analytic {rhs_ns['analytic']:.0f} ns, "
-        f"GP {rhs_ns['gp']:.0f} ns ({rhs_ns['gp'] / rhs_ns['analytic']:.1f}x)"
+        f"GP {rhs_ns['gp']:.0f} ns ({rhs_ns['gp'] / rhs_ns['analytic']:.1f}x); the GP's {n_exp} exponentials "
+        f"({gp.X.shape[0]} points) alone {rhs_ns['gp_exp_floor']:.0f} ns: the GP's right-hand side is "
+        f"{rhs_ns['gp'] / rhs_ns['gp_exp_floor']:.1f}x that floor"
     )
-
-    # The sweep engine (chunks of B, streamed to a store) against raw simulate of one
-    # batch of B with the same controller and T, timed in the same subprocess, on one
-    # and two (forced host) CPU devices.  T = 2 s keeps this part short.
     B = batches[-1]
-    w1 = _worker((3 * B, 2.0, B), devices=1)
-    w2 = _worker((3 * B, 2.0, B), devices=2)
-    for w in (w1, w2):
-        if w:
-            print(
-                f"sweep engine, chunks of {B}, T = 2 s, {w['devices']} device(s): {w['sim_s_per_s']:.1f} sim-s/s; "
-                f"raw simulate in the same process {w['simulate_sim_s_per_s']:.1f} "
-                f"(ratio {w['sim_s_per_s'] / w['simulate_sim_s_per_s']:.2f}); {w['cores_busy']:.2f} cores busy"
-            )
-    if w1 and w2:
-        print(f"2 devices / 1 device: {w2['sim_s_per_s'] / w1['sim_s_per_s']:.2f}x")
-    # Peak memory of a 100,000-trajectory metrics-only sweep (T = 1 s to keep the
-    # benchmark short: metrics-only memory does not grow with T).
-    n_big = 2_000 if args.quick else 100_000
-    big = _worker((n_big, 1.0, 4096), devices=1)
-    rss_mb = big and big["peak_rss_mb"]
-    if big:
-        print(f"{n_big}-trajectory metrics-only sweep: peak RSS {rss_mb:.0f} MB")
-
-    # Gradient of the tuning cost (B = 16, T = 10 s): forward vs reverse mode, each in
-    # its own process for its peak memory.
-    grads = {}
-    for mode in ("value", "forward", "reverse"):
-        import subprocess
-        import sys
-
-        out = subprocess.run(
-            [sys.executable, __file__, "--grad-worker", mode], check=True, capture_output=True, text=True
-        ).stdout
-        grads[mode] = json.loads(out.strip().splitlines()[-1])
-    for mode, g in grads.items():
-        print(
-            f"tuning gradient, {mode:8s}: {g['seconds']:.2f} s ({g['ratio']:.2f}x one forward batch), "
-            f"peak RSS {g['peak_rss_mb']:.0f} MB"
-        )
+    # Separate processes (compiling their own programs) take most of a minute each.
+    more = {} if args.quick else _processes(B, results[(B, "arfbl_jax")])
 
     summary = {
         "B": B,
@@ -374,6 +408,11 @@ def main():
     }
     summary["arfbl_jax_zoh"] = results[(B, "arfbl_jax_zoh")]
     summary["zoh_vs_continuous"] = summary["arfbl_jax_zoh"] / summary["arfbl_jax"]
+    summary["arfbl_jax_f32"] = results[(B, "arfbl_jax_f32")]
+    summary["f32_vs_f64"] = summary["arfbl_jax_f32"] / summary["arfbl_jax"]
+    summary["f32_max_dq"] = f32_gap[B]
+    summary["trig_share_reference"] = trig_share["reference"]
+    summary["trig_share_all"] = trig_share["all"]
     summary["slowdown_vs_scan"] = summary["jax_scan"] / summary["arfbl_jax"]
     summary["speedup_vs_numpy"] = summary["arfbl_jax"] / summary["numpy_batched"]
     summary["speedup_vs_scipy"] = summary["arfbl_jax"] / summary["scipy_loop"]
@@ -383,21 +422,61 @@ def main():
     summary["arfbl_jax_gp"] = results[(B_gp, "arfbl_jax_gp")]
     summary["rhs_ns_analytic"] = rhs_ns["analytic"]
     summary["rhs_ns_gp"] = rhs_ns["gp"]
-    # None where the worker hung.
-    summary["sweep_engine"] = w1 and w1["sim_s_per_s"]
-    summary["sweep_engine_vs_simulate"] = w1 and w1["sim_s_per_s"] / w1["simulate_sim_s_per_s"]
-    summary["sweep_engine_2dev"] = w2 and w2["sim_s_per_s"]
-    summary["sweep_2dev_speedup"] = w1 and w2 and w2["sim_s_per_s"] / w1["sim_s_per_s"]
-    summary["sweep_cores_busy_1dev"] = w1 and w1["cores_busy"]
-    summary["sweep_cores_busy_2dev"] = w2 and w2["cores_busy"]
-    summary["sweep_peak_rss_mb"] = rss_mb
-    summary["sweep_rss_trajectories"] = n_big
-    summary["grad_forward_ratio"] = grads["forward"]["ratio"]
-    summary["grad_reverse_ratio"] = grads["reverse"]["ratio"]
-    summary["grad_value_rss_mb"] = grads["value"]["peak_rss_mb"]
-    summary["grad_forward_rss_mb"] = grads["forward"]["peak_rss_mb"]
-    summary["grad_reverse_rss_mb"] = grads["reverse"]["peak_rss_mb"]
-    print(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in summary.items()}))
+    summary["rhs_ns_gp_exp_floor"] = rhs_ns["gp_exp_floor"]
+    summary.update(more)  # keys missing: --quick, or a worker gave no result
+    summary["benchmark_seconds"] = time.perf_counter() - start
+    print(json.dumps({k: (float(f"{v:.4g}") if isinstance(v, float) else v) for k, v in summary.items()}))
+
+
+def _processes(B, rate_2core):
+    """The measurements that need processes of their own: one core, the sweep engine
+    and two pinned processes, the sweep engine, a 100,000-trajectory sweep's memory,
+    the gradients."""
+    import subprocess
+    import sys
+
+    out = {}
+    one, two = _pinned(B, [0]), _pinned(B, [0, 1])
+    if one and two:
+        print(f"{B:>6} {'arfbl_jax_1core':>14} {'':>12} {'':>9} {one:>10.1f}")
+        print(f"{B:>6} {'arfbl_jax_2proc':>14} {'':>12} {'':>9} {two:>10.1f}")
+        print(f"two cores / one core: one process {rate_2core / one:.2f}x, two pinned processes {two / one:.2f}x")
+        out.update(
+            arfbl_jax_1core=one, two_cores_vs_one=rate_2core / one, arfbl_jax_2proc=two, two_procs_vs_one=two / one
+        )
+
+    # The sweep engine (chunks of B, streamed to a store) against raw simulate of one
+    # batch of B with the same controller and T, timed in the same subprocess.
+    w1 = _worker((3 * B, T1, B))
+    if w1:
+        print(
+            f"sweep engine, chunks of {B}, T = {T1} s: {w1['sim_s_per_s']:.1f} sim-s/s; raw simulate in the same "
+            f"process {w1['simulate_sim_s_per_s']:.1f} (ratio {w1['sim_s_per_s'] / w1['simulate_sim_s_per_s']:.2f}); "
+            f"{w1['cores_busy']:.2f} cores busy"
+        )
+        out.update(
+            sweep_engine=w1["sim_s_per_s"], sweep_engine_vs_simulate=w1["sim_s_per_s"] / w1["simulate_sim_s_per_s"]
+        )
+    # Peak memory of a 100,000-trajectory metrics-only sweep (T = 0.2 s to keep the
+    # benchmark short: metrics-only memory does not grow with T).
+    big = _worker((100_000, 0.2, 4096))
+    if big:
+        print(f"100000-trajectory metrics-only sweep: peak RSS {big['peak_rss_mb']:.0f} MB")
+        out["sweep_peak_rss_mb_100k"] = big["peak_rss_mb"]
+
+    # Gradient of the tuning cost (B = 16, T = 2 s): forward vs reverse mode, each in
+    # its own process for its peak memory.
+    for mode in ("value", "forward", "reverse"):
+        cmd = [sys.executable, __file__, "--grad-worker", mode]
+        g = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.strip().splitlines()[-1])
+        print(
+            f"tuning gradient, {mode:8s}: {g['seconds']:.2f} s ({g['ratio']:.2f}x one forward batch), "
+            f"peak RSS {g['peak_rss_mb']:.0f} MB"
+        )
+        if mode != "value":
+            out[f"grad_{mode}_ratio"] = g["ratio"]
+        out[f"grad_{mode}_rss_mb"] = g["peak_rss_mb"]
+    return out
 
 
 if __name__ == "__main__":
