@@ -602,8 +602,7 @@ def run_sweep(
     takes the chunks with ``c % n == k``; all write to the same store (a shared file
     system), each its own files, and together they make the store one process makes,
     bit for bit.  ``jobs = n`` runs the ``n`` shards here, in processes pinned to a
-    core each (XLA spreads one batch over several cores poorly: two pinned processes
-    run about twice one process on a 2-core CPU, docs/usage.md).
+    core each (on 2 cores, 1.14x one process: docs/usage.md).
     """
     if jobs < 1:
         raise ConfigError(f"--jobs: need at least 1, got {jobs}")
@@ -624,8 +623,6 @@ def run_sweep(
         spec = dataclasses.replace(spec, sweep=sw)
     chunk = chunk_size or spec.sweep.chunk_size
     _open_store(store, spec)
-    if jobs > 1:
-        return _run_jobs(spec, store, chunk, jobs, progress)
     n = spec.sweep.trajectories
     for stale in (store / "chunks").glob(".*.tmp"):  # a write is renamed within seconds: older ones were killed
         with contextlib.suppress(FileNotFoundError):  # renamed meanwhile by another writer
@@ -636,6 +633,8 @@ def run_sweep(
     for p in damaged:
         print(f"{p}: damaged (checksum does not match); simulating it again", file=sys.stderr)
         p.unlink()
+    if jobs > 1:  # the shards find the store clean
+        return _run_jobs(spec, store, chunk, jobs, progress)
     done = [(a, b) for a, b, p in chunks if p not in damaged]
     n_done = sum(max(min(b, n) - a, 0) for a, b in done)
     k, n_proc = shard or (jax.process_index(), jax.process_count())
