@@ -151,7 +151,7 @@ def sweep_worker(store, trajectories, t1, chunk):
     out = {
         "sim_s_per_s": rate,
         "simulate_sim_s_per_s": chunk * t1 / t_raw,
-        "cores_busy": sum(b - a for a, b in zip(cpu0[:4], cpu1[:4])) / wall,  # children's too
+        "cores_busy": (cpu1.user + cpu1.system - cpu0.user - cpu0.system) / wall,
         "peak_rss_mb": _peak_rss_mb(),
     }
     print(json.dumps(out))
