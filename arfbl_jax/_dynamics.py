@@ -14,13 +14,14 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, PRNGKeyArray
 
-from ._misc import joint_friction, materialised, matvec
+from ._misc import joint_friction, materialised, matvec, sincos
 
 
 @jax.custom_jvp
 def _trig(q: Float[Array, " 2"]) -> Float[Array, " 4"]:
     """``(cos q1, cos q2, sin q2, cos(q1 + q2))``: the trigonometry of the RR arm."""
-    return jnp.stack([jnp.cos(q[0]), jnp.cos(q[1]), jnp.sin(q[1]), jnp.cos(q[0] + q[1])])
+    sin, cos = sincos(jnp.stack([q[1], q[0], q[0] + q[1]]))
+    return jnp.stack([cos[1], cos[0], sin[0], cos[2]])
 
 
 @_trig.defjvp
@@ -29,7 +30,7 @@ def _trig_jvp(primals, tangents):
     # gradient of the tuning batch is 1.3x faster (docs/tuning.md), equal to rounding.
     (q,), (dq,) = primals, tangents
     angles = jnp.stack([q[0], q[1], q[0] + q[1]])
-    cos, sin = materialised(jnp.cos(angles), jnp.sin(angles))
+    cos, sin = materialised(*sincos(angles)[::-1])
     return (
         jnp.stack([cos[0], cos[1], sin[1], cos[2]]),
         jnp.stack([-sin[0] * dq[0], -sin[1] * dq[1], cos[1] * dq[1], -sin[2] * (dq[0] + dq[1])]),

@@ -35,6 +35,57 @@ def solve(A: Float[Array, "n n"], b: Float[Array, " n"]) -> Float[Array, " n"]:
     return jnp.linalg.solve(A, b)
 
 
+# pi/2 in parts of few bits, whose products with the quadrant number n are exact
+# (|n| < 2^20 in float64, |n| < 2^11 in float32: angles up to 1.6e6 and 3,200 rad),
+# so that the reduced angle x - n pi/2 keeps its relative accuracy next to zeros.
+_PIO2_PARTS = {
+    np.dtype("float64"): (1.57079632673412561417e00, 6.07710050630396597660e-11, 2.02226624871116645580e-21),
+    np.dtype("float32"): (1.5703125, 4.837512969970703e-4, 7.549533620476723e-08, 2.5633440682570896e-12),
+}
+# fdlibm's minimax polynomials of sin and cos on [-pi/4, pi/4] (error below 2^-58).
+_SIN = (-1.66666666666666324348e-01, 8.33333333332248946124e-03, -1.98412698298579493134e-04,
+        2.75573137070700676789e-06, -2.50507602534068634195e-08, 1.58969099521155010221e-10)  # fmt: skip
+_COS = (4.16666666666666019037e-02, -1.38888888888741095749e-03, 2.48015872894767294178e-05,
+        -2.75573143513906633035e-07, 2.08757232129817482790e-09, -1.13596475577881948265e-11)  # fmt: skip
+
+
+def _horner(z, coefficients):
+    total = coefficients[-1]
+    for c in coefficients[-2::-1]:
+        total = c + z * total
+    return total
+
+
+@jax.custom_jvp
+def sincos(x: Float[Array, "*shape"]) -> tuple[Array, Array]:
+    """``(sin x, cos x)`` within one ulp, from elementwise arithmetic alone.
+
+    XLA's CPU ``sin`` and ``cos`` do not vectorise: each costs 10-15 ns per element,
+    as much as the rest of an RR arm's closed-loop evaluation; this costs 2 ns for
+    both (float64).  A quadrant reduction by :data:`_PIO2_PARTS` (exact for angles up
+    to 1.6e6 rad in float64, 3,200 rad in float32), the polynomials of fdlibm's
+    kernels, and the quadrant's signs.
+    """
+    n = jnp.round(x * (2 / np.pi))
+    r = x
+    for part in _PIO2_PARTS[np.dtype(x.dtype)]:
+        r = r - n * part
+    z = r * r
+    s = r + z * r * _horner(z, _SIN)
+    c = 1 - 0.5 * z + z * z * _horner(z, _COS)
+    quadrant = n - 4 * jnp.floor(n / 4)
+    odd = (quadrant == 1) | (quadrant == 3)
+    sin, cos = jnp.where(odd, c, s), jnp.where(odd, s, c)
+    return jnp.where(quadrant >= 2, -sin, sin), jnp.where((quadrant == 1) | (quadrant == 2), -cos, cos)
+
+
+@sincos.defjvp
+def _sincos_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    s, c = sincos(x)
+    return (s, c), (c * dx, -s * dx)
+
+
 def joint_friction(viscous, coulomb, coulomb_velocity, qdot) -> Float[Array, " joint"]:
     """Viscous and smoothed Coulomb friction torques,
     ``viscous * qdot + coulomb * tanh(qdot / coulomb_velocity)``."""

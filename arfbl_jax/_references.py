@@ -7,6 +7,32 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, PRNGKeyArray
 
+from ._misc import sincos
+
+Phasor = tuple[Array, Array]  # (sin(omega t), cos(omega t)), each of shape (joint, K)
+
+
+@jax.custom_jvp
+def _given_phasor(t, omega, s, c):
+    """``(s, c)``, known to be ``(sin(omega t), cos(omega t))``: differentiated in ``t``
+    as those functions.  Their dependence on ``omega`` is in how ``s`` and ``c`` were
+    computed, so it reaches them through their own tangents."""
+    return s, c
+
+
+@_given_phasor.defjvp
+def _given_phasor_jvp(primals, tangents):
+    t, omega, s, c = primals
+    dt, _, ds, dc = tangents
+    s, c = _given_phasor(t, omega, s, c)  # so that higher derivatives in t are exact too
+    return (s, c), (ds + omega * c * dt, dc - omega * s * dt)
+
+
+def rotate(p: Phasor, r: Phasor) -> Phasor:
+    """The phasor of ``omega (t + h)`` from those of ``omega t`` and ``omega h``."""
+    (s, c), (rs, rc) = p, r
+    return s * rc + c * rs, c * rc - s * rs
+
 
 class SinusoidReference(eqx.Module):
     """``q^d_i(t) = home_i + A_i sum_k sin(omega_ik t)`` with exact first and second
@@ -49,10 +75,15 @@ class SinusoidReference(eqx.Module):
         omega = jax.random.uniform(key, (n_joints, n_terms), minval=omega_min, maxval=omega_max)
         return cls(omega, amplitude, home)
 
-    def __call__(self, t: Float[Array, ""]) -> tuple[Array, Array, Array]:
-        """``(q^d, qdot^d, qddot^d)`` at time ``t``."""
-        phase = self.omega * t
-        s, c = jnp.sin(phase), jnp.cos(phase)
+    def phasor(self, t: Float[Array, ""]) -> Phasor:
+        """``(sin(omega t), cos(omega t))``."""
+        return sincos(self.omega * t)
+
+    def __call__(self, t: Float[Array, ""], phasor: Phasor | None = None) -> tuple[Array, Array, Array]:
+        """``(q^d, qdot^d, qddot^d)`` at time ``t``; ``phasor``, if given, is
+        ``self.phasor(t)`` as the caller already has it (the fixed-step loop advances
+        it by rotations, :func:`rotate`, instead of evaluating sines)."""
+        s, c = self.phasor(t) if phasor is None else _given_phasor(t, self.omega, *phasor)
         a = self.amplitude
         q = a * jnp.sum(s, -1)
         return (

@@ -23,7 +23,7 @@ import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from ._dynamics import AbstractRigidBody
-from ._misc import joint_friction
+from ._misc import joint_friction, sincos
 
 # -- vectors of three scalars, with static coefficients --------------------------------
 # A "scalar" here is a JAX scalar or the Python float 0.0; a product with a static 0.0
@@ -315,7 +315,8 @@ class SerialArm(AbstractRigidBody):
         ]
 
     def _trig(self, q, joints):
-        return [None if j.prismatic else (jnp.cos(q[i]), jnp.sin(q[i])) for i, j in enumerate(joints)]
+        sin, cos = sincos(q)
+        return [None if j.prismatic else (cos[i], sin[i]) for i, j in enumerate(joints)]
 
     @property
     def com(self) -> Float[Array, "joint 3"]:

@@ -17,7 +17,7 @@ from ._dynamics import AbstractModel
 from ._loop import Loop
 from ._misc import check_range, dot, materialised, matvec, safe_norm
 from ._payload import TimedPayload
-from ._references import SinusoidReference
+from ._references import Phasor, SinusoidReference, rotate
 
 # The GP's torque is a sum of representer weights whose magnitudes add up to 1e6-1e7
 # times the torque itself (experiment 2's fit): float32's 6e-8 leaves errors of newton
@@ -105,11 +105,11 @@ def _blocks(Q):
     return Q[:n, :n], Q[:n, n:], Q[n:, :n], Q[n:, n:]
 
 
-def _control(t, q, qdot, rho_state, controller, reference, Q, loop):
+def _control(t, q, qdot, rho_state, controller, reference, Q, loop, phasor=None):
     """The controller at ``(t, q, qdot, rho_state)``: the reference, the tracking
     errors, ``z``, ``||z||``, rho, the applied (saturated) torque, and the adaptive
     state's rate where the torque gives it (:class:`arfbl_jax.SlotineLi`; else None)."""
-    q_des, qdot_des, qdd_des = reference(t)
+    q_des, qdot_des, qdd_des = reference(t, phasor)
     e, edot, qdd_des = _tracking_errors(q_des, qdot_des, qdd_des, q, qdot)
     _, _, Q21, Q22 = _blocks(Q)
     # xi = [e; edot] is kept in its two halves: no concatenation in the hot path.
@@ -132,11 +132,11 @@ def _at(plant, t) -> AbstractModel:
     return plant.at(t) if isinstance(plant, TimedPayload) else plant
 
 
-def _evaluate(t, q, qdot, rho_state, plant, controller, reference, Q, loop):
+def _evaluate(t, q, qdot, rho_state, plant, controller, reference, Q, loop, phasor=None):
     """The plant's acceleration, what is observed at ``(t, q, qdot, rho_state)``,
     ``d||z||/dt`` and the adaptive state's rate if the torque gave it."""
     (q_des, _, qdd_des), e, edot, z, z_norm, rho, tau, rate = _control(
-        t, q, qdot, rho_state, controller, reference, Q, loop
+        t, q, qdot, rho_state, controller, reference, Q, loop, phasor
     )
     Q11, Q12, Q21, Q22 = _blocks(Q)
     qdd = _at(plant, t).forward_dynamics(q, qdot, tau)
@@ -154,8 +154,10 @@ def closed_loop(
     reference: SinusoidReference,
     Q: Float[Array, "2*joint 2*joint"],
     loop: Loop = Loop(),
+    phasor: Phasor | None = None,
 ) -> tuple[State, Observation]:
-    """Vector field of the closed loop, and what is observed at ``(t, y)``.
+    """Vector field of the closed loop, and what is observed at ``(t, y)``;
+    ``phasor`` is ``reference.phasor(t)`` if the caller has it.
 
     ``V_dot = 2 xi^T Q xidot`` uses the plant's actual acceleration (docs/conventions.md).
     A controller that :attr:`~arfbl_jax.ARFBL.uses_surfaces` also gets their
@@ -164,7 +166,7 @@ def closed_loop(
     """
     q, qdot, rho_state = y
     t = jnp.asarray(t, dtype=float)
-    args = (plant, controller, reference, Q, loop)
+    args = (plant, controller, reference, Q, loop, phasor)
     if not controller.uses_surfaces:
         qdd, obs, _, rate = _evaluate(t, q, qdot, rho_state, *args)
         if rate is None:
@@ -421,11 +423,13 @@ def _simulate(plant, controller, reference, e0, rho0, divergence_threshold, loop
     return Solution(ts, obs, metrics, status)
 
 
-def _erk_step(tableau, field, t, y, f0, dt, compact=False):
+def _erk_step(tableau, field, t, y, f0, dt, compact=False, extras=None):
     """One step of the explicit Runge--Kutta method of a diffrax ``ButcherTableau``
     given the first stage ``f0 = field(t, y)``: stages unrolled, or with ``compact`` a
     loop over the stages where each uses only the one before (classical RK4, Heun),
-    so that ``field`` is traced once."""
+    so that ``field`` is traced once.  ``extras``, if given, holds one more argument
+    of ``field`` for each later stage (stacked on a leading axis)."""
+    extra = lambda i: () if extras is None else (jax.tree.map(lambda x: x[i], extras),)
 
     def combine(weights, ks):
         return jax.tree.map(lambda y0, *k: y0 + dt * sum(w * kk for w, kk in zip(weights, k) if w != 0), y, *ks)
@@ -437,15 +441,15 @@ def _erk_step(tableau, field, t, y, f0, dt, compact=False):
 
         def stage(i, carry):
             k, total = carry
-            k = field(t + c[i] * dt, jax.tree.map(lambda y0, kk: y0 + a[i] * dt * kk, y, k))
+            k = field(t + c[i] * dt, jax.tree.map(lambda y0, kk: y0 + a[i] * dt * kk, y, k), *extra(i))
             return k, jax.tree.map(lambda s, kk: s + b[i] * kk, total, k)
 
         total = jax.tree.map(lambda k: tableau.b_sol[0] * k, f0)
         _, total = jax.lax.fori_loop(0, len(a), stage, (f0, total))
         return jax.tree.map(lambda y0, s: y0 + dt * s, y, total)
     ks = [f0]
-    for c, a_row in zip(tableau.c, tableau.a_lower):
-        ks.append(field(t + c * dt, combine(a_row, ks)))
+    for i, (c, a_row) in enumerate(zip(tableau.c, tableau.a_lower)):
+        ks.append(field(t + c * dt, combine(a_row, ks), *extra(i)))
     return combine(tableau.b_sol, ks)
 
 
@@ -458,49 +462,63 @@ COMPACT_JOINTS = 2
 def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
     tableau = (integ.solver or RK4()).tableau
     substeps = _ratio("sample_dt", integ.sample_dt, "dt", integ.dt)
-    field = lambda t, y: closed_loop(t, y, *args)[0]
+    reference = args[2]
+    field = lambda t, y, p: closed_loop(t, y, *args, phasor=p)[0]
     # Compact: the closed loop traced about 3 times instead of 10 (stages in a loop, one
     # sample per block body); a 7-joint loop compiles ~3x faster. Small loops keep the
     # unrolled program, which runs faster.
     compact = y0[0].shape[-1] > COMPACT_JOINTS
+    # The reference's sines and cosines were most of an evaluation's cost: its phasor
+    # is computed once per save block and advanced by rotations (a complex product per
+    # stage) from there, which stays within 1e-15 of the sines over a block.
+    offsets = jnp.asarray(np.append(tableau.c, 1.0) * integ.dt, reference.omega.dtype)
+    rotations = reference.phasor(offsets[:, None, None])
+    stage_rotations, step_rotation = jax.tree.map(lambda x: x[:-1], rotations), jax.tree.map(lambda x: x[-1], rotations)
+
+    def step(t, y, p, f0):
+        y = _erk_step(tableau, field, t, y, f0, integ.dt, compact, rotate(p, stage_rotations))
+        return y, rotate(p, step_rotation)
 
     def sample(carry):
         # The observation at (t, y) is the first stage of the step from (t, y): one
         # evaluation serves both (a diffrax solver.step would evaluate it again, and
         # its stage loop materialises a stage buffer that costs 1.4x at B = 4096).
-        k, y, acc = carry
+        k, y, p, acc = carry
         t = k.astype(float) * integ.sample_dt
-        f0, obs = closed_loop(t, y, *args)
-        y = _erk_step(tableau, field, t, y, f0, integ.dt, compact)
+        f0, obs = closed_loop(t, y, *args, phasor=p)
+        yp = step(t, y, p, f0)
 
-        def substep(j, y):
+        def substep(j, yp):
             tj = t + j * integ.dt
-            return _erk_step(tableau, field, tj, y, field(tj, y), integ.dt, compact)
+            return step(tj, *yp, field(tj, *yp))
 
         if substeps <= UNROLLED_SUBSTEPS and not compact:
             for j in range(1, substeps):
-                y = substep(j, y)
+                yp = substep(j, yp)
         elif substeps > 1:  # a loop: compile time and memory do not grow with sample_dt / dt
-            y = jax.lax.fori_loop(1, substeps, lambda j, y: substep(j.astype(float), y), y)
-        return (k + 1, y, acc.update(obs, k, marks)), obs
+            yp = jax.lax.fori_loop(1, substeps, lambda j, yp: substep(j.astype(float), yp), yp)
+        return (k + 1, *yp, acc.update(obs, k, marks)), obs
 
     # Checkpointed: reverse-mode AD keeps one carry per save block and recomputes the
     # block (memory O(n_save), not O(n_steps)); no effect on the forward pass.
     @jax.checkpoint
     def block(carry, _):
+        k, y, acc = carry
+        carry = (k, y, reference.phasor(k.astype(float) * integ.sample_dt), acc)
         if not compact:
             carry, obs = sample(carry)
             carry, _ = jax.lax.scan(lambda c, _: (sample(c)[0], None), carry, length=per_save - 1)
-            return carry, obs
+        else:
 
-        def body(c, j):
-            carry, first = c
-            carry, obs = sample(carry)
-            return (carry, jax.tree.map(lambda f, o: jnp.where(j == 0, o, f), first, obs)), None
+            def body(c, j):
+                carry, first = c
+                carry, obs = sample(carry)
+                return (carry, jax.tree.map(lambda f, o: jnp.where(j == 0, o, f), first, obs)), None
 
-        first = jax.tree.map(jnp.zeros_like, obs0)
-        (carry, obs), _ = jax.lax.scan(body, (carry, first), jnp.arange(per_save))
-        return carry, obs
+            first = jax.tree.map(jnp.zeros_like, obs0)
+            (carry, obs), _ = jax.lax.scan(body, (carry, first), jnp.arange(per_save))
+        k, y, _, acc = carry
+        return (k, y, acc), obs
 
     obs0 = observe(0.0, y0)
     acc0 = _Accumulator.start(obs0.tau)

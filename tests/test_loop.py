@@ -187,13 +187,15 @@ def test_friction_dissipates_energy():
 
 
 def test_continuous_loop_is_todays_program(setup):
-    """The default loop, and an unreachable torque limit, change nothing."""
+    """The default loop, and an unreachable torque limit, change nothing: the two
+    are different compiled programs (XLA fuses and contracts them differently), so
+    they agree to rounding, not bit for bit."""
     plant, model, ref, gains = setup
     ctrl = aj.ARFBL(model, gains)
     base = aj.simulate(plant, ctrl, ref, t1=0.2)
     same = aj.simulate(plant, ctrl, ref, t1=0.2, loop=Loop(torque_limit=1e9))
-    np.testing.assert_array_equal(same.obs.q, base.obs.q)
-    np.testing.assert_array_equal(same.obs.rho, base.obs.rho)
+    np.testing.assert_allclose(same.obs.q, base.obs.q, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(same.obs.rho, base.obs.rho, rtol=1e-13, atol=1e-13)
 
 
 def test_gradient_through_the_sampled_loop_matches_finite_differences(setup):

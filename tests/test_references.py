@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import arfbl_jax as aj
+from arfbl_jax._misc import sincos
 
 pytestmark = pytest.mark.usefixtures("strict_promotion")
 
@@ -46,3 +47,69 @@ def test_per_joint_amplitude_and_home():
     np.testing.assert_allclose(ref(t)[2], jax.jacfwd(jax.jacfwd(pos))(t), rtol=1e-12)
     with pytest.raises(ValueError, match="home must be a number or one per joint"):
         aj.SinusoidReference(omega, 0.1, jnp.zeros(2))
+
+
+@pytest.mark.parametrize("dtype, limit", [(np.float64, 1e4), (np.float32, 200.0)])
+def test_sincos_within_two_ulps(dtype, limit):
+    """The closed loop's sines and cosines (:func:`arfbl_jax._misc.sincos`) against
+    NumPy's in float64, over random angles and angles next to multiples of pi/2."""
+    rng = np.random.default_rng(0)
+    k = np.arange(-int(limit / 1.6), int(limit / 1.6))
+    x = np.concatenate([rng.uniform(-limit, limit, 200_000), k * np.pi / 2 + rng.uniform(-1e-5, 1e-5, k.size)])
+    x = x.astype(dtype)
+    with jax.enable_x64(dtype == np.float64):
+        s, c = jax.jit(sincos)(jnp.asarray(x))
+        assert s.dtype == c.dtype == dtype
+    for ours, exact in ((s, np.sin(x.astype(float))), (c, np.cos(x.astype(float)))):
+        ulps = np.abs(np.asarray(ours, float) - exact) / np.spacing(np.abs(exact).astype(dtype)).astype(float)
+        assert ulps.max() <= 2.0
+    x = x[:100].astype(float)
+    grad = jax.vmap(jax.grad(lambda x: sincos(x)[0] + 2 * sincos(x)[1]))(jnp.asarray(x))
+    np.testing.assert_allclose(grad, np.cos(x) - 2 * np.sin(x), rtol=1e-14, atol=1e-15)
+
+
+def test_loop_with_rotated_phasors_equals_loop_with_sines(plant, model, gains):
+    """The fixed-step loop advances the reference's phasor by rotations; a plain RK4
+    over :func:`arfbl_jax.closed_loop` with the phasor from NumPy's sines at every
+    stage gives the same run.  ARFBL's default law, whose sliding surfaces use the
+    reference's time derivative too."""
+    ref = aj.SinusoidReference.random(jax.random.key(5))
+    ctrl, Q, dt = aj.ARFBL(model, gains, k_rho=2000.0), gains.Q(), 1e-3
+    sol = jax.jit(lambda: aj.simulate(plant, ctrl, ref, e0=0.05, t1=1.0, integrator=aj.Integrator(save_dt=dt)))()
+
+    def field(t, y):
+        phase = ref.omega * t
+        return aj.closed_loop(t, y, plant, ctrl, ref, Q, phasor=(jnp.sin(phase), jnp.cos(phase)))[0]
+
+    def step(y, k):
+        t = k * dt
+        add = lambda y, f, h: jax.tree.map(lambda a, b: a + h * b, y, f)
+        k1 = field(t, y)
+        k2 = field(t + dt / 2, add(y, k1, dt / 2))
+        k3 = field(t + dt / 2, add(y, k2, dt / 2))
+        k4 = field(t + dt, add(y, k3, dt))
+        y = jax.tree.map(lambda a, b, c, d, e: a + dt / 6 * (b + 2 * c + 2 * d + e), y, k1, k2, k3, k4)
+        return y, y
+
+    q0, v0, _ = ref(jnp.asarray(0.0))
+    _, (q, _, rho) = jax.jit(lambda: jax.lax.scan(step, (q0 + 0.05, v0, jnp.asarray(0.0)), jnp.arange(1000.0)))()
+    assert float(jnp.ptp(rho)) > 1.0  # rho adapted: the switching law was exercised
+    np.testing.assert_allclose(sol.obs.q[1:], q, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(sol.obs.rho[1:], rho, rtol=1e-10, atol=1e-10)
+
+
+def test_gradient_through_rotated_phasors(plant, model, gains):
+    """The loop's gradient with respect to the reference's frequencies against central
+    differences (they enter through the rotations and each block's phasor)."""
+    ref = aj.SinusoidReference.random(jax.random.key(2))
+    ctrl = aj.ARFBL(model, gains, switching=aj.Switching("smooth", 0.1))
+
+    def cost(scale):
+        sol = aj.simulate(plant, ctrl, aj.SinusoidReference(ref.omega * scale), e0=0.05, t1=1.0)
+        return jnp.mean(jnp.sum(sol.obs.e**2, -1))
+
+    grad = float(jax.jit(jax.grad(cost))(1.0))
+    f, h = jax.jit(cost), 1e-5
+    fd = float((f(1.0 + h) - f(1.0 - h)) / (2 * h))
+    assert abs(fd) > 0
+    assert grad == pytest.approx(fd, rel=1e-5)
