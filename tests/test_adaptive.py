@@ -124,6 +124,7 @@ def test_adaptation_beats_the_fixed_model(plant, model, gains, run_sl):
     assert errors[1] < 0.5 * errors[0] and errors[2] < 0.5 * errors[1]
 
 
+@pytest.mark.slow
 def test_adaptation_gain_gradient_matches_finite_differences(model, gains, reference):
     timed = aj.TimedPayload(aj.RRArm(), 2.0, 0.5, 1.0, 0.1)
 

@@ -114,6 +114,7 @@ def test_power_balance():
     np.testing.assert_allclose(dE, work, rtol=1e-10, atol=1e-10 * np.abs(work).max())
 
 
+@pytest.mark.slow
 def test_panda_energy_is_conserved():
     """Unforced and frictionless, the Panda's energy is constant: RK4 at 0.25 ms over
     10 s keeps it to 1e-8 of the kinetic energy's scale."""

@@ -235,6 +235,7 @@ jax.distributed.shutdown()
 """
 
 
+@pytest.mark.slow
 def test_jax_distributed_processes_make_the_one_process_store(tmp_path, reference_run):
     """Two processes under ``jax.distributed`` (coordinator on 127.0.0.1, one CPU device
     each) share the chunks of one store: the store of one process, bit for bit."""
@@ -368,6 +369,7 @@ def test_rfbl_in_a_sweep_is_the_single_run(tmp_path):
     assert float(ds["ss_rms"][1]) == pytest.approx(float(sol.metrics.ss_rms), rel=1e-6)
 
 
+@pytest.mark.slow
 def test_baselines_in_a_sweep_are_the_single_runs(tmp_path):
     """Slotine-Li with the drawn (perturbed) model, and the GP-variance term with each
     draw's own GP, alone and under ARFBL: vmapped over the draws, each equals its
@@ -480,6 +482,7 @@ def test_report_with_every_pair_failed(tmp_path, reference_run):
     assert "No pair to decide them on: in all 6 a member failed." in _claims_markdown(rows, "fbl")
 
 
+@pytest.mark.slow
 def test_chain_sweep_and_report(tmp_path):
     """A sweep of a chain (the Panda's first three joints; notebook 04 sweeps all
     seven of the iiwa's): perturbed arms and references per draw, RFBL with bounds
