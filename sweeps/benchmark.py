@@ -13,19 +13,22 @@ its sliding faces, one linearisation per evaluation), timed beside them, and
 ``arfbl_jax_zoh`` the real-robot mode: the controller sampled at 1 kHz, its torque held
 over 4 plant steps of 0.25 ms (``arfbl_jax.Loop``), ``arfbl_jax_f32`` the same loop as
 ``arfbl_jax`` with ``Integrator(precision="float32")``, ``arfbl_jax_1core`` the same
-program in a process pinned to one core (``taskset -c 0``), and ``arfbl_jax_2proc`` two
-such processes at once, one per core (what ``arfbl-jax sweep --jobs 2`` does).
+program in a process pinned to one core (``taskset -c 0``), ``arfbl_jax_2proc`` two
+such processes at once, one per core (what ``arfbl-jax sweep --jobs 2`` does), and
+``arfbl_jax_sharded`` one process with one CPU device per core
+(``JAX_NUM_CPU_DEVICES``), the batch sharded over them.
 
 Figures are simulated seconds per wall-clock second; compile time is excluded and
 reported separately.  The last line printed is one JSON object.
 
-    python sweeps/benchmark.py            # B = 256, 4096 (about 5 minutes on 2 cores)
+    python sweeps/benchmark.py            # B = 256, 4096 (about 6 minutes on 2 cores)
     python sweeps/benchmark.py --quick    # B = 64, none of the separate processes (a smoke run)
 """
 
 import argparse
 import json
 import math
+import os
 import time
 
 import jax
@@ -200,12 +203,17 @@ def grad_worker(mode, B=16, repeat=5):
     print(json.dumps({"mode": mode, "ratio": t / t_val, "seconds": t, "value_seconds": t_val, "peak_rss_mb": rss}))
 
 
-def sim_worker(B, repeat=2):
-    """Throughput of the ``arfbl_jax`` row's program at batch ``B`` (best of ``repeat``)."""
+def sim_worker(B, sharded=False, repeat=2):
+    """Throughput of the ``arfbl_jax`` row's program at batch ``B`` (best of ``repeat``),
+    with ``sharded`` the batch sharded over the local devices."""
     plant = aj.RRArm()
     ctrl = aj.ARFBL(aj.nominal_model(plant), aj.Gains.default(), k_rho=K_RHO, eps=EPS, sliding="pointwise")
     refs = jax.vmap(aj.SinusoidReference.random)(jax.random.split(jax.random.key(1), B))
     sim = jax.jit(jax.vmap(lambda r: aj.simulate(plant, ctrl, r, t1=T1).metrics))
+    if sharded:
+        mesh = jax.sharding.Mesh(np.array(jax.local_devices()), ("batch",))
+        sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+        refs, sim = jax.device_put(refs, sharding), jax.jit(sim, in_shardings=sharding, out_shardings=sharding)
     _, _, t = _timed(sim, refs, repeat=repeat)
     print(json.dumps({"sim_s_per_s": B * T1 / t}))
 
@@ -224,6 +232,23 @@ def _pinned(B, cores):
     procs = [subprocess.Popen(cmd(c), stdout=subprocess.PIPE, text=True) for c in cores]
     outs = [p.communicate()[0] for p in procs]
     return sum(json.loads(o.strip().splitlines()[-1])["sim_s_per_s"] for o in outs)
+
+
+def _sharded(B, timeout=300):
+    """``sim_worker``'s throughput with one CPU device per core of this process, the
+    batch sharded over them; None if it gave no result in ``timeout`` s (forced host
+    devices have hung in XLA's CPU client)."""
+    import subprocess
+    import sys
+
+    env = {**os.environ, "JAX_NUM_CPU_DEVICES": str(len(os.sched_getaffinity(0)))}
+    cmd = [sys.executable, __file__, "--sim-worker", str(B), "--sharded"]
+    try:
+        out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True, timeout=timeout).stdout
+    except subprocess.TimeoutExpired:
+        print(f"sharded worker: no result in {timeout} s, killed")
+        return None
+    return json.loads(out.strip().splitlines()[-1])["sim_s_per_s"]
 
 
 def _worker(args, timeout=300):
@@ -254,9 +279,10 @@ def main():
     parser.add_argument("--sweep-worker", nargs=4, metavar=("STORE", "N", "T1", "CHUNK"), help=argparse.SUPPRESS)
     parser.add_argument("--grad-worker", help=argparse.SUPPRESS)
     parser.add_argument("--sim-worker", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--sharded", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.sim_worker:
-        return sim_worker(args.sim_worker)
+        return sim_worker(args.sim_worker, args.sharded)
     if args.grad_worker:
         return grad_worker(args.grad_worker)
     if args.sweep_worker:
@@ -444,6 +470,12 @@ def _processes(B, rate_2core):
         out.update(
             arfbl_jax_1core=one, two_cores_vs_one=rate_2core / one, arfbl_jax_2proc=two, two_procs_vs_one=two / one
         )
+        sharded = _sharded(B)
+        if sharded:
+            print(
+                f"{B:>6} {'arfbl_jax_sharded':>14} {'':>12} {'':>9} {sharded:>10.1f}  ({sharded / one:.2f}x one core)"
+            )
+            out.update(arfbl_jax_sharded=sharded, sharded_vs_one_core=sharded / one)
 
     # The sweep engine (chunks of B, streamed to a store) against raw simulate of one
     # batch of B with the same controller and T, timed in the same subprocess.
