@@ -58,7 +58,7 @@ def _horner(z, coefficients):
 
 @jax.custom_jvp
 def sincos(x: Float[Array, "*shape"]) -> tuple[Array, Array]:
-    """``(sin x, cos x)`` within one ulp, from elementwise arithmetic alone.
+    """``(sin x, cos x)`` within two ulps, from elementwise arithmetic alone.
 
     XLA's CPU ``sin`` and ``cos`` do not vectorise: each costs 10-15 ns per element,
     as much as the rest of an RR arm's closed-loop evaluation; this costs 2 ns for
