@@ -21,7 +21,7 @@ such processes at once, one per core (what ``arfbl-jax sweep --jobs 2`` does), a
 Figures are simulated seconds per wall-clock second; compile time is excluded and
 reported separately.  The last line printed is one JSON object.
 
-    python sweeps/benchmark.py            # B = 256, 4096 (about 6 minutes on 2 cores)
+    python sweeps/benchmark.py            # B = 4096 (5-8 minutes on 2 cores)
     python sweeps/benchmark.py --quick    # B = 64, none of the separate processes (a smoke run)
 """
 
@@ -289,7 +289,7 @@ def main():
         store, n, t1, chunk = args.sweep_worker
         return sweep_worker(store, int(n), float(t1), int(chunk))
     start = time.perf_counter()
-    batches = [64] if args.quick else [256, 4096]
+    batches = [64] if args.quick else [4096]
     plant, model = aj.RRArm(), aj.nominal_model(aj.RRArm())
     gains = aj.Gains.default()
     ctrl = aj.ARFBL(model, gains, k_rho=K_RHO, eps=EPS, sliding="pointwise")
