@@ -468,7 +468,7 @@ def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
     # sample per block body); a 7-joint loop compiles ~3x faster. Small loops keep the
     # unrolled program, which runs faster.
     compact = y0[0].shape[-1] > COMPACT_JOINTS
-    # The reference's sines and cosines were most of an evaluation's cost: its phasor
+    # Sines and cosines would be most of an evaluation's cost: the reference's phasor
     # is computed once per save block and advanced by rotations (a complex product per
     # stage) from there, which stays within 1e-15 of the sines over a block.
     offsets = jnp.asarray(np.append(tableau.c, 1.0) * integ.dt, reference.omega.dtype)

@@ -234,41 +234,35 @@ def _pinned(B, cores):
     return sum(json.loads(o.strip().splitlines()[-1])["sim_s_per_s"] for o in outs)
 
 
-def _sharded(B, timeout=300):
+def _sharded(B):
     """``sim_worker``'s throughput with one CPU device per core of this process, the
-    batch sharded over them; None if it gave no result in ``timeout`` s (forced host
-    devices have hung in XLA's CPU client)."""
-    import subprocess
-    import sys
-
+    batch sharded over them; None if it gave no result in time (forced host devices
+    have hung in XLA's CPU client)."""
     env = {**os.environ, "JAX_NUM_CPU_DEVICES": str(len(os.sched_getaffinity(0)))}
-    cmd = [sys.executable, __file__, "--sim-worker", str(B), "--sharded"]
-    try:
-        out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True, timeout=timeout).stdout
-    except subprocess.TimeoutExpired:
-        print(f"sharded worker: no result in {timeout} s, killed")
-        return None
-    return json.loads(out.strip().splitlines()[-1])["sim_s_per_s"]
+    out = _worker(["--sim-worker", str(B), "--sharded"], env=env)
+    return out and out["sim_s_per_s"]
 
 
-def _worker(args, timeout=300):
-    """A sweep worker's result, or None if it gave none in ``timeout`` s."""
-    import subprocess
-    import sys
+def _sweep(args):
+    """A sweep worker's result (into a temporary store), or None."""
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
-        try:
-            out = subprocess.run(
-                [sys.executable, __file__, "--sweep-worker", f"{tmp}/store", *map(str, args)],
-                check=True,
-                capture_output=True,
-                text=True,
-                timeout=timeout,
-            ).stdout
-        except subprocess.TimeoutExpired:
-            print(f"sweep worker: no result in {timeout} s, killed")
-            return None
+        return _worker(["--sweep-worker", f"{tmp}/store", *map(str, args)])
+
+
+def _worker(flags, env=None, timeout=300):
+    """The last line (JSON) of this script run with ``flags``, or None if it gave none
+    in ``timeout`` s."""
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, __file__, *flags]
+    try:
+        out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True, timeout=timeout).stdout
+    except subprocess.TimeoutExpired:
+        print(f"{' '.join(flags)}: no result in {timeout} s, killed")
+        return None
     return json.loads(out.strip().splitlines()[-1])
 
 
@@ -455,12 +449,9 @@ def main():
 
 
 def _processes(B, rate_2core):
-    """The measurements that need processes of their own: one core, the sweep engine
-    and two pinned processes, the sweep engine, a 100,000-trajectory sweep's memory,
-    the gradients."""
-    import subprocess
-    import sys
-
+    """The measurements that need processes of their own: one core, two pinned
+    processes, a device per core, the sweep engine, a 100,000-trajectory sweep's
+    memory, the gradients."""
     out = {}
     one, two = _pinned(B, [0]), _pinned(B, [0, 1])
     if one and two:
@@ -479,7 +470,7 @@ def _processes(B, rate_2core):
 
     # The sweep engine (chunks of B, streamed to a store) against raw simulate of one
     # batch of B with the same controller and T, timed in the same subprocess.
-    w1 = _worker((3 * B, T1, B))
+    w1 = _sweep((3 * B, T1, B))
     if w1:
         print(
             f"sweep engine, chunks of {B}, T = {T1} s: {w1['sim_s_per_s']:.1f} sim-s/s; raw simulate in the same "
@@ -491,7 +482,7 @@ def _processes(B, rate_2core):
         )
     # Peak memory of a 100,000-trajectory metrics-only sweep (T = 0.2 s to keep the
     # benchmark short: metrics-only memory does not grow with T).
-    big = _worker((100_000, 0.2, 4096))
+    big = _sweep((100_000, 0.2, 4096))
     if big:
         print(f"100000-trajectory metrics-only sweep: peak RSS {big['peak_rss_mb']:.0f} MB")
         out["sweep_peak_rss_mb_100k"] = big["peak_rss_mb"]
@@ -499,8 +490,9 @@ def _processes(B, rate_2core):
     # Gradient of the tuning cost (B = 16, T = 2 s): forward vs reverse mode, each in
     # its own process for its peak memory.
     for mode in ("value", "forward", "reverse"):
-        cmd = [sys.executable, __file__, "--grad-worker", mode]
-        g = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.strip().splitlines()[-1])
+        g = _worker(["--grad-worker", mode])
+        if g is None:
+            continue
         print(
             f"tuning gradient, {mode:8s}: {g['seconds']:.2f} s ({g['ratio']:.2f}x one forward batch), "
             f"peak RSS {g['peak_rss_mb']:.0f} MB"
