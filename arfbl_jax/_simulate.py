@@ -172,19 +172,15 @@ def closed_loop(
         if rate is None:
             rate = controller.rho_dot(rho_state, obs.V_dot, obs.z_norm)
         return (qdot, qdd, rate), obs
-    zero, one = jnp.zeros_like(t), jnp.ones_like(t)
-    if q.shape[-1] > COMPACT_JOINTS:
-        # The flow direction linearised once; the rho direction by its own JVP, which
-        # sees symbolic zeros for t, q and qdot, so it costs a linear solve, not a
-        # second pass through the dynamics' tangents (its primal is XLA's to share).
-        field = lambda t, q, qdot, rho: _evaluate(t, q, qdot, rho, *args)[:3]
-        (qdd, obs, z_rate), flow = jax.linearize(lambda *x: field(*x, rho_state), t, q, qdot)
-        _, f_obs, f_z_rate = flow(one, qdot, qdd)
-        _, (_, d_obs, d_z_rate) = jax.jvp(lambda r: field(t, q, qdot, r), (rho_state,), (one,))
-    else:
-        (qdd, obs, z_rate), linear = jax.linearize(lambda *x: _evaluate(*x, *args)[:3], t, q, qdot, rho_state)
-        _, d_obs, d_z_rate = linear(zero, jnp.zeros_like(q), jnp.zeros_like(qdot), one)
-        _, f_obs, f_z_rate = linear(one, qdot, qdd, zero)
+    one = jnp.ones_like(t)
+    # The flow direction linearised once; the rho direction by its own JVP, which sees
+    # symbolic zeros for t, q and qdot, so it costs a linear solve, not a second pass
+    # through the dynamics' tangents (its primal is XLA's to share). One linearisation
+    # in all four arguments, applied twice, ran 2.5x slower on the RR arm.
+    field = lambda t, q, qdot, rho: _evaluate(t, q, qdot, rho, *args)[:3]
+    (qdd, obs, z_rate), flow = jax.linearize(lambda *x: field(*x, rho_state), t, q, qdot)
+    _, f_obs, f_z_rate = flow(one, qdot, qdd)
+    _, (_, d_obs, d_z_rate) = jax.jvp(lambda r: field(t, q, qdot, r), (rho_state,), (one,))
     surfaces = Surfaces(d_obs.V_dot, z_rate, d_z_rate, f_obs.V_dot, f_z_rate)
     return (qdot, qdd, controller.rho_dot(rho_state, obs.V_dot, obs.z_norm, surfaces)), obs
 
@@ -423,21 +419,22 @@ def _simulate(plant, controller, reference, e0, rho0, divergence_threshold, loop
     return Solution(ts, obs, metrics, status)
 
 
-def _erk_step(tableau, field, t, y, f0, dt, compact=False, extras=None):
+def _erk_step(tableau, field, t, y, f0, dt, extras=None):
     """One step of the explicit Runge--Kutta method of a diffrax ``ButcherTableau``
-    given the first stage ``f0 = field(t, y)``: stages unrolled, or with ``compact`` a
-    loop over the stages where each uses only the one before (classical RK4, Heun),
-    so that ``field`` is traced once.  ``extras``, if given, holds one more argument
-    of ``field`` for each later stage (stacked on a leading axis)."""
+    given the first stage ``f0 = field(t, y)``.  Where each stage uses only the one
+    before (classical RK4, Heun, Euler) the stages are a loop, so that ``field`` is
+    traced once; other tableaus are unrolled.  ``extras``, if given, holds one more
+    argument of ``field`` for each later stage (stacked on a leading axis)."""
     extra = lambda i: () if extras is None else (jax.tree.map(lambda x: x[i], extras),)
 
     def combine(weights, ks):
         return jax.tree.map(lambda y0, *k: y0 + dt * sum(w * kk for w, kk in zip(weights, k) if w != 0), y, *ks)
 
     a = [row[-1] if all(x == 0 for x in row[:-1]) else None for row in tableau.a_lower]
-    if compact and None not in a:
-        c, b = jnp.asarray(tableau.c), jnp.asarray(tableau.b_sol[1:])
-        a = jnp.asarray(a)
+    if None not in a:
+        # In the state's precision (float32 mode runs no float64 operation).
+        dtype = jnp.result_type(*jax.tree.leaves(y))
+        c, b, a = (jnp.asarray(x, dtype) for x in (tableau.c, tableau.b_sol[1:], a))
 
         def stage(i, carry):
             k, total = carry
@@ -453,21 +450,14 @@ def _erk_step(tableau, field, t, y, f0, dt, compact=False, extras=None):
     return combine(tableau.b_sol, ks)
 
 
-UNROLLED_SUBSTEPS = 4  # fixed steps per sample up to which the steps are unrolled
-# Plants of more joints than this get the compact program (see _fixed): their vector
-# field is large enough that tracing it once per stage dominates the compile time.
-COMPACT_JOINTS = 2
-
-
 def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
     tableau = (integ.solver or RK4()).tableau
     substeps = _ratio("sample_dt", integ.sample_dt, "dt", integ.dt)
     reference = args[2]
     field = lambda t, y, p: closed_loop(t, y, *args, phasor=p)[0]
-    # Compact: the closed loop traced about 3 times instead of 10 (stages in a loop, one
-    # sample per block body); a 7-joint loop compiles ~3x faster. Small loops keep the
-    # unrolled program, which runs faster.
-    compact = y0[0].shape[-1] > COMPACT_JOINTS
+    # The closed loop is traced about 3 times, not 10 (RK stages in a loop, fixed steps
+    # in a loop, one sample per block body): the RR loop compiles 2x faster than
+    # unrolled and also runs faster (1.35x with the pointwise law at B = 4096).
     # Sines and cosines would be most of an evaluation's cost: the reference's phasor
     # is computed once per save block and advanced by rotations (a complex product per
     # stage) from there, which stays within 1e-15 of the sines over a block.
@@ -476,7 +466,7 @@ def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
     stage_rotations, step_rotation = jax.tree.map(lambda x: x[:-1], rotations), jax.tree.map(lambda x: x[-1], rotations)
 
     def step(t, y, p, f0):
-        y = _erk_step(tableau, field, t, y, f0, integ.dt, compact, rotate(p, stage_rotations))
+        y = _erk_step(tableau, field, t, y, f0, integ.dt, rotate(p, stage_rotations))
         return y, rotate(p, step_rotation)
 
     def sample(carry):
@@ -489,14 +479,11 @@ def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
         yp = step(t, y, p, f0)
 
         def substep(j, yp):
-            tj = t + j * integ.dt
+            tj = t + j.astype(float) * integ.dt
             return step(tj, *yp, field(tj, *yp))
 
-        if substeps <= UNROLLED_SUBSTEPS and not compact:
-            for j in range(1, substeps):
-                yp = substep(j, yp)
-        elif substeps > 1:  # a loop: compile time and memory do not grow with sample_dt / dt
-            yp = jax.lax.fori_loop(1, substeps, lambda j, yp: substep(j.astype(float), yp), yp)
+        # A loop: compile time and memory do not grow with sample_dt / dt.
+        yp = jax.lax.fori_loop(1, substeps, substep, yp)
         return (k + 1, *yp, acc.update(obs, k, marks)), obs
 
     # Checkpointed: reverse-mode AD keeps one carry per save block and recomputes the
@@ -505,18 +492,14 @@ def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
     def block(carry, _):
         k, y, acc = carry
         carry = (k, y, reference.phasor(k.astype(float) * integ.sample_dt), acc)
-        if not compact:
+
+        def body(c, j):
+            carry, first = c
             carry, obs = sample(carry)
-            carry, _ = jax.lax.scan(lambda c, _: (sample(c)[0], None), carry, length=per_save - 1)
-        else:
+            return (carry, jax.tree.map(lambda f, o: jnp.where(j == 0, o, f), first, obs)), None
 
-            def body(c, j):
-                carry, first = c
-                carry, obs = sample(carry)
-                return (carry, jax.tree.map(lambda f, o: jnp.where(j == 0, o, f), first, obs)), None
-
-            first = jax.tree.map(jnp.zeros_like, obs0)
-            (carry, obs), _ = jax.lax.scan(body, (carry, first), jnp.arange(per_save))
+        first = jax.tree.map(jnp.zeros_like, obs0)
+        (carry, obs), _ = jax.lax.scan(body, (carry, first), jnp.arange(per_save))
         k, y, _, acc = carry
         return (k, y, acc), obs
 
@@ -555,7 +538,6 @@ def _sampled(y0, args, key, n_samples, per_save, marks, integ):
     per_sample = _ratio("sample_dt", integ.sample_dt, "the tick", tick)
     per_period = _ratio("control_dt", cdt, "the tick", tick)
     substeps = _ratio("the tick", tick, "dt", integ.dt)
-    compact = y0[0].shape[-1] > COMPACT_JOINTS
     Q11, Q12, _, Q22 = _blocks(Q)
 
     def control(k, y, mem):
@@ -589,7 +571,7 @@ def _sampled(y0, args, key, n_samples, per_save, marks, integ):
 
         def step(j, x):
             tj = t0 + j * integ.dt
-            return _erk_step(tableau, field, tj, x, field(tj, x), integ.dt, compact)
+            return _erk_step(tableau, field, tj, x, field(tj, x), integ.dt)
 
         # A loop even for a few steps: unrolled, the RR plant's 4 steps run 1.6x slower.
         x = step(0.0, (y[0], y[1]))

@@ -294,7 +294,7 @@ def test_a_sweep_over_noise_level_control_rate_and_friction(tmp_path):
 
 
 def test_sampled_loop_on_a_chain():
-    """The sampled path on a chain's compact program (the Panda's first three joints):
+    """The sampled path on a chain from URDF (the Panda's first three joints):
     noise, filtered velocity, saturation and friction run, and the limit holds."""
     exp = aj.Experiment.from_dict(
         {

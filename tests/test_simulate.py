@@ -169,34 +169,54 @@ def test_status_names_what_went_wrong(plant, model, reference, gains):
     assert int(sol.status) == aj.Status.SOLVER_FAILURE  # not labelled non-finite
 
 
-def test_fine_steps_run_in_a_loop(plant, model, reference, gains, monkeypatch):
-    """Beyond a few RK4 steps per sample the steps are a loop: the program does not grow
-    with sample_dt / dt, and it computes what the unrolled steps compute."""
+def test_fine_steps_run_in_a_loop(plant, model, reference, gains):
+    """Several RK4 steps per sample are a loop: the program does not grow with
+    sample_dt / dt, and it computes what one step per sample computes."""
     ctrl = aj.ARFBL(model, gains, switching=SMOOTH)
 
-    def run(dt):
-        return lambda c: aj.simulate(plant, c, reference, t1=0.05, integrator=aj.Integrator(dt=dt), throw=False)
+    def run(dt, sample_dt=1e-3):
+        integrator = aj.Integrator(dt=dt, sample_dt=sample_dt)
+        return lambda c: aj.simulate(plant, c, reference, t1=0.05, integrator=integrator, throw=False)
 
     def program_size(dt):
         return len(str(jax.make_jaxpr(run(dt))(ctrl)))
 
     assert program_size(1e-3 / 100) < 1.01 * program_size(1e-3 / 8)  # a loop
-    unrolled = jax.jit(run(5e-4))(ctrl)  # 2 steps per sample
-    monkeypatch.setattr(aj._simulate, "UNROLLED_SUBSTEPS", 1)
-    looped = jax.jit(run(5e-4))(ctrl)
-    assert_tree_allclose(looped.obs, unrolled.obs)
+    looped = jax.jit(run(5e-4))(ctrl)  # 2 steps per sample
+    one_per_sample = jax.jit(run(5e-4, sample_dt=5e-4))(ctrl)
+    assert_tree_allclose(looped.obs, one_per_sample.obs, rtol=1e-12, atol=1e-12)
 
 
-def test_compact_program_equals_the_unrolled_one(monkeypatch, plant, model, reference, gains):
-    """The program of arms with many joints (stages in a loop, one sample per block,
-    the rho derivative by its own JVP) is the same closed loop as the RR arm's."""
-    ctrl = aj.ARFBL(model, gains)  # the sliding treatment: both derivative paths
-    run = jax.jit(lambda c: aj.simulate(plant, c, reference, t1=0.5, integrator=aj.Integrator(dt=5e-4)))
-    unrolled = run(ctrl)
-    monkeypatch.setattr(aj._simulate, "COMPACT_JOINTS", 0)
-    compact = jax.jit(lambda c: aj.simulate(plant, c, reference, t1=0.5, integrator=aj.Integrator(dt=5e-4)))(ctrl)
-    assert float(unrolled.obs.rho[-1]) > 0  # rho moved: the sliding terms were used
-    assert_tree_allclose(compact.obs, unrolled.obs, rtol=1e-9, atol=1e-9)
+def test_sliding_surfaces_match_finite_differences(monkeypatch, plant, model, reference, gains):
+    """The terms that locate the hard law's sliding surfaces (the rho direction by its
+    own JVP, the flow direction by a linearisation) against central differences of the
+    closed loop's observation, at a state off the boundary layer (||z|| > eps)."""
+    ctrl, Q = aj.ARFBL(model, gains), gains.Q()
+    seen = []
+    rho_dot = aj.ARFBL.rho_dot
+    monkeypatch.setattr(aj.ARFBL, "rho_dot", lambda self, *a: seen.append(a[-1]) or rho_dot(self, *a))
+    t, q, qdot, rho = 0.3, jnp.array([0.2, -0.4]), jnp.array([0.5, 1.5]), 4.0
+    (_, qdd, _), _ = aj.closed_loop(t, (q, qdot, jnp.asarray(rho)), plant, ctrl, reference, Q)
+
+    def at(h_flow, h_rho):
+        """(V_dot, ||z||, the surfaces) a step h_flow along the flow, h_rho along rho."""
+        y = (q + h_flow * qdot, qdot + h_flow * qdd, jnp.asarray(rho + h_rho))
+        _, obs = aj.closed_loop(t + h_flow, y, plant, ctrl, reference, Q)
+        return float(obs.V_dot), float(obs.z_norm), seen[-1]
+
+    v_dot, z_norm, surfaces = at(0.0, 0.0)
+    assert z_norm > ctrl.eps and abs(float(surfaces.vdot_slope)) > 0
+    h = 1e-6
+    diff = lambda f: (f(h) - f(-h)) / (2 * h)
+    expected = {
+        "vdot_slope": diff(lambda s: at(0.0, s)[0]),
+        "z_rate": diff(lambda s: at(s, 0.0)[1]),
+        "z_rate_slope": diff(lambda s: float(at(0.0, s)[2].z_rate)),
+        "vdot_rate": diff(lambda s: at(s, 0.0)[0]),
+        "z_rate_rate": diff(lambda s: float(at(s, 0.0)[2].z_rate)),
+    }
+    for name, value in expected.items():
+        assert float(getattr(surfaces, name)) == pytest.approx(value, rel=1e-5, abs=1e-8), name
 
 
 def test_initial_rho(plant, model, reference, gains):

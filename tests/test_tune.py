@@ -117,8 +117,8 @@ def test_bad_tune_specs(text, match):
         aj.TuneSpec.from_dict(tomllib.loads(text))
 
 
-# The Panda's first three joints (the rest locked, their links merged): a chain that
-# takes the compact program of longer chains, at a fraction of a 7-joint compile.
+# The Panda's first three joints (the rest locked, their links merged): a chain from
+# URDF through the same program as the Panda's, at a fraction of a 7-joint compile.
 PANDA3 = f"""
 [tune]
 train_trajectories = 2
