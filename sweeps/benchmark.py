@@ -3,7 +3,8 @@ classical RK4, the paper's hard switching law evaluated pointwise), against base
 of the same equations run in the same process:
 
 - ``jax_scan``: a bare ``jax.lax.scan`` RK4 over a hand-fused structure-of-arrays
-  vector field (no metrics, no outputs);
+  vector field (no metrics, no outputs), and ``jax_scan_sincos`` the same with the
+  package's vectorised ``sincos`` for XLA's sines and cosines (the loop's ceiling here);
 - ``numpy_batched``: the same structure-of-arrays RK4 in NumPy over the batch;
 - ``scipy_loop``: SciPy ``solve_ivp`` (RK45, rtol 1e-6, atol 1e-9) per trajectory, over
   the first 0.01 s (the hard law's chattering takes it over 10^5 steps per second).
@@ -16,7 +17,7 @@ over 4 plant steps of 0.25 ms (``arfbl_jax.Loop``), ``arfbl_jax_f32`` the same l
 program in a process pinned to one core (``taskset -c 0``), ``arfbl_jax_2proc`` two
 such processes at once, one per core (what ``arfbl-jax sweep --jobs 2`` does), and
 ``arfbl_jax_sharded`` one process with one CPU device per core
-(``JAX_NUM_CPU_DEVICES``), the batch sharded over them.
+(``JAX_NUM_CPU_DEVICES``, each device on one thread), the batch sharded over them.
 
 Figures are simulated seconds per wall-clock second; compile time is excluded and
 reported separately.  The last line printed is one JSON object.
@@ -37,8 +38,10 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 import arfbl_jax as aj
+from arfbl_jax._misc import sincos
 
 T1, DT = 1.0, 1e-3
+ONE_THREAD_PER_DEVICE = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 T_SCIPY = 0.01
 K_RHO, EPS, KP, KD = 1000.0, 0.5, 100.0, 20.0
 
@@ -236,9 +239,14 @@ def _pinned(B, cores):
 
 def _sharded(B):
     """``sim_worker``'s throughput with one CPU device per core of this process, the
-    batch sharded over them; None if it gave no result in time (forced host devices
-    have hung in XLA's CPU client)."""
-    env = {**os.environ, "JAX_NUM_CPU_DEVICES": str(len(os.sched_getaffinity(0)))}
+    batch sharded over them, XLA's threads within a device off (each device then runs
+    its shard on one thread, independently of the other); None if it gave no result in
+    time (forced host devices have hung in XLA's CPU client)."""
+    env = {
+        **os.environ,
+        "JAX_NUM_CPU_DEVICES": str(len(os.sched_getaffinity(0))),
+        "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} {ONE_THREAD_PER_DEVICE}".strip(),
+    }
     out = _worker(["--sim-worker", str(B), "--sharded"], env=env)
     return out and out["sim_s_per_s"]
 
@@ -323,6 +331,8 @@ def main():
     scan = make_scan()
     scan_no_ref_trig = make_scan(ref_trig=sawtooth)
     scan_no_trig = make_scan(ref_trig=sawtooth, arm_trig=sawtooth)
+    # The bare scan's own ceiling: the package's vectorised sincos in place of XLA's.
+    scan_sincos = make_scan(ref_trig=sincos, arm_trig=sincos)
     for B in batches:
         refs = jax.vmap(aj.SinusoidReference.random)(jax.random.split(jax.random.key(1), B))
         omega = np.moveaxis(np.asarray(refs.omega), 0, -1)
@@ -357,14 +367,20 @@ def main():
                 y = rk4_step(f, k * DT, y, DT)
             row["numpy_batched"] = (0.0, (time.perf_counter() - t0) * n_steps / steps)
         if B == batches[-1]:
-            ablations = [(scan, scan_args), (scan_no_ref_trig, scan_args), (scan_no_trig, scan_args)]
-            _wall(scan_no_ref_trig, *scan_args), _wall(scan_no_trig, *scan_args)  # compile
-            t_full, t_ref, t_none = _best_interleaved(ablations, 1)
+            ablations = [(f, scan_args) for f in (scan, scan_no_ref_trig, scan_no_trig, scan_sincos)]
+            for f, a in ablations[1:]:
+                _wall(f, *a)  # compiles
+            t_full, t_ref, t_none, t_sincos = _best_interleaved(ablations, 1)
+            print(
+                f"{B:>6} bare scan with the package's sincos: {B * T1 / t_sincos:.1f} sim-s/s "
+                f"(arfbl_jax runs at {t_sincos / row['arfbl_jax'][1]:.2f}x it)"
+            )
             print(
                 f"{B:>6} bare scan without the reference's sin/cos: {t_ref / t_full:.0%} of its time; "
                 f"without any sin/cos: {t_none / t_full:.0%}"
             )
             trig_share = {"reference": 1 - t_ref / t_full, "all": 1 - t_none / t_full}
+            scan_ceiling = B * T1 / t_sincos
         for name, (c, t) in row.items():
             results[(B, name)] = B * T1 / t
             print(f"{B:>6} {name:>14} {c:>12.2f} {t:>9.2f} {B * T1 / t:>10.1f}")
@@ -433,6 +449,7 @@ def main():
     summary["f32_max_dq"] = f32_gap[B]
     summary["trig_share_reference"] = trig_share["reference"]
     summary["trig_share_all"] = trig_share["all"]
+    summary["jax_scan_sincos"] = scan_ceiling
     summary["slowdown_vs_scan"] = summary["jax_scan"] / summary["arfbl_jax"]
     summary["speedup_vs_numpy"] = summary["arfbl_jax"] / summary["numpy_batched"]
     summary["speedup_vs_scipy"] = summary["arfbl_jax"] / summary["scipy_loop"]
@@ -451,7 +468,21 @@ def main():
 def _processes(B, rate_2core):
     """The measurements that need processes of their own: one core, two pinned
     processes, a device per core, the sweep engine, a 100,000-trajectory sweep's
-    memory, the gradients."""
+    memory, the gradients.  They share one compilation cache: most of them compile
+    the same programs (compile time is not what they measure)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as cache:
+        saved = dict(os.environ)
+        os.environ.update(JAX_COMPILATION_CACHE_DIR=cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+        try:
+            return _measure_processes(B, rate_2core)
+        finally:
+            os.environ.clear()
+            os.environ.update(saved)
+
+
+def _measure_processes(B, rate_2core):
     out = {}
     one, two = _pinned(B, [0]), _pinned(B, [0, 1])
     if one and two:
