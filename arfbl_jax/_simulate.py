@@ -176,7 +176,7 @@ def closed_loop(
     # The flow direction linearised once; the rho direction by its own JVP, which sees
     # symbolic zeros for t, q and qdot, so it costs a linear solve, not a second pass
     # through the dynamics' tangents (its primal is XLA's to share). One linearisation
-    # in all four arguments, applied twice, ran 2.5x slower on the RR arm.
+    # in all four arguments, applied twice, would run 2.5x slower on the RR arm.
     field = lambda t, q, qdot, rho: _evaluate(t, q, qdot, rho, *args)[:3]
     (qdd, obs, z_rate), flow = jax.linearize(lambda *x: field(*x, rho_state), t, q, qdot)
     _, f_obs, f_z_rate = flow(one, qdot, qdd)
@@ -456,8 +456,9 @@ def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
     reference = args[2]
     field = lambda t, y, p: closed_loop(t, y, *args, phasor=p)[0]
     # The closed loop is traced about 3 times, not 10 (RK stages in a loop, fixed steps
-    # in a loop, one sample per block body): the RR loop compiles 2x faster than
-    # unrolled and also runs faster (1.35x with the pointwise law at B = 4096).
+    # in a loop, one sample per block body): against unrolled stages the RR loop
+    # compiles 1.8x faster and runs 1.35x faster (pointwise law, B = 4096; the GP
+    # model's pointwise loop 0.9x, its sliding treatment 1.3x).
     # Sines and cosines would be most of an evaluation's cost: the reference's phasor
     # is computed once per save block and advanced by rotations (a complex product per
     # stage) from there, which stays within 1e-15 of the sines over a block.
