@@ -14,15 +14,16 @@ its sliding faces, one linearisation per evaluation), timed beside them, and
 ``arfbl_jax_zoh`` the real-robot mode: the controller sampled at 1 kHz, its torque held
 over 4 plant steps of 0.25 ms (``arfbl_jax.Loop``), ``arfbl_jax_f32`` the same loop as
 ``arfbl_jax`` with ``Integrator(precision="float32")``, ``arfbl_jax_1core`` the same
-program in a process pinned to one core (``taskset -c 0``), ``arfbl_jax_2proc`` two
-such processes at once, one per core (what ``arfbl-jax sweep --jobs 2`` does), and
+program in a process pinned to one core (``taskset``), ``arfbl_jax_2proc`` one such
+process per core at once (two on a 2-core machine; what ``arfbl-jax sweep --jobs N``
+does), and
 ``arfbl_jax_sharded`` one process with one CPU device per core
 (``JAX_NUM_CPU_DEVICES``, each device on one thread), the batch sharded over them.
 
 Figures are simulated seconds per wall-clock second; compile time is excluded and
 reported separately.  The last line printed is one JSON object.
 
-    python sweeps/benchmark.py            # B = 4096 (5-8 minutes on 2 cores)
+    python sweeps/benchmark.py            # B = 4096 (5-6 minutes on 2 cores)
     python sweeps/benchmark.py --quick    # B = 64, none of the separate processes (a smoke run)
 """
 
@@ -484,7 +485,8 @@ def _processes(B, rate_2core):
 
 def _measure_processes(B, rate_2core):
     out = {}
-    one, two = _pinned(B, [0]), _pinned(B, [0, 1])
+    cores = sorted(os.sched_getaffinity(0))
+    one, two = _pinned(B, cores[:1]), _pinned(B, cores)
     if one and two:
         print(f"{B:>6} {'arfbl_jax_1core':>14} {'':>12} {'':>9} {one:>10.1f}")
         print(f"{B:>6} {'arfbl_jax_2proc':>14} {'':>12} {'':>9} {two:>10.1f}")
@@ -518,7 +520,7 @@ def _measure_processes(B, rate_2core):
         print(f"100000-trajectory metrics-only sweep: peak RSS {big['peak_rss_mb']:.0f} MB")
         out["sweep_peak_rss_mb_100k"] = big["peak_rss_mb"]
 
-    # Gradient of the tuning cost (B = 16, T = 2 s): forward vs reverse mode, each in
+    # Gradient of the tuning cost (B = 16, T = 1 s): forward vs reverse mode, each in
     # its own process for its peak memory.
     for mode in ("value", "forward", "reverse"):
         g = _worker(["--grad-worker", mode])
