@@ -15,7 +15,6 @@ from pathlib import Path
 from typing import ClassVar
 
 import equinox as eqx
-import gpjax as gpx
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg
@@ -148,6 +147,8 @@ JITTER = 1e-6  # GPJax's default, added to the kernel matrix's diagonal (a noise
 
 
 def _gp_model(lengthscale, variance, noise_std):
+    import gpjax as gpx  # here: it takes a second to import, and only the fit needs it
+
     kernel = gpx.kernels.RBF(lengthscale=lengthscale, variance=variance)
     prior = gpx.gps.Prior(mean_function=gpx.mean_functions.Zero(), kernel=kernel, jitter=JITTER)
     return prior * gpx.likelihoods.Gaussian(obs_stddev=noise_std)
@@ -292,8 +293,10 @@ class GPModel(AbstractModel):
         """The posterior mean of the fitted GPs (GPJax's representer weights, with the
         fit's jitter)."""
 
+        from gpjax import Dataset
+
         def alpha(y, ell, var, noise):
-            return _gp_model(ell, var, noise).condition(gpx.Dataset(X=data.X, y=y[:, None])).representer_weights[:, 0]
+            return _gp_model(ell, var, noise).condition(Dataset(X=data.X, y=y[:, None])).representer_weights[:, 0]
 
         hyper = (data.y, fit.lengthscale, fit.variance, fit.noise_std)
         alphas = jax.vmap(alpha, in_axes=(1, 0, 0, 0))(*hyper)

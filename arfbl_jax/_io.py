@@ -152,6 +152,14 @@ def write_netcdf(ds: xr.Dataset, path: str | Path) -> None:
     atomic_write(path, lambda tmp: to_netcdf(ds, tmp, path))
 
 
+def new_figure(**kw):
+    """A ``matplotlib.figure.Figure(**kw)``; matplotlib is imported here, the first time
+    a figure is drawn, as most commands draw none and it takes half a second."""
+    from matplotlib.figure import Figure
+
+    return Figure(**kw)
+
+
 def save_figure(fig, path: str | Path, dpi: int = 100) -> None:
     """A ``matplotlib.figure.Figure`` as PNG, written atomically."""
     atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=dpi))

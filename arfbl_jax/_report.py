@@ -4,15 +4,18 @@ store."""
 import csv
 import io
 import itertools
+from typing import TYPE_CHECKING
 
 import numpy as np
 import xarray as xr
-from matplotlib.figure import Figure
 
 from ._claims import CLAIMS
-from ._io import METRICS, PER_JOINT, check_writable, save_figure, write_text
+from ._io import METRICS, PER_JOINT, check_writable, new_figure, save_figure, write_text
 from ._simulate import Metrics, Status
 from ._sweep import open_sweep, stored_spec
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 PERCENTILES = (5, 25, 50, 75, 95)
 _FAILED = [s for s in Status if s != Status.SUCCESS]
@@ -167,12 +170,12 @@ def _csv(rows) -> str:
     return buf.getvalue()
 
 
-def _distributions(ds) -> Figure:
+def _distributions(ds) -> "Figure":
     lab = labels(ds)
     ok = ds["status"].values == Status.SUCCESS
     kinds = list(dict.fromkeys(lab))
     cols = 4
-    fig = Figure(figsize=(4 * cols, 3.5 * -(-len(METRICS) // cols)), layout="tight")
+    fig = new_figure(figsize=(4 * cols, 3.5 * -(-len(METRICS) // cols)), layout="tight")
     axes = fig.subplots(-(-len(METRICS) // cols), cols, squeeze=False).ravel()
     for ax, m in zip(axes, METRICS):
         x = _scalar(ds, m)
@@ -186,14 +189,14 @@ def _distributions(ds) -> Figure:
     return fig
 
 
-def _joints(ds) -> Figure:
+def _joints(ds) -> "Figure":
     """One column per joint, one row per per-joint metric: the distribution of each
     controller's values."""
     lab = labels(ds)
     ok = ds["status"].values == Status.SUCCESS
     kinds = list(dict.fromkeys(lab))
     n = ds.sizes["joint"]
-    fig = Figure(figsize=(max(3 * n, 6), 3.2 * len(PER_JOINT)), layout="tight")
+    fig = new_figure(figsize=(max(3 * n, 6), 3.2 * len(PER_JOINT)), layout="tight")
     for row, m in zip(fig.subplots(len(PER_JOINT), n, squeeze=False), PER_JOINT):
         x = ds[m].values
         for j, ax in enumerate(row):
@@ -208,13 +211,13 @@ def _joints(ds) -> Figure:
 HEATMAP_METRICS = ("ss_rms", "tv_per_s")
 
 
-def _heatmap(ds, a, b, sel) -> Figure:
+def _heatmap(ds, a, b, sel) -> "Figure":
     """Medians of :data:`HEATMAP_METRICS` over grid axes ``a`` x ``b``, for the
     trajectories ``sel``: a row per metric, a column per controller."""
     lab = labels(ds)
     ok = sel & (ds["status"].values == Status.SUCCESS)
     kinds = list(dict.fromkeys(lab))
-    fig = Figure(figsize=(5 * len(kinds), 4 * len(HEATMAP_METRICS)), layout="tight")
+    fig = new_figure(figsize=(5 * len(kinds), 4 * len(HEATMAP_METRICS)), layout="tight")
     axes = fig.subplots(len(HEATMAP_METRICS), len(kinds), squeeze=False)
     for row, m in zip(axes, HEATMAP_METRICS):
         unit = Metrics.__dataclass_fields__[m].metadata["unit"]
@@ -236,7 +239,7 @@ def _heatmap(ds, a, b, sel) -> Figure:
     return fig
 
 
-def _heatmaps(ds, grid) -> dict[str, Figure]:
+def _heatmaps(ds, grid) -> dict[str, "Figure"]:
     """A heat map over the first two grid axes for each combination of the others'
     values, by file name."""
     a, b, rest = grid[0], grid[1], grid[2:]

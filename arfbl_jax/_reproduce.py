@@ -5,19 +5,22 @@ numbers."""
 import json
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from matplotlib.figure import Figure
 
 from ._claims import BY_NUMBER, EQ18_EPS1, decide_claim
 from ._experiment import Experiment
 from ._gp import fit_diagnostics, model_quality
-from ._io import check_writable, metrics_dict, save_figure, write_text
+from ._io import check_writable, metrics_dict, new_figure, save_figure, write_text
 from ._schema import ConfigError
 from ._simulate import simulate
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 
 @eqx.filter_jit
@@ -383,10 +386,10 @@ def _gp_markdown(exp2) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _figure_tracking(runs, names, title) -> Figure:
+def _figure_tracking(runs, names, title) -> "Figure":
     ref = runs[names[0]]
     n = ref.obs.q.shape[-1]
-    fig = Figure(figsize=(5.5 * n if n <= 2 else 2.6 * n, 8), layout="tight")
+    fig = new_figure(figsize=(5.5 * n if n <= 2 else 2.6 * n, 8), layout="tight")
     axes = fig.subplots(3, n, sharex=True, squeeze=False)
     for j in range(n):
         axes[0, j].plot(ref.ts, ref.obs.q_des[:, j], "k--", lw=1, label="reference")
@@ -405,8 +408,8 @@ def _figure_tracking(runs, names, title) -> Figure:
     return fig
 
 
-def _figure_rho(runs, names, title) -> Figure:
-    fig = Figure(figsize=(7, 3.5), layout="tight")
+def _figure_rho(runs, names, title) -> "Figure":
+    fig = new_figure(figsize=(7, 3.5), layout="tight")
     ax = fig.subplots()
     for name in names:
         ax.plot(runs[name].ts, runs[name].obs.rho, lw=1, label=name)
@@ -417,12 +420,12 @@ def _figure_rho(runs, names, title) -> Figure:
     return fig
 
 
-def _figure_payload(exp4, title: str) -> Figure:
+def _figure_payload(exp4, title: str) -> "Figure":
     """rho, ||z|| and joint 1's torque of every run of experiment 4, with the payload's
     fraction."""
     runs, plant = exp4["runs"], exp4["plant"]
     eps = exp4["experiment"].controller.eps
-    fig = Figure(figsize=(9, 8), layout="tight")
+    fig = new_figure(figsize=(9, 8), layout="tight")
     axes = fig.subplots(3, 1, sharex=True)
     ts = runs["ARFBL"].ts
     held = np.asarray(jax.vmap(plant.fraction)(jnp.asarray(ts)))
@@ -440,12 +443,12 @@ def _figure_payload(exp4, title: str) -> Figure:
     return fig
 
 
-def _figure_chattering(exp5, continuous) -> Figure:
+def _figure_chattering(exp5, continuous) -> "Figure":
     """ARFBL's torque in the real-robot loop against the continuous loop's: over half a
     second, its spectrum over [T/2, T], and TV/s and ss_rms against eps."""
     loop, cont = exp5["runs"]["ARFBL"], continuous["ARFBL"]
     t1 = float(loop.ts[-1])
-    fig = Figure(figsize=(15, 4), layout="tight")
+    fig = new_figure(figsize=(15, 4), layout="tight")
     ax_t, ax_f, ax_e = fig.subplots(1, 3)
     for s, name in ((cont, "continuous"), (loop, "1 kHz loop")):
         window = (s.ts >= t1 / 2) & (s.ts <= t1 / 2 + 0.5)

@@ -16,18 +16,17 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from matplotlib.figure import Figure
 from tqdm import tqdm
 
 from ._experiment import PARAM_SETTINGS, Experiment
-from ._io import check_writable, save_figure, write_text
+from ._io import check_writable, new_figure, save_figure, write_text
 from ._schema import (
     NONNEGATIVE,
     POSITIVE,
@@ -42,6 +41,9 @@ from ._schema import (
     setting,
 )
 from ._sweep import Axis, SweepSettings, SweepSpec, open_sweep, run_sweep
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 BOX = {  # name: (lower, upper) of the default search box
     "k_rho": (1.0, 1e6),
@@ -903,7 +905,7 @@ def _evaluation_table(evaluation: dict, ev: dict, space: Space) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _write_outputs(out: Path, texts: dict[str, str], figures: dict[str, Figure]) -> None:
+def _write_outputs(out: Path, texts: dict[str, str], figures: dict[str, "Figure"]) -> None:
     """Write ``texts`` and ``figures`` (name -> content) to ``out``.  The folder holds
     one run's outputs, never two runs' mixed: the last run's are removed first, so an
     interrupted write leaves some of this run's and none of the last one's."""
@@ -918,8 +920,8 @@ def _write_outputs(out: Path, texts: dict[str, str], figures: dict[str, Figure])
 OUTPUTS = ("tuned.toml", "evaluation.json", "evaluation.md", "progress.csv", "progress.png", "loss.csv", "loss.png")
 
 
-def _progress_figure(runs, methods, t) -> Figure:
-    fig = Figure(figsize=(10, 3.8), layout="tight")
+def _progress_figure(runs, methods, t) -> "Figure":
+    fig = new_figure(figsize=(10, 3.8), layout="tight")
     train, held = fig.subplots(1, 2)
     for i, method in enumerate(methods):
         color = f"C{i}"
@@ -937,8 +939,8 @@ def _progress_figure(runs, methods, t) -> Figure:
     return fig
 
 
-def _loss_figure(log) -> Figure:
-    fig = Figure(figsize=(6, 3.5), layout="tight")
+def _loss_figure(log) -> "Figure":
+    fig = new_figure(figsize=(6, 3.5), layout="tight")
     ax = fig.subplots()
     for start in sorted({r["start"] for r in log}):
         run = [r for r in log if r["start"] == start]

@@ -11,7 +11,13 @@ import arfbl_jax as aj
 from arfbl_jax import robots
 
 ARMS = {name: robots.load(name) for name in robots.ROBOTS}
+# The structural checks run on the first four joints (3-D offsets and axes in every
+# direction), which compile in less than half the time of the whole arm; the whole
+# arms are checked against Pinocchio.
+PANDA4 = aj.SerialArm.from_urdf(robots.urdf_path("panda"), tip_link="panda_link4")
+IIWA4 = aj.SerialArm.from_urdf(robots.urdf_path("iiwa14"), tip_link="iiwa_link_4")
 PIN_TOLERANCE = 1e-10  # relative, as the two programs differ only in rounding
+N_STATES = 100  # every test's batch: the Panda's programs compile once for all of them
 
 
 def random_states(arm, n, seed=0):
@@ -80,7 +86,7 @@ def assert_relative(got, ref, rtol, what):
 @pytest.mark.parametrize("name", robots.ROBOTS)
 def test_matches_pinocchio(name):
     arm = ARMS[name]
-    states = random_states(arm, 200)
+    states = random_states(arm, N_STATES)
     pin, model = pinocchio_model(name, arm)
     assert model.nv == arm.n_joints
     assert_relative(dynamics_terms(arm, *states), pinocchio_terms(pin, model, *states), PIN_TOLERANCE, name)
@@ -109,8 +115,8 @@ def power(arm, q, qd, tau):
 def test_power_balance():
     """``dE/dt = qdot . tau`` along the dynamics without friction (equivalent to
     ``Mdot - 2C`` skew-symmetric)."""
-    q, qd, _, tau = random_states(ARMS["panda"], 20, seed=2)
-    dE, work = power(ARMS["panda"], q, qd, tau)
+    q, qd, _, tau = random_states(PANDA4, N_STATES, seed=2)
+    dE, work = power(PANDA4, q, qd, tau)
     np.testing.assert_allclose(dE, work, rtol=1e-10, atol=1e-10 * np.abs(work).max())
 
 
@@ -139,8 +145,10 @@ def test_panda_energy_is_conserved():
 
 
 def test_friction_dissipates():
-    arm = robots.panda(viscous=np.full(7, 0.5), coulomb=np.full(7, 0.8))
-    q, qd, _, _ = random_states(arm, 50, seed=4)
+    arm = aj.SerialArm.from_urdf(
+        robots.urdf_path("panda"), tip_link="panda_link4", viscous=np.full(4, 0.5), coulomb=np.full(4, 0.8)
+    )
+    q, qd, _, _ = random_states(arm, N_STATES, seed=4)
     P, _ = power(arm, q, qd, np.zeros_like(q))  # unforced: all power is friction's
     friction = jax.vmap(lambda v: v @ (0.5 * v + 0.8 * jnp.tanh(v / 1e-2)))(jnp.asarray(qd))
     np.testing.assert_allclose(P, -friction, rtol=1e-9, atol=1e-9)
@@ -148,7 +156,7 @@ def test_friction_dissipates():
 
 
 def test_perturbations_stay_physical_and_vmap():
-    arm = ARMS["panda"]
+    arm = PANDA4
     keys = jax.random.split(jax.random.key(5), 64)
     arms = jax.vmap(lambda k: arm.random_perturbation(k, delta=0.3))(keys)
     for b in range(len(keys)):
@@ -161,13 +169,13 @@ def test_perturbations_stay_physical_and_vmap():
 
 
 def test_gradient_wrt_inertials_matches_finite_differences():
-    arm = ARMS["iiwa14"]
+    arm = IIWA4
     q, qd, _, tau = (jnp.asarray(x[0]) for x in random_states(arm, 1, seed=7))
     f = jax.jit(lambda scale: jnp.sum(arm.scaled(mass=scale, size=1.0).forward_dynamics(q, qd, tau) ** 2))
-    s0 = jnp.linspace(0.9, 1.1, 7)
-    grad = jax.grad(f)(s0)
+    s0 = jnp.linspace(0.9, 1.1, arm.n_joints)
+    grad = jax.jit(jax.grad(f))(s0)
     h = 1e-6
-    fd = np.array([(f(s0.at[i].add(h)) - f(s0.at[i].add(-h))) / (2 * h) for i in range(7)])
+    fd = np.array([(f(s0.at[i].add(h)) - f(s0.at[i].add(-h))) / (2 * h) for i in range(arm.n_joints)])
     np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-8 * np.abs(fd).max())
 
 
@@ -183,7 +191,7 @@ def test_payload_matches_pinocchio():
 </robot>"""
     text = text.replace("</robot>", payload)
     pin, model = pinocchio_model("panda", arm, text)
-    states = random_states(arm, 20, seed=8)
+    states = random_states(arm, N_STATES, seed=8)
     assert_relative(dynamics_terms(loaded, *states), pinocchio_terms(pin, model, *states), PIN_TOLERANCE, "payload")
 
 

@@ -144,8 +144,12 @@ sys.exit(_cli.main(sys.argv[1:]))
 def test_kills_and_damage_leave_a_store_that_resumes_to_the_uninterrupted_one(tmp_path, reference_run, capsys):
     spec = _spec(tmp_path)
     store, chunks = tmp_path / "store", tmp_path / "store" / "chunks"
-    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "cache")}
-    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    # A copy of the session's compilation cache: a process killed while it writes an
+    # entry must not leave a cut-short one where the other tests read.
+    cache = tmp_path / "cache"
+    if "JAX_COMPILATION_CACHE_DIR" in os.environ:
+        shutil.copytree(os.environ["JAX_COMPILATION_CACHE_DIR"], cache)
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
 
     def killed(at, chunk=0):
         cmd = [sys.executable, "-c", _KILLED, "sweep", str(spec), "--out", str(store)]
