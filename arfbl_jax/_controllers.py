@@ -91,15 +91,17 @@ class Gains(eqx.Module):
         return jnp.block([[jnp.zeros((n, n)), jnp.eye(n)], [-jnp.diag(self.kp), -jnp.diag(self.kd)]])
 
     def Q(self) -> Float[Array, "2*joint 2*joint"]:
-        """Solution of ``H^T Q + Q H = -p I`` (Kronecker form: differentiable, and
-        the 16x16 system is cheap; it is solved once per simulation)."""
-        H = self.H()
-        m = H.shape[0]
-        eye = jnp.eye(m)
-        # Row-major vec: vec(A X B) = (A kron B^T) vec(X).
-        lhs = jnp.kron(H.T, eye) + jnp.kron(eye, H.T)
-        Q = jnp.linalg.solve(lhs, -self.p * eye.reshape(-1)).reshape(m, m)
-        return 0.5 * (Q + Q.T)
+        """Solution of ``H^T Q + Q H = -p I``.  With diagonal gains it decouples into
+        one 2x2 equation per joint, ``[[0, 1], [-kp, -kd]]``, solved in closed form:
+        ``Q_ee = p (1 + kp) / (2 kd) + p kd / (2 kp)``, ``Q_ev = p / (2 kp)``,
+        ``Q_vv = p (1 + kp) / (2 kp kd)``.  (No LAPACK call: in a batch over gains on
+        several CPU devices, XLA's batched LU kernels deadlock its thread pool.)"""
+        kp, kd, p = self.kp, self.kd, self.p
+        diag = lambda x: jnp.diag(jnp.broadcast_to(x, kp.shape))
+        ee = diag(p * (1 + kp) / (2 * kd) + p * kd / (2 * kp))
+        ev = diag(p / (2 * kp))
+        vv = diag(p * (1 + kp) / (2 * kp * kd))
+        return jnp.block([[ee, ev], [ev, vv]])
 
     def K_norm(self) -> Float[Array, ""]:
         """Spectral norm of ``K = [K_P K_D]`` (eq. 11)."""

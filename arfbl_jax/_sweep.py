@@ -393,8 +393,22 @@ class Sampler(eqx.Module):
         return rec
 
 
+def _refuse_lapack(lowered) -> None:
+    """Several CPU devices in one process (``JAX_NUM_CPU_DEVICES``) share XLA's thread
+    pool, and its batched LAPACK kernels (LU, Cholesky, triangular solves) wait on that
+    pool from inside it: with every thread in such a kernel, the program deadlocks.  A
+    chunk program that calls one is refused before it runs."""
+    calls = sorted(set(re.findall(r"lapack_\w+", lowered.as_text())))
+    if calls:
+        raise SweepError(
+            f"this sweep's program calls LAPACK ({', '.join(calls)}: general solves of chain arms, "
+            "GP fits or GP variances), which deadlocks with several CPU devices in one process; "
+            "run it with one CPU device (unset JAX_NUM_CPU_DEVICES) and --jobs N for more cores"
+        )
+
+
 @eqx.filter_jit
-def _fit_chunk(sampler: Sampler, idx, n_samples: int):
+def _fit_chunk(sampler: Sampler, n_samples: int, idx, _=None):
     # One draw after another: vmapped L-BFGS loops hang XLA's CPU runtime (_gp._fit_one).
     return jax.lax.map(lambda i: sampler.gp(i, n_samples), idx)
 
@@ -432,16 +446,20 @@ def _run(sampler: Sampler, indices: np.ndarray) -> dict:
     size = -(-spec.sweep.batch // len(devices)) * len(devices)
     n_var = len(spec.variants)
     s = indices % n_var
+    several_cpus = len(devices) > 1 and devices[0].platform == "cpu"
 
-    def batches(f, a, extra=None):
-        # f(batch of a, the same rows of extra), one batch of ``size`` (sharded over the
-        # local devices) after another, results concatenated.
+    def batches(program, args, a, extra=None):
+        # program(*args, batch of a, the same rows of extra), one batch of ``size``
+        # (sharded over the local devices) after another, results concatenated.
         out = []
         for b in range(0, a.size, size):
             part = a[b : b + size]
             pad = lambda x: np.concatenate([x, np.repeat(x[-1:], size - x.shape[0], 0)])
             rows = jax.tree.map(lambda x: pad(np.asarray(x)[b : b + size]), extra)
-            res = f(jax.device_put(jnp.asarray(pad(part)), sharding), rows)
+            batch = (*args, jax.device_put(jnp.asarray(pad(part)), sharding), rows)
+            if several_cpus and not out:
+                _refuse_lapack(program.lower(*batch))
+            res = program(*batch)
             out.append(jax.tree.map(lambda x: np.asarray(x)[: part.size], res))
         return jax.tree.map(lambda *x: np.concatenate(x), *out)
 
@@ -450,7 +468,7 @@ def _run(sampler: Sampler, indices: np.ndarray) -> dict:
         ks = [k for k, (_, m, nk) in enumerate(spec.variants) if m == "gp" and nk == n]
         j = np.unique(indices[np.isin(s, ks)] // n_var)
         if j.size:  # a fit depends on the draw and grid point of j only
-            fitted[n] = (j, batches(lambda i, _: _fit_chunk(sampler, i, n), j * n_var + ks[0]))
+            fitted[n] = (j, batches(_fit_chunk, (sampler, n), j * n_var + ks[0]))
     parts = []
     pos = spec.static(indices)
     for k, variant in enumerate(spec.variants):
@@ -462,7 +480,7 @@ def _run(sampler: Sampler, indices: np.ndarray) -> dict:
             if variant[1] == "gp":
                 j, fits = fitted[variant[2]]
                 gp = jax.tree.map(lambda a: a[np.searchsorted(j, idx // n_var)], fits)
-            rec = batches(lambda i, g: _run_chunk(sampler, variant, exp, i, g), idx, gp)
+            rec = batches(_run_chunk, (sampler, variant, exp), idx, gp)
             rec.update(index=idx, controller=np.full(idx.size, variant[0]), model=np.full(idx.size, variant[1]))
             rec.update({name: np.full(idx.size, v) for name, v in static})
             parts.append(rec)

@@ -24,7 +24,7 @@ Figures are simulated seconds per wall-clock second; compile time is excluded an
 reported separately.  The last line printed is one JSON object.
 
     python sweeps/benchmark.py            # B = 4096 (5-6 minutes on 2 cores)
-    python sweeps/benchmark.py --quick    # B = 64, none of the separate processes (a smoke run)
+    python sweeps/benchmark.py --quick    # B = 64, no separate processes, no ablations (a smoke run)
 """
 
 import argparse
@@ -367,7 +367,7 @@ def main():
             for k in range(steps):
                 y = rk4_step(f, k * DT, y, DT)
             row["numpy_batched"] = (0.0, (time.perf_counter() - t0) * n_steps / steps)
-        if B == batches[-1]:
+        if not args.quick:  # a smoke run skips the three ablation programs
             ablations = [(f, scan_args) for f in (scan, scan_no_ref_trig, scan_no_trig, scan_sincos)]
             for f, a in ablations[1:]:
                 _wall(f, *a)  # compiles
@@ -448,9 +448,10 @@ def main():
     summary["arfbl_jax_f32"] = results[(B, "arfbl_jax_f32")]
     summary["f32_vs_f64"] = summary["arfbl_jax_f32"] / summary["arfbl_jax"]
     summary["f32_max_dq"] = f32_gap[B]
-    summary["trig_share_reference"] = trig_share["reference"]
-    summary["trig_share_all"] = trig_share["all"]
-    summary["jax_scan_sincos"] = scan_ceiling
+    if not args.quick:
+        summary["trig_share_reference"] = trig_share["reference"]
+        summary["trig_share_all"] = trig_share["all"]
+        summary["jax_scan_sincos"] = scan_ceiling
     summary["slowdown_vs_scan"] = summary["jax_scan"] / summary["arfbl_jax"]
     summary["speedup_vs_numpy"] = summary["arfbl_jax"] / summary["numpy_batched"]
     summary["speedup_vs_scipy"] = summary["arfbl_jax"] / summary["scipy_loop"]

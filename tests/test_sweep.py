@@ -214,6 +214,25 @@ def test_shards_make_the_one_process_store(tmp_path, reference_run):
     assert bad.value.code == 2
 
 
+def test_several_cpu_devices_run_a_sweep_and_refuse_lapack(tmp_path, reference_run):
+    """One process with two CPU devices (one thread each): the batch is sharded over
+    them, and the store agrees with one device's (to rounding: the halves compile as
+    programs of their own).  A GP sweep, whose fits call LAPACK, is refused before it
+    runs instead of deadlocking."""
+    env = {**os.environ, "JAX_NUM_CPU_DEVICES": "2"}
+    env["XLA_FLAGS"] = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+    cli = [sys.executable, "-m", "arfbl_jax._cli", "sweep"]
+    store = tmp_path / "two-devices"
+    proc = subprocess.run([*cli, str(_spec(tmp_path)), "--out", str(store)], env=env, capture_output=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr.decode()[-2000:]
+    for k, v in _records(reference_run).items():
+        np.testing.assert_allclose(aj.open_sweep(store)[k].values, v, rtol=1e-9, err_msg=k)
+    gp = _spec(tmp_path, GP_SPEC, "gp.toml")
+    proc = subprocess.run([*cli, str(gp), "--out", str(tmp_path / "gp")], env=env, capture_output=True, timeout=600)
+    assert proc.returncode != 0 and "calls LAPACK (lapack_dpotrf_ffi" in proc.stderr.decode()
+    assert not (tmp_path / "gp" / "chunks").exists() or not list((tmp_path / "gp" / "chunks").glob("*.nc"))
+
+
 def test_jobs_make_the_one_process_store(tmp_path, reference_run, capsys):
     """``--jobs 2``: the shards in two child processes, pinned to a core each, make the
     store of one process, bit for bit; bad counts are refused."""
@@ -398,7 +417,7 @@ def test_baselines_in_a_sweep_are_the_single_runs(tmp_path):
         sampler = sp.sampler()
         params, ref, model = sampler.draw(i)
         if store == "gp":  # the sweep's fit, by its program (a fit elsewhere rounds differently)
-            model = jax.tree.map(lambda x: x[0], _fit_chunk(sampler, jnp.zeros(2, int), 10)[0])
+            model = jax.tree.map(lambda x: x[0], _fit_chunk(sampler, 10, jnp.zeros(2, int))[0])
         exp = sp.base
         sol = exp.simulate(sampler.plant, exp.make_controller(model, params, kind=kind), ref, params)
         assert str(ds["controller"].values[i]) == kind and int(ds["status"][i]) == 0, kind
