@@ -178,12 +178,10 @@ def test_gp_model_from_config(tmp_path, capsys, plant):
 def test_simulate_a_chain_writes_every_joint(tmp_path):
     # The Panda's first three joints, from its URDF (the whole arm compiles for longer).
     urdf = aj.robots.urdf_path("panda")
-    text = f'[plant]\nrobot = "urdf"\nurdf = "{urdf}"\ntip_link = "panda_link3"\npayload_mass = 0.1\n'
+    plant = f'[plant]\nrobot = "urdf"\nurdf = "{urdf}"\ntip_link = "panda_link3"\npayload_mass = 0.1\n'
     out = tmp_path / "chain.nc"
-    assert (
-        main(["simulate", str(_write(tmp_path, text + '[run]\ncontroller = "fbl"\nt1 = 0.02\n')), "--out", str(out)])
-        == 0
-    )
+    config = _write(tmp_path, plant + '[run]\ncontroller = "fbl"\nt1 = 0.02\n')
+    assert main(["simulate", str(config), "--out", str(out)]) == 0
     ds = xr.open_dataset(out)
     assert ds.sizes["joint"] == 3 and list(ds["joint"].values) == [1, 2, 3]
     assert ds.attrs["metric_status"] == 0 and np.all(np.isfinite(ds["tau"].values))

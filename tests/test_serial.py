@@ -17,7 +17,7 @@ ARMS = {name: robots.load(name) for name in robots.ROBOTS}
 PANDA4 = aj.SerialArm.from_urdf(robots.urdf_path("panda"), tip_link="panda_link4")
 IIWA4 = aj.SerialArm.from_urdf(robots.urdf_path("iiwa14"), tip_link="iiwa_link_4")
 PIN_TOLERANCE = 1e-10  # relative, as the two programs differ only in rounding
-N_STATES = 100  # every test's batch: the Panda's programs compile once for all of them
+N_STATES = 100  # one batch size: each program compiles once for all the tests that call it
 
 
 def random_states(arm, n, seed=0):
