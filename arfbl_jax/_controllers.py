@@ -97,10 +97,9 @@ class Gains(eqx.Module):
         ``Q_vv = p (1 + kp) / (2 kp kd)``.  (No LAPACK call: in a batch over gains on
         several CPU devices, XLA's batched LU kernels deadlock its thread pool.)"""
         kp, kd, p = self.kp, self.kd, self.p
-        diag = lambda x: jnp.diag(jnp.broadcast_to(x, kp.shape))
-        ee = diag(p * (1 + kp) / (2 * kd) + p * kd / (2 * kp))
-        ev = diag(p / (2 * kp))
-        vv = diag(p * (1 + kp) / (2 * kp * kd))
+        ee = jnp.diag(p * (1 + kp) / (2 * kd) + p * kd / (2 * kp))
+        ev = jnp.diag(p / (2 * kp))
+        vv = jnp.diag(p * (1 + kp) / (2 * kp * kd))
         return jnp.block([[ee, ev], [ev, vv]])
 
     def K_norm(self) -> Float[Array, ""]:

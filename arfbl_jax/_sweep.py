@@ -408,13 +408,13 @@ def _refuse_lapack(lowered) -> None:
 
 
 @eqx.filter_jit
-def _fit_chunk(sampler: Sampler, n_samples: int, idx, _=None):
+def _fit_chunk(sampler: Sampler, n_samples: int, idx):
     # One draw after another: vmapped L-BFGS loops hang XLA's CPU runtime (_gp._fit_one).
     return jax.lax.map(lambda i: sampler.gp(i, n_samples), idx)
 
 
 @eqx.filter_jit
-def _run_chunk(sampler: Sampler, variant: tuple, exp: Experiment, idx, gp):
+def _run_chunk(sampler: Sampler, variant: tuple, exp: Experiment, idx, gp=None):
     """Records of trajectories ``idx`` of ``variant`` under ``exp`` (the base experiment
     with their static axes' values); ``gp = (models, nmll)``: their GP models, one per
     trajectory (fitted once per draw for all its controllers)."""
@@ -449,14 +449,14 @@ def _run(sampler: Sampler, indices: np.ndarray) -> dict:
     several_cpus = len(devices) > 1 and devices[0].platform == "cpu"
 
     def batches(program, args, a, extra=None):
-        # program(*args, batch of a, the same rows of extra), one batch of ``size``
+        # program(*args, batch of a[, the same rows of extra]), one batch of ``size``
         # (sharded over the local devices) after another, results concatenated.
         out = []
         for b in range(0, a.size, size):
             part = a[b : b + size]
             pad = lambda x: np.concatenate([x, np.repeat(x[-1:], size - x.shape[0], 0)])
             rows = jax.tree.map(lambda x: pad(np.asarray(x)[b : b + size]), extra)
-            batch = (*args, jax.device_put(jnp.asarray(pad(part)), sharding), rows)
+            batch = (*args, jax.device_put(jnp.asarray(pad(part)), sharding), *([] if extra is None else [rows]))
             if several_cpus and not out:
                 _refuse_lapack(program.lower(*batch))
             res = program(*batch)
