@@ -483,8 +483,11 @@ def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
             tj = t + j.astype(float) * integ.dt
             return step(tj, *yp, field(tj, *yp))
 
-        # A loop: compile time and memory do not grow with sample_dt / dt.
-        yp = jax.lax.fori_loop(1, substeps, substep, yp)
+        # A loop: compile time and memory do not grow with sample_dt / dt.  Not even an
+        # empty one where a sample is one step: its body would be traced, linearised
+        # and compiled all the same.
+        if substeps > 1:
+            yp = jax.lax.fori_loop(1, substeps, substep, yp)
         return (k + 1, *yp, acc.update(obs, k, marks)), obs
 
     # Checkpointed: reverse-mode AD keeps one carry per save block and recomputes the
