@@ -4,8 +4,17 @@ import sys
 import tempfile
 from pathlib import Path
 
-import jax
-import pytest
+# XLA's CPU fusion emitters take 1.5-2.4x longer to compile than its elemental
+# emitters (measured on a simulate gradient, the Panda's dynamics and single eager
+# ops), and this suite compiles about 3,700 programs that run for milliseconds; run
+# time is the same within noise.  Set before JAX starts its backend, so the xdist
+# workers, notebook kernels and command-line subprocesses inherit it.
+_FAST_COMPILE = "--xla_cpu_use_fusion_emitters=false"
+if _FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FAST_COMPILE}".strip()
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 sys.path.insert(0, str(Path(__file__).parent))  # helpers.py, scipy_hard_law.py

@@ -220,7 +220,9 @@ def test_several_cpu_devices_run_a_sweep_and_refuse_lapack(tmp_path, reference_r
     programs of their own).  A GP sweep, whose fits call LAPACK, is refused before it
     runs instead of deadlocking."""
     env = {**os.environ, "JAX_NUM_CPU_DEVICES": "2"}
-    env["XLA_FLAGS"] = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+    env["XLA_FLAGS"] = (
+        f"{os.environ.get('XLA_FLAGS', '')} --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+    )
     cli = [sys.executable, "-m", "arfbl_jax._cli", "sweep"]
     store = tmp_path / "two-devices"
     proc = subprocess.run([*cli, str(_spec(tmp_path)), "--out", str(store)], env=env, capture_output=True, timeout=600)
