@@ -292,15 +292,7 @@ class GPModel(AbstractModel):
     def from_fit(cls, data: GPData, fit: GPFit) -> "GPModel":
         """The posterior mean of the fitted GPs (GPJax's representer weights, with the
         fit's jitter)."""
-
-        from gpjax import Dataset
-
-        def alpha(y, ell, var, noise):
-            return _gp_model(ell, var, noise).condition(Dataset(X=data.X, y=y[:, None])).representer_weights[:, 0]
-
-        hyper = (data.y, fit.lengthscale, fit.variance, fit.noise_std)
-        alphas = jax.vmap(alpha, in_axes=(1, 0, 0, 0))(*hyper)
-        return cls(data.X, fit.lengthscale, fit.variance, alphas, fit.noise_std)
+        return _posterior_mean(cls, data, fit)
 
     def save(self, path: str | Path, data: GPData | None = None, fit: GPFit | None = None) -> None:
         """Write ``.npz``: ``X``, ``lengthscale``, ``variance``, ``alpha`` (sample x
@@ -395,6 +387,20 @@ class GPModel(AbstractModel):
 
     def forward_dynamics(self, q, qdot, tau):
         return solve(self.M(q), tau - self.n(q, qdot))
+
+
+# Jitted: GPJax's conditioning run eagerly takes 4 s for the Panda's GP (hundreds of
+# small programs), compiled once 0.4 s.
+@eqx.filter_jit
+def _posterior_mean(cls, data: GPData, fit: GPFit) -> "GPModel":
+    from gpjax import Dataset
+
+    def alpha(y, ell, var, noise):
+        return _gp_model(ell, var, noise).condition(Dataset(X=data.X, y=y[:, None])).representer_weights[:, 0]
+
+    hyper = (data.y, fit.lengthscale, fit.variance, fit.noise_std)
+    alphas = jax.vmap(alpha, in_axes=(1, 0, 0, 0))(*hyper)
+    return cls(data.X, fit.lengthscale, fit.variance, alphas, fit.noise_std)
 
 
 def _factor(x, X, inv_ell):
