@@ -41,9 +41,35 @@ def _reproduce(args):
     return 0
 
 
+# One thread per device: with XLA's threads shared, two devices' programs compete
+# for them and gain less (docs/usage.md, Speed).
+ONE_THREAD_PER_DEVICE = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+
+
+def _cpu_devices(n: int) -> None:
+    """Give this process ``n`` CPU devices of one thread each.  JAX reads both settings
+    when its backend starts, so that must not have happened yet."""
+    import os
+
+    import jax
+    from jax._src.xla_bridge import backends_are_initialized
+
+    if n < 1:
+        raise ValueError(f"--devices: need at least 1, got {n}")
+    if n == 1:
+        return
+    if backends_are_initialized():
+        raise ValueError("--devices: JAX has already started in this process; run the command on its own")
+    jax.config.update("jax_num_cpu_devices", n)
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {ONE_THREAD_PER_DEVICE}".strip()
+
+
 def _sweep(args):
     from ._sweep import SweepSpec, run_sweep
 
+    if args.devices > 1 and args.jobs > 1:
+        raise ValueError("--devices: each of --jobs' processes runs on one core; use one or the other")
+    _cpu_devices(args.devices)
     spec = SweepSpec.load(args.spec)
     counts = run_sweep(spec, args.out, trajectories=args.trajectories, shard=args.shard, jobs=args.jobs)
     print(
@@ -114,6 +140,13 @@ def main(argv=None) -> int:
     )
     p.add_argument(
         "--jobs", type=int, default=1, help="run the sweep as this many shards in processes pinned to a core each"
+    )
+    p.add_argument(
+        "--devices",
+        type=int,
+        default=1,
+        help="run on this many CPU devices of one thread each, the batch split over them (e.g. one per core; "
+        "sweeps whose programs call LAPACK, chain arms of more than 2 joints and GP models, are refused)",
     )
     p.set_defaults(func=_sweep)
     p = sub.add_parser("report", help="summary tables and plots of a sweep store")

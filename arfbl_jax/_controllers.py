@@ -201,7 +201,7 @@ class RFBL(AbstractController):
     bounds: RobustBounds
     eps: Float[Array, ""] = eqx.field(default=0.5, converter=jnp.asarray)
     margin: Float[Array, ""] = eqx.field(default=1e-3, converter=jnp.asarray)
-    switching: Switching = Switching()
+    switching: Switching = eqx.field(default_factory=Switching)
 
     def __check_init__(self):
         check_range("eps", self.eps, lambda v: v > 0, "> 0")
@@ -235,7 +235,7 @@ class SlidingMode(AbstractController):
     gains: Gains
     k: Float[Array, ""] = eqx.field(default=50.0, converter=jnp.asarray)
     eps: Float[Array, ""] = eqx.field(default=0.5, converter=jnp.asarray)
-    switching: Switching = Switching()
+    switching: Switching = eqx.field(default_factory=Switching)
 
     def __check_init__(self):
         check_range("k", self.k, lambda v: v > 0, "> 0")
@@ -286,7 +286,7 @@ class GPRFBL(AbstractController):
     gains: Gains
     beta: Float[Array, ""] = eqx.field(default=2.0, converter=jnp.asarray)
     eps: Float[Array, ""] = eqx.field(default=0.5, converter=jnp.asarray)
-    switching: Switching = Switching()
+    switching: Switching = eqx.field(default_factory=Switching)
 
     def __check_init__(self):
         _check_variance_model(self.model, "GPRFBL")
@@ -364,7 +364,7 @@ class ARFBL(AbstractController):
     k_rho: Float[Array, ""] = eqx.field(default=1000.0, converter=jnp.asarray)
     eps: Float[Array, ""] = eqx.field(default=0.5, converter=jnp.asarray)
     eps1: Float[Array, ""] = eqx.field(default=0.0, converter=jnp.asarray)
-    switching: Switching = Switching()
+    switching: Switching = eqx.field(default_factory=Switching)
     sliding: Literal["equivalent", "pointwise"] = eqx.field(default="equivalent", static=True)
     relaxation: Float[Array, ""] = eqx.field(default=5e-4, converter=jnp.asarray)
     decrease: bool = eqx.field(default=False, static=True)

@@ -60,7 +60,7 @@ class Loop(eqx.Module):
     torque_limit: Float[Array, "*joint"] | None = eqx.field(
         default=None, converter=lambda x: x if x is None else jnp.asarray(x)
     )
-    switching: Switching = Switching()
+    switching: Switching = eqx.field(default_factory=Switching)
 
     def __check_init__(self):
         if self.control_dt is not None and not self.control_dt > 0:

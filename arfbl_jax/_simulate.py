@@ -153,7 +153,7 @@ def closed_loop(
     controller: AbstractController | SlotineLi,
     reference: SinusoidReference,
     Q: Float[Array, "2*joint 2*joint"],
-    loop: Loop = Loop(),
+    loop: Loop | None = None,
     phasor: Phasor | None = None,
 ) -> tuple[State, Observation]:
     """Vector field of the closed loop, and what is observed at ``(t, y)``;
@@ -166,7 +166,7 @@ def closed_loop(
     """
     q, qdot, rho_state = y
     t = jnp.asarray(t, dtype=float)
-    args = (plant, controller, reference, Q, loop, phasor)
+    args = (plant, controller, reference, Q, Loop() if loop is None else loop, phasor)
     if not controller.uses_surfaces:
         qdd, obs, _, rate = _evaluate(t, q, qdot, rho_state, *args)
         if rate is None:
@@ -333,10 +333,10 @@ def simulate(
     *,
     e0: Float[Array, "*joint"] | float = 0.0,
     t1: float = 10.0,
-    integrator: Integrator = Integrator(),
+    integrator: Integrator | None = None,
     rho0: float | Float[Array, ""] = 0.0,
     divergence_threshold: float | Float[Array, ""] = math.inf,
-    loop: Loop = Loop(),
+    loop: Loop | None = None,
     key: PRNGKeyArray | None = None,
     throw: bool = True,
 ) -> Solution:
@@ -362,6 +362,10 @@ def simulate(
     not ``SUCCESS``; batches that must go on (sweeps, tuning) pass ``throw=False``
     and read the status.
     """
+    # Defaults made here, not at import: a default argument's arrays would start JAX's
+    # backend when the package is imported, before the command line can configure it.
+    integrator = Integrator() if integrator is None else integrator
+    loop = Loop() if loop is None else loop
     args = (plant, controller, reference, e0, rho0, divergence_threshold, loop)
     run = lambda *a: _simulate(*a, key, t1, integrator, throw)
     if integrator.precision == "float64":

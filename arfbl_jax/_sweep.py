@@ -394,7 +394,7 @@ class Sampler(eqx.Module):
 
 
 def _refuse_lapack(lowered) -> None:
-    """Several CPU devices in one process (``JAX_NUM_CPU_DEVICES``) share XLA's thread
+    """Several CPU devices in one process (``--devices``, ``JAX_NUM_CPU_DEVICES``) share XLA's thread
     pool, and its batched LAPACK kernels (LU, Cholesky, triangular solves) wait on that
     pool from inside it: with every thread in such a kernel, the program deadlocks.  A
     chunk program that calls one is refused before it runs."""
@@ -403,7 +403,7 @@ def _refuse_lapack(lowered) -> None:
         raise SweepError(
             f"this sweep's program calls LAPACK ({', '.join(calls)}: general solves of chain arms, "
             "GP fits or GP variances), which deadlocks with several CPU devices in one process; "
-            "run it with one CPU device (unset JAX_NUM_CPU_DEVICES) and --jobs N for more cores"
+            "run it with one CPU device (no --devices, JAX_NUM_CPU_DEVICES unset) and --jobs N for more cores"
         )
 
 

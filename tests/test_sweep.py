@@ -214,25 +214,30 @@ def test_shards_make_the_one_process_store(tmp_path, reference_run):
     assert bad.value.code == 2
 
 
-def test_several_cpu_devices_run_a_sweep_and_refuse_lapack(tmp_path, reference_run):
-    """One process with two CPU devices (one thread each): the batch is sharded over
-    them, and the store agrees with one device's (to rounding: the halves compile as
-    programs of their own).  A GP sweep, whose fits call LAPACK, is refused before it
-    runs instead of deadlocking."""
-    env = {**os.environ, "JAX_NUM_CPU_DEVICES": "2"}
-    env["XLA_FLAGS"] = (
-        f"{os.environ.get('XLA_FLAGS', '')} --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-    )
-    cli = [sys.executable, "-m", "arfbl_jax._cli", "sweep"]
+def test_several_cpu_devices_run_a_sweep_and_refuse_lapack(tmp_path, reference_run, capsys):
+    """``--devices 2``: one process with two CPU devices (one thread each), the batch
+    sharded over them; the store agrees with one device's (to rounding: the halves
+    compile as programs of their own).  A GP sweep, whose fits call LAPACK, is refused
+    before it runs instead of deadlocking.  A process whose JAX has started cannot
+    change its devices, and says so."""
+    spec = _spec(tmp_path)
+    cli = [sys.executable, "-m", "arfbl_jax._cli", "sweep", "--devices", "2"]
     store = tmp_path / "two-devices"
-    proc = subprocess.run([*cli, str(_spec(tmp_path)), "--out", str(store)], env=env, capture_output=True, timeout=600)
+    proc = subprocess.run([*cli, str(spec), "--out", str(store)], capture_output=True, timeout=600)
     assert proc.returncode == 0, proc.stderr.decode()[-2000:]
     for k, v in _records(reference_run).items():
         np.testing.assert_allclose(aj.open_sweep(store)[k].values, v, rtol=1e-9, err_msg=k)
     gp = _spec(tmp_path, GP_SPEC, "gp.toml")
-    proc = subprocess.run([*cli, str(gp), "--out", str(tmp_path / "gp")], env=env, capture_output=True, timeout=600)
-    assert proc.returncode != 0 and "calls LAPACK (lapack_dpotrf_ffi" in proc.stderr.decode()
+    proc = subprocess.run([*cli, str(gp), "--out", str(tmp_path / "gp")], capture_output=True, timeout=600)
+    assert proc.returncode == 2 and "calls LAPACK (lapack_dpotrf_ffi" in proc.stderr.decode()
     assert not (tmp_path / "gp" / "chunks").exists() or not list((tmp_path / "gp" / "chunks").glob("*.nc"))
+    out = ["--out", str(tmp_path / "not-run")]
+    assert main(["sweep", str(spec), *out, "--devices", "2"]) == 2
+    assert main(["sweep", str(spec), *out, "--devices", "0"]) == 2
+    assert main(["sweep", str(spec), *out, "--devices", "2", "--jobs", "2"]) == 2
+    err = capsys.readouterr().err
+    assert "--devices: JAX has already started in this process" in err and "--devices: need at least 1, got 0" in err
+    assert "--devices: each of --jobs' processes runs on one core" in err and not (tmp_path / "not-run").exists()
 
 
 def test_jobs_make_the_one_process_store(tmp_path, reference_run, capsys):
