@@ -23,7 +23,7 @@ does), and
 Figures are simulated seconds per wall-clock second; compile time is excluded and
 reported separately.  The last line printed is one JSON object.
 
-    python sweeps/benchmark.py            # B = 4096 (5-6 minutes on 2 cores)
+    python sweeps/benchmark.py            # B = 4096 (about 5 minutes on 2 cores)
     python sweeps/benchmark.py --quick    # B = 64, no separate processes, no ablations (a smoke run)
 """
 
@@ -39,10 +39,10 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 import arfbl_jax as aj
+from arfbl_jax._cli import ONE_THREAD_PER_DEVICE
 from arfbl_jax._misc import sincos
 
 T1, DT = 1.0, 1e-3
-ONE_THREAD_PER_DEVICE = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 T_SCIPY = 0.01
 K_RHO, EPS, KP, KD = 1000.0, 0.5, 100.0, 20.0
 
