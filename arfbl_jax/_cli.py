@@ -52,15 +52,15 @@ def _cpu_devices(n: int) -> None:
     import os
 
     import jax
-    from jax._src.xla_bridge import backends_are_initialized
 
     if n < 1:
         raise ValueError(f"--devices: need at least 1, got {n}")
     if n == 1:
         return
-    if backends_are_initialized():
-        raise ValueError("--devices: JAX has already started in this process; run the command on its own")
-    jax.config.update("jax_num_cpu_devices", n)
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError:  # JAX refuses once its backend has started
+        raise ValueError("--devices: JAX has already started in this process; run the command on its own") from None
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {ONE_THREAD_PER_DEVICE}".strip()
 
 

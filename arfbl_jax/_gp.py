@@ -389,8 +389,8 @@ class GPModel(AbstractModel):
         return solve(self.M(q), tau - self.n(q, qdot))
 
 
-# Jitted: GPJax's conditioning run eagerly takes 4 s for the Panda's GP (hundreds of
-# small programs), compiled once 0.4 s.
+# Jitted: GPJax's conditioning and the model's factors, run eagerly, take 4 s for the
+# Panda's GP (hundreds of small programs); as one program, 1.3 s with its compile.
 @eqx.filter_jit
 def _posterior_mean(cls, data: GPData, fit: GPFit) -> "GPModel":
     from gpjax import Dataset
