@@ -9,7 +9,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._dynamics import AbstractModel, RRArm
-from ._misc import concrete, solve
+from ._misc import concrete, safe_norm, solve
 from ._references import SinusoidReference
 
 
@@ -59,6 +59,13 @@ class BoundsGrid(eqx.Module):
 
 
 def _spectral_norm(A):
+    """``||A||_2``.  For 2x2, in closed form: ``(|(a + d, c - b)| + |(a - d, b + c)|) / 2``
+    (a sum of non-negative terms, no cancellation), with no call to LAPACK's SVD: a
+    batched LAPACK kernel deadlocks with several CPU devices in one process, and the
+    RR arm's RFBL bounds are searched inside every sweep chunk."""
+    if A.shape == (2, 2):
+        (a, b), (c, d) = A[0], A[1]
+        return 0.5 * (safe_norm(jnp.stack([a + d, c - b])) + safe_norm(jnp.stack([a - d, b + c])))
     return jnp.linalg.norm(A, ord=2)
 
 

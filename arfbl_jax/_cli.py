@@ -146,7 +146,7 @@ def main(argv=None) -> int:
         type=int,
         default=1,
         help="run on this many CPU devices of one thread each, the batch split over them (e.g. one per core; "
-        "sweeps whose programs call LAPACK, chain arms of more than 2 joints and GP models, are refused)",
+        "sweeps whose programs call LAPACK, RFBL on arms of more than 2 joints and GP models, are refused)",
     )
     p.set_defaults(func=_sweep)
     p = sub.add_parser("report", help="summary tables and plots of a sweep store")

@@ -401,8 +401,8 @@ def _refuse_lapack(lowered) -> None:
     calls = sorted(set(re.findall(r"lapack_\w+", lowered.as_text())))
     if calls:
         raise SweepError(
-            f"this sweep's program calls LAPACK ({', '.join(calls)}: general solves of chain arms, "
-            "GP fits or GP variances), which deadlocks with several CPU devices in one process; "
+            f"this sweep's program calls LAPACK ({', '.join(calls)}: RFBL's bounds on arms of more than "
+            "2 joints, GP fits or GP variances), which deadlocks with several CPU devices in one process; "
             "run it with one CPU device (no --devices, JAX_NUM_CPU_DEVICES unset) and --jobs N for more cores"
         )
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import arfbl_jax as aj
-from arfbl_jax._bounds import _search
+from arfbl_jax._bounds import _search, _spectral_norm
 
 pytestmark = pytest.mark.usefixtures("strict_promotion")
 
@@ -36,6 +36,21 @@ def test_robust_bounds_against_brute_force(plant, model, reference):
     errs = jax.vmap(lambda q, v: jnp.linalg.norm(model.n(q, v) - plant.n(q, v)))(qs, vs)
     assert float(errs.max()) <= float(b.Phi) * (1 + 1e-9)
     assert float(errs.max()) >= 0.97 * float(b.Phi)
+
+
+def test_the_2x2_spectral_norm_is_the_svds_without_lapack():
+    """The closed form (no LAPACK call, so sweeps of RFBL on the RR arm can run on
+    several CPU devices) against the SVD's norm and its gradient: random, rank-one,
+    rotation-like and zero matrices."""
+    A = np.random.default_rng(0).normal(size=(500, 2, 2)) * np.logspace(-6, 6, 500)[:, None, None]
+    A[:3] = [np.outer([1.0, 2.0], [3.0, -1.0]), [[0.6, -0.8], [0.8, 0.6]], [[0.0, 0.0], [0.0, 0.0]]]
+    ours = jax.vmap(_spectral_norm)(jnp.asarray(A))
+    np.testing.assert_allclose(ours, np.linalg.norm(A, 2, axis=(1, 2)), rtol=4e-16 * 4, atol=0)
+    assert "lapack" not in jax.jit(_spectral_norm).lower(jnp.asarray(A[3])).as_text()
+    svd = lambda a: jnp.linalg.svd(a, compute_uv=False)[0]
+    for a in A[3:50]:
+        np.testing.assert_allclose(jax.grad(_spectral_norm)(a), jax.grad(svd)(a), rtol=1e-10, atol=1e-12)
+    assert np.all(np.isfinite(jax.grad(_spectral_norm)(jnp.zeros((2, 2)))))
 
 
 def test_rfbl_refuses_alpha_at_least_one(plant, reference, gains):

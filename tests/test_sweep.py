@@ -214,10 +214,30 @@ def test_shards_make_the_one_process_store(tmp_path, reference_run):
     assert bad.value.code == 2
 
 
+RFBL_SPEC = """
+[sweep]
+trajectories = 4
+batch = 4
+controllers = ["rfbl"]
+perturbation_delta = 0.2
+
+[base.run]
+t1 = 0.1
+
+[base.switching]
+sliding = "pointwise"
+
+[base.bounds]
+q = 11
+q_coarse = 5
+qdot = 3
+"""
+
+
 def test_several_cpu_devices_run_a_sweep_and_refuse_lapack(tmp_path, reference_run, capsys):
     """``--devices 2``: one process with two CPU devices (one thread each), the batch
     sharded over them; the store agrees with one device's (to rounding: the halves
-    compile as programs of their own).  A GP sweep, whose fits call LAPACK, is refused
+    compile as programs of their own), RFBL's with its bounds too.  A GP sweep, whose fits call LAPACK, is refused
     before it runs instead of deadlocking.  A process whose JAX has started cannot
     change its devices, and says so."""
     spec = _spec(tmp_path)
@@ -227,6 +247,14 @@ def test_several_cpu_devices_run_a_sweep_and_refuse_lapack(tmp_path, reference_r
     assert proc.returncode == 0, proc.stderr.decode()[-2000:]
     for k, v in _records(reference_run).items():
         np.testing.assert_allclose(aj.open_sweep(store)[k].values, v, rtol=1e-9, err_msg=k)
+    # RFBL on the RR arm searches its bounds inside the chunk program (LAPACK-free).
+    rfbl = _spec(tmp_path, RFBL_SPEC, "rfbl.toml")
+    assert main(["sweep", str(rfbl), "--out", str(tmp_path / "rfbl-one")]) == 0
+    proc = subprocess.run([*cli, str(rfbl), "--out", str(tmp_path / "rfbl-two")], capture_output=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr.decode()[-2000:]
+    one, two = (aj.open_sweep(tmp_path / f"rfbl-{n}") for n in ("one", "two"))
+    for k in ("ss_rms", "max_e", "peak_tau", "tv_per_s", "status", "omega"):
+        np.testing.assert_allclose(two[k].values, one[k].values, rtol=1e-9, err_msg=k)
     gp = _spec(tmp_path, GP_SPEC, "gp.toml")
     proc = subprocess.run([*cli, str(gp), "--out", str(tmp_path / "gp")], capture_output=True, timeout=600)
     assert proc.returncode == 2 and "calls LAPACK (lapack_dpotrf_ffi" in proc.stderr.decode()
