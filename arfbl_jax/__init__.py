@@ -28,6 +28,7 @@ from ._controllers import Signals as Signals
 from ._controllers import SlidingMode as SlidingMode
 from ._controllers import Surfaces as Surfaces
 from ._controllers import Switching as Switching
+from ._controllers import rfbl_rho_limit as rfbl_rho_limit
 from ._dynamics import AbstractModel as AbstractModel
 from ._dynamics import AbstractRigidBody as AbstractRigidBody
 from ._dynamics import RRArm as RRArm

@@ -191,6 +191,21 @@ def _boundary_layer(switching: Switching, eps, rho, z, z_norm):
     return rho * z / switching.maximum(z_norm, eps, eps)
 
 
+# Classical RK4 is stable on a real eigenvalue lambda < 0 while |lambda| dt <= 2.785.
+RK4_STABILITY = 2.785
+
+
+def rfbl_rho_limit(gains: Gains, eps, dt) -> Float[Array, ""]:
+    """The largest ``rho`` whose boundary layer a fixed RK4 step ``dt`` integrates
+    stably: inside the layer RFBL's robust term is the feedback ``(rho / eps) z``, with
+    ``z = Q_ev e + Q_vv edot``, a fast mode of rate about ``kd + (rho / eps) Q_vv``, so
+    ``rho < eps (2.785 / dt - kd) / Q_vv`` (the smallest over the joints).  Above it the
+    step throws the state out of the layer each step: the run chatters on
+    ``||z|| = eps`` and its metrics depend on the step, not on the law."""
+    q_vv = jnp.diag(gains.Q())[gains.kp.shape[0] :]
+    return jnp.min(eps * (RK4_STABILITY / dt - gains.kd) / q_vv)
+
+
 class RFBL(AbstractController):
     """Robust feedback linearisation from known bounds: eq. 14 with ``w`` of eq. 12 and
     ``rho`` of eq. 11 evaluated online with the current ``||xi||``, times

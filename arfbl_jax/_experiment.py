@@ -24,7 +24,17 @@ from jaxtyping import Array, Float, PRNGKeyArray
 from . import robots
 from ._adaptive import SlotineLi
 from ._bounds import BoundsGrid, RobustBounds, joint_box, robust_bounds
-from ._controllers import ARFBL, FBL, GPRFBL, RFBL, AbstractController, Gains, SlidingMode, Switching
+from ._controllers import (
+    ARFBL,
+    FBL,
+    GPRFBL,
+    RFBL,
+    AbstractController,
+    Gains,
+    SlidingMode,
+    Switching,
+    rfbl_rho_limit,
+)
 from ._dynamics import FACTOR_NAMES, AbstractModel, RRArm, nominal_model, random_perturbation
 from ._gp import MIN_SAMPLES, GPData, GPFit, GPModel, fit_gp, identification_data
 from ._loop import Loop
@@ -787,9 +797,7 @@ class Experiment(Section):
         values of ``params`` (default: the settings'); RFBL needs ``bounds``."""
         p = self.make_params() if params is None else params
         kind = kind or self.run.controller
-        kd = 2 * jnp.sqrt(p.kp) if p.kd is None else p.kd
-        n = self.n_joints
-        gains = Gains(jnp.broadcast_to(p.kp, (n,)), jnp.broadcast_to(kd, (n,)), p.p)
+        gains = self.make_gains(p)
         s, switching = self.switching, self.make_switching(p)
         if kind == "fbl":
             return FBL(model, gains)
@@ -798,7 +806,7 @@ class Experiment(Section):
         if kind == "gprfbl":
             return GPRFBL(model, gains, beta=p.beta, eps=p.eps, switching=switching)
         if kind == "slotine_li":
-            home = jnp.zeros(n) if self.reference_home is None else self.reference_home
+            home = jnp.zeros(self.n_joints) if self.reference_home is None else self.reference_home
             return SlotineLi.matched(model, gains, home, adaptation=p.adaptation)
         if kind == "rfbl":
             if bounds is None:
@@ -869,6 +877,22 @@ class Experiment(Section):
             torque_limit=limit,
             switching=self.make_switching(p),
         )
+
+    def make_gains(self, params: Params) -> Gains:
+        """The PD gains and Lyapunov weight of ``params`` (``kd = None``: ``2 sqrt(kp)``)."""
+        kd = 2 * jnp.sqrt(params.kp) if params.kd is None else params.kd
+        n = self.n_joints
+        return Gains(jnp.broadcast_to(params.kp, (n,)), jnp.broadcast_to(kd, (n,)), params.p)
+
+    def rfbl_rho_limit(self, params: Params | None = None) -> Float[Array, ""] | None:
+        """:func:`rfbl_rho_limit` at this experiment's step for the gains and ``eps`` of
+        ``params`` (default: the settings'); ``None`` unless the closed loop runs on a
+        fixed RK4 step (adaptive steps, other methods and sampled loops have other limits)."""
+        i = self.integrator
+        if i.adaptive or i.solver != "rk4" or self.loop.control_dt is not None:
+            return None
+        p = self.make_params() if params is None else params
+        return rfbl_rho_limit(self.make_gains(p), p.eps, i.dt)
 
     def make_switching(self, params: Params) -> Switching:
         """``[switching]`` with the temperature of ``params``."""

@@ -6,6 +6,8 @@ import io
 import itertools
 from typing import TYPE_CHECKING
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import xarray as xr
 
@@ -98,6 +100,8 @@ def claim_rows(ds: xr.Dataset, partner: str) -> list[dict] | None:
         return [{"axis": "all", "value": "", "pairs": 0, "excluded_pairs": excluded}]
     eps = ds["eps"].values[a] if "eps" in ds else np.full(a.size, spec.base.controller.eps)
     decided = [(c, *c.decide(_metrics(ds, a), _metrics(ds, b), eps)) for c in CLAIMS if c.partner == partner]
+    if partner == "rfbl" and (limit := _rfbl_rho_limits(spec, ds["trajectory"].values[b])) is not None:
+        decided.append((None, ds["final_rho"].values[b] > limit, None))
     lab = labels(ds)[a]
     groups = [("all", "", np.ones(a.size, bool))]
     for axis in spec.grid:
@@ -110,12 +114,25 @@ def claim_rows(ds: xr.Dataset, partner: str) -> list[dict] | None:
             continue
         row = {"axis": axis, "value": value, "pairs": int(sel.sum())}
         for c, holds, evidence in decided:
+            if c is None:  # RFBL's rho(T) beyond the step's stable limit (rfbl_rho_limit)
+                row["rfbl_step_limited_fraction"] = float(np.mean(holds[sel]))
+                continue
             row[f"claim{c.number}_fraction"] = float(np.mean(holds[sel]))
             if c.headline:
                 row[f"claim{c.number}_median_{c.headline}"] = float(np.median(evidence[c.headline][sel]))
         rows.append(row)
     rows[0]["excluded_pairs"] = excluded
     return rows
+
+
+def _rfbl_rho_limits(spec, trajectories) -> np.ndarray | None:
+    """``Experiment.rfbl_rho_limit`` of each of ``trajectories`` (its gains and eps), or
+    ``None`` where the sweep's step is not a fixed RK4 step of the continuous loop."""
+    base, sampler = spec.base, spec.sampler()
+    if base.rfbl_rho_limit() is None or "control_dt" in spec.axis_names:
+        return None
+    limit = jax.jit(jax.vmap(lambda i: base.rfbl_rho_limit(sampler.params(i)[0])))
+    return np.asarray(limit(jnp.asarray(trajectories)))
 
 
 def _claims_markdown(rows, partner) -> str:
@@ -125,13 +142,19 @@ def _claims_markdown(rows, partner) -> str:
     lines += [f"- claim {c.number}: {c.statement}" for c in claims] + [""]
     if rows[0]["pairs"] == 0:
         return "\n".join(lines) + f"\nNo pair to decide them on: in all {rows[0]['excluded_pairs']} a member failed.\n"
-    cols = [k for k in rows[0] if k.startswith("claim")]
+    cols = [k for k in rows[0] if k.startswith("claim") or k == "rfbl_step_limited_fraction"]
     lines += ["| axis | value | pairs | " + " | ".join(cols) + " |", "|---|---|---|" + "---|" * len(cols)]
     for r in rows:
         cells = [f"{r[k]:.0%}" if k.endswith("fraction") else f"{r[k]:.3g}" for k in cols]
         lines.append(f"| {r['axis']} | {r['value']} | {r['pairs']} | " + " | ".join(cells) + " |")
     if rows[0]["excluded_pairs"]:
         lines.append(f"\n{rows[0]['excluded_pairs']} pairs excluded (a member failed).")
+    if "rfbl_step_limited_fraction" in rows[0]:
+        lines.append(
+            "\nrfbl_step_limited: pairs whose RFBL rho(T) exceeds what the fixed RK4 step integrates stably "
+            "in its boundary layer (arfbl_jax.rfbl_rho_limit); their RFBL metrics depend on the step: "
+            "rerun RFBL with a smaller integrator.dt."
+        )
     return "\n".join(lines) + "\n"
 
 

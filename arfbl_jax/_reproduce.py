@@ -309,8 +309,14 @@ def claims_experiment5(exp) -> list[dict]:
 
 def claims_experiment1(exp) -> list[dict]:
     eps, runs = exp["experiment"].controller.eps, exp["runs"]
+    # RFBL's rho(T) beside the largest rho the step integrates stably in the boundary
+    # layer: above it, RFBL's metrics are the step's, not the law's.
+    limit = exp["experiment"].rfbl_rho_limit()
+    step = (
+        {} if limit is None else {"rho_rfbl_T": float(runs["RFBL"].metrics.final_rho), "rfbl_rho_limit": float(limit)}
+    )
     return [
-        _decide(1, runs, "ARFBL", "RFBL", eps),
+        _decide(1, runs, "ARFBL", "RFBL", eps, **step),
         _decide(2, runs, "ARFBL", "RFBL", eps),
         _decide(7, runs, "ARFBL_eps1", None, eps),
     ]

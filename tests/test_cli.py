@@ -133,6 +133,9 @@ def test_reproduce_writes_claims_and_the_readme_reports_them(tmp_path):
     assert by["D2-layer"]["holds"] == (ev["max_z_norm_last_quarter"] < ev["eps"])
     ev = by[1]["evidence"]
     assert by[1]["holds"] == (ev["ss_rms_arfbl"] <= 1.5 * ev["ss_rms_rfbl"])
+    # The default RFBL run is within the 1 ms step's stable rho; the Panda's is far beyond.
+    assert ev["rho_rfbl_T"] < ev["rfbl_rho_limit"] == pytest.approx(54.75, abs=0.01)
+    assert by["1-panda"]["evidence"]["rho_rfbl_T"] > 100 * by["1-panda"]["evidence"]["rfbl_rho_limit"]
     ev = by[7]["evidence"]
     assert by[7]["holds"] == (ev["max_z_norm_second_half"] < ev["eps"])
     ev = by["1-panda"]["evidence"]

@@ -1,3 +1,5 @@
+import math
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -21,6 +23,25 @@ def test_Q_solves_lyapunov_equation():
     Q0 = np.asarray(aj.Gains.default().Q())
     np.testing.assert_allclose(Q0[2:, :2], 5 * np.eye(2), atol=1e-12)
     np.testing.assert_allclose(Q0[2:, 2:], 25.25 * np.eye(2), atol=1e-12)
+
+
+@pytest.mark.parametrize("kp, p, eps, dt", [(100.0, 1000.0, 0.5, 1e-3), (50.0, 10.0, 0.2, 2.5e-4)])
+def test_rfbl_rho_limit_is_where_rk4_turns_unstable_in_the_layer(kp, p, eps, dt):
+    """Inside the layer RFBL's closed loop is, per joint, ``edd = -kp e - kd ed - (rho /
+    eps) z`` with ``z = Q_ev e + Q_vv ed``: one RK4 step of it has spectral radius at most
+    1 just below the limit and above 1 just above it."""
+    gains = aj.Gains.default(kp=kp, p=p)
+    limit = float(aj.rfbl_rho_limit(gains, eps, dt))
+    Q = np.asarray(gains.Q())
+    kd, q_ev, q_vv = float(gains.kd[0]), Q[0, 2], Q[2, 2]
+
+    def radius(rho):
+        g = rho / eps
+        A = dt * np.array([[0.0, 1.0], [-(kp + g * q_ev), -(kd + g * q_vv)]])
+        step = sum(np.linalg.matrix_power(A, k) / math.factorial(k) for k in range(5))
+        return max(abs(np.linalg.eigvals(step)))
+
+    assert radius(0.995 * limit) <= 1 < radius(1.005 * limit)
 
 
 def test_smooth_switches_converge_to_hard():

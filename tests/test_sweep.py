@@ -216,10 +216,13 @@ def test_shards_make_the_one_process_store(tmp_path, reference_run):
 
 RFBL_SPEC = """
 [sweep]
-trajectories = 4
+trajectories = 8
 batch = 4
-controllers = ["rfbl"]
+controllers = ["arfbl", "rfbl"]
 perturbation_delta = 0.2
+
+[random]
+eps = {uniform = [0.3, 3.0]}
 
 [base.run]
 t1 = 0.1
@@ -255,6 +258,12 @@ def test_several_cpu_devices_run_a_sweep_and_refuse_lapack(tmp_path, reference_r
     one, two = (aj.open_sweep(tmp_path / f"rfbl-{n}") for n in ("one", "two"))
     for k in ("ss_rms", "max_e", "peak_tau", "tv_per_s", "status", "omega"):
         np.testing.assert_allclose(two[k].values, one[k].values, rtol=1e-9, err_msg=k)
+    # The claims on its pairs count the RFBL runs whose rho is beyond the 1 ms step's limit.
+    rfbl = one["controller"].values.astype(str) == "rfbl"
+    limit = [float(aj.rfbl_rho_limit(aj.Gains.default(), eps, 1e-3)) for eps in one["eps"].values[rfbl]]
+    above = one["final_rho"].values[rfbl] > limit
+    row = aj.claim_rows(one, "rfbl")[0]
+    assert row["pairs"] == 4 and row["rfbl_step_limited_fraction"] == np.mean(above)
     gp = _spec(tmp_path, GP_SPEC, "gp.toml")
     proc = subprocess.run([*cli, str(gp), "--out", str(tmp_path / "gp")], capture_output=True, timeout=600)
     assert proc.returncode == 2 and "calls LAPACK (lapack_dpotrf_ffi" in proc.stderr.decode()
