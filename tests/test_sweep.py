@@ -214,34 +214,21 @@ def test_shards_make_the_one_process_store(tmp_path, reference_run):
     assert bad.value.code == 2
 
 
-RFBL_SPEC = """
-[sweep]
-trajectories = 8
-batch = 4
-controllers = ["arfbl", "rfbl"]
-perturbation_delta = 0.2
-
-[random]
-eps = {uniform = [0.3, 3.0]}
-
-[base.run]
-t1 = 0.1
-
-[base.switching]
-sliding = "pointwise"
-
-[base.bounds]
-q = 11
-q_coarse = 5
-qdot = 3
-"""
+# RFBL beside ARFBL, with eps drawn wide enough that its rho straddles the step's limit.
+RFBL_SPEC = (
+    SPEC.replace('["arfbl", "fbl"]', '["arfbl", "rfbl"]')
+    .replace("trajectories = 12", "trajectories = 8")
+    .replace("[0.3, 0.7]", "[0.3, 3.0]")
+    .replace("t1 = 0.3", "t1 = 0.1")
+    + "\n[base.bounds]\nq = 11\nq_coarse = 5\nqdot = 3\n"
+)
 
 
 def test_several_cpu_devices_run_a_sweep_and_refuse_lapack(tmp_path, reference_run, capsys):
     """``--devices 2``: one process with two CPU devices (one thread each), the batch
     sharded over them; the store agrees with one device's (to rounding: the halves
-    compile as programs of their own), RFBL's with its bounds too.  A GP sweep, whose fits call LAPACK, is refused
-    before it runs instead of deadlocking.  A process whose JAX has started cannot
+    compile as programs of their own), RFBL's with its bounds too.  A GP sweep, whose
+    fits call LAPACK, is refused before it runs instead of deadlocking.  A process whose JAX has started cannot
     change its devices, and says so."""
     spec = _spec(tmp_path)
     cli = [sys.executable, "-m", "arfbl_jax._cli", "sweep", "--devices", "2"]
