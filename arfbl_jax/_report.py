@@ -100,8 +100,9 @@ def claim_rows(ds: xr.Dataset, partner: str) -> list[dict] | None:
         return [{"axis": "all", "value": "", "pairs": 0, "excluded_pairs": excluded}]
     eps = ds["eps"].values[a] if "eps" in ds else np.full(a.size, spec.base.controller.eps)
     decided = [(c, *c.decide(_metrics(ds, a), _metrics(ds, b), eps)) for c in CLAIMS if c.partner == partner]
+    step_limited = None  # RFBL's rho(T) beyond what the step integrates stably (rfbl_rho_limit)
     if partner == "rfbl" and (limit := _rfbl_rho_limits(spec, ds["trajectory"].values[b])) is not None:
-        decided.append((None, ds["final_rho"].values[b] > limit, None))
+        step_limited = ds["final_rho"].values[b] > limit
     lab = labels(ds)[a]
     groups = [("all", "", np.ones(a.size, bool))]
     for axis in spec.grid:
@@ -114,12 +115,11 @@ def claim_rows(ds: xr.Dataset, partner: str) -> list[dict] | None:
             continue
         row = {"axis": axis, "value": value, "pairs": int(sel.sum())}
         for c, holds, evidence in decided:
-            if c is None:  # RFBL's rho(T) beyond the step's stable limit (rfbl_rho_limit)
-                row["rfbl_step_limited_fraction"] = float(np.mean(holds[sel]))
-                continue
             row[f"claim{c.number}_fraction"] = float(np.mean(holds[sel]))
             if c.headline:
                 row[f"claim{c.number}_median_{c.headline}"] = float(np.median(evidence[c.headline][sel]))
+        if step_limited is not None:
+            row["rfbl_step_limited_fraction"] = float(np.mean(step_limited[sel]))
         rows.append(row)
     rows[0]["excluded_pairs"] = excluded
     return rows
