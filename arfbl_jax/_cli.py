@@ -31,6 +31,14 @@ def _simulate(args):
         f"wrote {args.out}: ss_rms = {float(m.ss_rms):.4g} rad, max ||e|| = {float(m.max_e):.4g} rad, "
         f"final rho = {float(m.final_rho):.4g}, status = {int(status)} ({status.message})"
     )
+    limit = exp.rfbl_rho_limit() if exp.run.controller == "rfbl" else None
+    if limit is not None and float(m.final_rho) > float(limit):
+        print(
+            f"warning: RFBL's final rho {float(m.final_rho):.4g} exceeds {float(limit):.4g}, the largest the "
+            f"{exp.integrator.dt:g} s RK4 step integrates stably in the boundary layer (arfbl_jax.rfbl_rho_limit): "
+            "these metrics are the step's; rerun with a smaller integrator.dt",
+            file=sys.stderr,
+        )
     return 0 if status == Status.SUCCESS else 3
 
 

@@ -104,6 +104,18 @@ def test_rfbl_refusal_at_the_command_line(tmp_path, capsys):
     assert "alpha" in capsys.readouterr().err and not out.exists()
 
 
+def test_simulate_warns_when_rfbl_outruns_the_step(tmp_path, capsys):
+    """RFBL's rho (about 45) against the 1 ms step's limit, eps (2785 - kd) / Q_vv: 54.75
+    at eps = 0.5, 5.5 at eps = 0.05."""
+    base = "[run]\ncontroller = 'rfbl'\nt1 = 0.2\n[bounds]\nq = 31\nq_coarse = 9\nqdot = 3\n"
+    for eps, warned in ((0.5, False), (0.05, True)):
+        spec = _write(tmp_path, base + f"[controller]\neps = {eps}\n")
+        assert main(["simulate", str(spec), "--out", str(tmp_path / f"{eps}.nc")]) == 0
+        err = capsys.readouterr().err
+        assert ("warning: RFBL's final rho" in err) == warned, err
+    assert "exceeds 5.475, the largest the 0.001 s RK4 step integrates stably" in err
+
+
 def test_command_line_exit_code(tmp_path):
     proc = subprocess.run(
         [
