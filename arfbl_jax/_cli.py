@@ -1,6 +1,7 @@
 """The ``arfbl-jax`` command line."""
 
 import argparse
+import os
 import sys
 
 
@@ -57,8 +58,6 @@ ONE_THREAD_PER_DEVICE = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism
 def _cpu_devices(n: int) -> None:
     """Give this process ``n`` CPU devices of one thread each.  JAX reads both settings
     when its backend starts, so that must not have happened yet."""
-    import os
-
     import jax
 
     if n < 1:
