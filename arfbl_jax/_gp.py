@@ -24,7 +24,7 @@ from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from ._dynamics import AbstractModel
 from ._io import atomic_write
-from ._misc import solve
+from ._misc import pairwise_sum, solve, sum_terms
 from ._references import SinusoidReference
 
 MIN_SAMPLES = 5
@@ -359,7 +359,7 @@ class GPModel(AbstractModel):
     def tau_hat(self, q, qdot, qdd) -> Float[Array, " joint"]:
         """The raw posterior mean of the torques."""
         x = jnp.concatenate([q, qdot, qdd])
-        return jnp.sum(self.weights * _factor(x, self.X, self.inv_ell), -1)
+        return pairwise_sum(self.weights * _factor(x, self.X, self.inv_ell))
 
     def _q_weights(self, q):
         n = self.n_joints
@@ -371,19 +371,19 @@ class GPModel(AbstractModel):
 
     def M(self, q):
         wq = self._q_weights(q) * self.k_v0
-        return jnp.sum(wq[:, None, :] * self.dk_a, -1)  # (joint i, column j) = tau_hat_i(q, 0, e_j) - g_hat_i(q)
+        return pairwise_sum(wq[:, None, :] * self.dk_a)  # (joint i, column j) = tau_hat_i(q, 0, e_j) - g_hat_i(q)
 
     def n(self, q, qdot):
-        return jnp.sum(self._q_weights(q) * self._v_factor(qdot) * self.k_a0, -1)
+        return pairwise_sum(self._q_weights(q) * self._v_factor(qdot) * self.k_a0)
 
     def g(self, q):
-        return jnp.sum(self._q_weights(q) * self.k_v0 * self.k_a0, -1)
+        return pairwise_sum(self._q_weights(q) * self.k_v0 * self.k_a0)
 
     def inverse_dynamics(self, q, qdot, u):
         # M_hat u + n_hat with one evaluation of the q factor.
         wq = self._q_weights(q)
-        step = jnp.sum(u[None, :, None] * self.dk_a, 1)
-        return jnp.sum(wq * (self.k_v0 * step + self._v_factor(qdot) * self.k_a0), -1)
+        step = sum_terms(u[j] * self.dk_a[:, j] for j in range(u.shape[0]))
+        return pairwise_sum(wq * (self.k_v0 * step + self._v_factor(qdot) * self.k_a0))
 
     def forward_dynamics(self, q, qdot, tau):
         return solve(self.M(q), tau - self.n(q, qdot))
@@ -407,7 +407,7 @@ def _factor(x, X, inv_ell):
     """``exp(-0.5 sum_d ((x_d - X_nd) / ell_jd)^2)`` for every joint ``j`` and sample
     ``n``: shape (joint, sample)."""
     d = (x[None, None, :] - X[None, :, :]) * inv_ell[:, None, :]
-    return jnp.exp(-0.5 * jnp.sum(d**2, -1))
+    return jnp.exp(-0.5 * sum_terms(d[..., k] ** 2 for k in range(x.shape[0])))
 
 
 def fit_diagnostics(data: GPData, fit: GPFit, model: "GPModel") -> dict:

@@ -15,6 +15,17 @@ def sum_terms(terms):
     return total
 
 
+def pairwise_sum(x: Float[Array, "... n"]) -> Float[Array, "..."]:
+    """``x``'s sum over its last axis as pairwise additions of halves (no reduction: XLA's
+    CPU backend hands a reduction to a single-threaded YNNPACK kernel, which then holds
+    everything that feeds it, a GP's kernel evaluations included)."""
+    while x.shape[-1] > 1:
+        h = x.shape[-1] // 2
+        half = x[..., :h] + x[..., h : 2 * h]
+        x = jnp.concatenate([half, x[..., 2 * h :]], -1) if x.shape[-1] % 2 else half
+    return x[..., 0]
+
+
 def matvec(A: Float[Array, "n n"], x: Float[Array, " n"]) -> Float[Array, " n"]:
     # Unrolled products and sums, neither a dot nor a reduction: under vmap a batch of
     # tiny dots lowers to a slow batched matmul on CPU, and each reduction ends an XLA

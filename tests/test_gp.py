@@ -1,3 +1,4 @@
+import math
 import warnings
 
 import equinox as eqx
@@ -9,6 +10,7 @@ from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
 import arfbl_jax as aj
+from arfbl_jax._misc import pairwise_sum
 
 
 @pytest.fixture(scope="module")
@@ -45,6 +47,21 @@ def test_posterior_mean_matches_scikit_learn(gp):
         )
         sk = GaussianProcessRegressor(kernel, optimizer=None, normalize_y=False).fit(X, y[:, j])
         np.testing.assert_allclose(ours[:, j], sk.predict(tests), rtol=1e-6, atol=1e-6 * np.abs(y[:, j]).max())
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 7, 50, 64])
+def test_pairwise_sum_is_the_sum_over_the_last_axis(n):
+    """The GP's sums over its samples: every term counted once, for odd and even
+    lengths, within pairwise summation's rounding of the exact sum."""
+    rng = np.random.default_rng(n)
+    x = rng.standard_normal((4, 3, n)) * rng.choice([1e-3, 1.0, 1e3], (4, 3, n))
+    ours = np.asarray(jax.jit(pairwise_sum)(jnp.asarray(x)))
+    exact = np.vectorize(lambda i, j: math.fsum(x[i, j]))(*np.indices((4, 3)))
+    assert ours.shape == (4, 3)
+    np.testing.assert_allclose(
+        ours, exact, rtol=0, atol=math.ceil(math.log2(n) + 1) * 2.3e-16 * np.abs(x).sum(-1).max()
+    )
+    np.testing.assert_array_equal(jax.grad(lambda x: pairwise_sum(x).sum())(jnp.asarray(x)), np.ones_like(x))
 
 
 def test_components_are_the_torque_model_at_fixed_points(gp):
