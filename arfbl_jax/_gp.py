@@ -351,8 +351,12 @@ class GPModel(AbstractModel):
         if self.cholesky is None:
             raise ValueError("GPModel.posterior_std: the model has no posterior covariance (no noise_std)")
         k = self.variance[:, None] * _factor(jnp.concatenate([q, qdot, qdd]), self.X, self.inv_ell)
-        v = jax.vmap(lambda L, k: jax.scipy.linalg.solve_triangular(L, k, lower=True))(self.cholesky, k)
-        var = self.variance - jnp.sum(v * v, -1)
+        # One solve per joint, not a vmap over joints: vmapped over trajectories too, a
+        # factor batched over joints is broadcast to every trajectory (a copy of 20 kB
+        # each); unbatched, the trajectories become one solve's right-hand sides.
+        solve_j = lambda j: jax.scipy.linalg.solve_triangular(self.cholesky[j], k[j], lower=True)
+        v = jnp.stack([solve_j(j) for j in range(self.n_joints)])
+        var = self.variance - pairwise_sum(v * v)
         # Rounding can make a tiny variance negative; a floor keeps sqrt differentiable.
         return jnp.sqrt(jnp.maximum(var, 1e-12 * self.variance))
 
