@@ -9,7 +9,10 @@ from jaxtyping import Array, Float, PRNGKeyArray
 
 from ._misc import materialised, sincos, sum_terms
 
-Phasor = tuple[Array, Array]  # (sin(omega t), cos(omega t)), each of shape (joint, K)
+# (sin(omega t), cos(omega t)), each of shape (K, joint): omega transposed.  Under vmap
+# the batch is the outer dimension, and XLA's CPU loops over an array whose inner
+# dimension is 3 (K) run 2-3x slower per element than over one of 2 (the joints).
+Phasor = tuple[Array, Array]
 
 
 @jax.custom_jvp
@@ -34,10 +37,10 @@ def rotate(p: Phasor, r: Phasor) -> Phasor:
     return s * rc + c * rs, c * rc - s * rs
 
 
-def _sum_terms(x: Float[Array, "joint K"]) -> Float[Array, " joint"]:
+def _sum_terms(x: Float[Array, "K joint"]) -> Float[Array, " joint"]:
     # Additions, not a reduction: XLA's CPU backend hands a batch of small reductions
     # to a library call that runs on one thread, outside the loop's fusions.
-    return sum_terms(x[..., k] for k in range(x.shape[-1]))
+    return sum_terms(x[k] for k in range(x.shape[0]))
 
 
 class SinusoidReference(eqx.Module):
@@ -81,21 +84,22 @@ class SinusoidReference(eqx.Module):
         omega = jax.random.uniform(key, (n_joints, n_terms), minval=omega_min, maxval=omega_max)
         return cls(omega, amplitude, home)
 
-    def phasor(self, t: Float[Array, ""]) -> Phasor:
-        """``(sin(omega t), cos(omega t))``."""
-        return sincos(self.omega * t)
+    def phasor(self, t: Float[Array, "*t"]) -> Phasor:
+        """``(sin(omega^T t), cos(omega^T t))``, each of shape ``(*t, K, joint)``."""
+        return sincos(self.omega.T * jnp.asarray(t)[..., None, None])
 
     def __call__(self, t: Float[Array, ""], phasor: Phasor | None = None) -> tuple[Array, Array, Array]:
         """``(q^d, qdot^d, qddot^d)`` at time ``t``; ``phasor``, if given, is
         ``self.phasor(t)`` as the caller already has it (the fixed-step loop advances
         it by rotations, :func:`rotate`, instead of evaluating sines)."""
-        s, c = self.phasor(t) if phasor is None else _given_phasor(t, self.omega, *phasor)
+        omega = self.omega.T
+        s, c = self.phasor(t) if phasor is None else _given_phasor(t, omega, *phasor)
         a = self.amplitude
         q = a * _sum_terms(s)
         out = (
             q if self.home is None else self.home + q,
-            a * _sum_terms(self.omega * c),
-            -a * _sum_terms(self.omega**2 * s),
+            a * _sum_terms(omega * c),
+            -a * _sum_terms(omega**2 * s),
         )
         # Materialised: XLA would otherwise recompute them inside each fusion that
         # reads them (the tracking errors, the controller's terms, the metrics).

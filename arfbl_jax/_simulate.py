@@ -477,7 +477,7 @@ def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
     # is computed once per save block and advanced by rotations (a complex product per
     # stage) from there, which stays within 1e-15 of the sines over a block.
     offsets = jnp.asarray(np.append(tableau.c, 1.0) * integ.dt, reference.omega.dtype)
-    rotations = reference.phasor(offsets[:, None, None])
+    rotations = reference.phasor(offsets)
     stage_rotations, step_rotation = jax.tree.map(lambda x: x[:-1], rotations), jax.tree.map(lambda x: x[-1], rotations)
 
     def step(t, y, p, f0):

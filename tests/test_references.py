@@ -78,7 +78,7 @@ def test_loop_with_rotated_phasors_equals_loop_with_sines(plant, model, gains):
     sol = jax.jit(lambda: aj.simulate(plant, ctrl, ref, e0=0.05, t1=1.0, integrator=aj.Integrator(save_dt=dt)))()
 
     def field(t, y):
-        phase = ref.omega * t
+        phase = ref.omega.T * t
         return aj.closed_loop(t, y, plant, ctrl, ref, Q, phasor=(jnp.sin(phase), jnp.cos(phase)))[0]
 
     def step(y, k):
