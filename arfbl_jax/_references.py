@@ -37,12 +37,6 @@ def rotate(p: Phasor, r: Phasor) -> Phasor:
     return s * rc + c * rs, c * rc - s * rs
 
 
-def _sum_terms(x: Float[Array, "K joint"]) -> Float[Array, " joint"]:
-    # Additions, not a reduction: XLA's CPU backend hands a batch of small reductions
-    # to a library call that runs on one thread, outside the loop's fusions.
-    return sum_terms(x[k] for k in range(x.shape[0]))
-
-
 class SinusoidReference(eqx.Module):
     """``q^d_i(t) = home_i + A_i sum_k sin(omega_ik t)`` with exact first and second
     derivatives.
@@ -95,11 +89,14 @@ class SinusoidReference(eqx.Module):
         omega = self.omega.T
         s, c = self.phasor(t) if phasor is None else _given_phasor(t, omega, *phasor)
         a = self.amplitude
-        q = a * _sum_terms(s)
+        # Sums over the harmonics (the leading axis) as additions, not reductions: XLA's
+        # CPU backend hands a batch of small reductions to a library call that runs on
+        # one thread, outside the loop's fusions.
+        q = a * sum_terms(s)
         out = (
             q if self.home is None else self.home + q,
-            a * _sum_terms(omega * c),
-            -a * _sum_terms(omega**2 * s),
+            a * sum_terms(omega * c),
+            -a * sum_terms(omega**2 * s),
         )
         # Materialised: XLA would otherwise recompute them inside each fusion that
         # reads them (the tracking errors, the controller's terms, the metrics).
