@@ -481,7 +481,12 @@ def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
     stage_rotations, step_rotation = jax.tree.map(lambda x: x[:-1], rotations), jax.tree.map(lambda x: x[-1], rotations)
 
     def step(t, y, p, f0):
-        y = _erk_step(tableau, field, t, y, f0, integ.dt, rotate(p, stage_rotations))
+        # Each stage rotates the step's phasor by its own offset, inside its own
+        # evaluation: all stages' phasors formed at once (two fusions over (B, stage,
+        # K, joint) per step, then picked by the loop's stage counter) run 1.1-1.2x
+        # slower on two threads at B = 4096 (the same on one core).
+        stage_field = lambda t, y, r: field(t, y, rotate(p, r))
+        y = _erk_step(tableau, stage_field, t, y, f0, integ.dt, stage_rotations)
         return y, rotate(p, step_rotation)
 
     def sample(carry):
