@@ -19,6 +19,8 @@ process per core at once (two on a 2-core machine; what ``arfbl-jax sweep --jobs
 does), and
 ``arfbl_jax_sharded`` one process with one CPU device per core
 (``JAX_NUM_CPU_DEVICES``, each device on one thread), the batch sharded over them.
+The one-core and sharded processes time the float32 program too, interleaved with the
+float64 one (``f32_vs_f64_1core``, ``f32_vs_f64_sharded``).
 
 Figures are simulated seconds per wall-clock second; compile time is excluded and
 reported separately.  The last line printed is one JSON object.
@@ -207,24 +209,35 @@ def grad_worker(mode, B=16, repeat=5):
     print(json.dumps({"mode": mode, "ratio": t / t_val, "seconds": t, "value_seconds": t_val, "peak_rss_mb": rss}))
 
 
-def sim_worker(B, sharded=False, repeat=2):
+def sim_worker(B, sharded=False, f32=False, repeat=2):
     """Throughput of the ``arfbl_jax`` row's program at batch ``B`` (best of ``repeat``),
-    with ``sharded`` the batch sharded over the local devices."""
+    with ``sharded`` the batch sharded over the local devices; with ``f32`` also that of
+    the same program in float32, the two interleaved."""
     plant = aj.RRArm()
     ctrl = aj.ARFBL(aj.nominal_model(plant), aj.Gains.default(), k_rho=K_RHO, eps=EPS, sliding="pointwise")
     refs = jax.vmap(aj.SinusoidReference.random)(jax.random.split(jax.random.key(1), B))
-    sim = jax.jit(jax.vmap(lambda r: aj.simulate(plant, ctrl, r, t1=T1).metrics))
+    precisions = ("float64", "float32") if f32 else ("float64",)
+    sims = [
+        jax.jit(
+            jax.vmap(lambda r, p=p: aj.simulate(plant, ctrl, r, t1=T1, integrator=aj.Integrator(precision=p)).metrics)
+        )
+        for p in precisions
+    ]
     if sharded:
         mesh = jax.sharding.Mesh(np.array(jax.local_devices()), ("batch",))
         sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
-        refs, sim = jax.device_put(refs, sharding), jax.jit(sim, in_shardings=sharding, out_shardings=sharding)
-    _, _, t = _timed(sim, refs, repeat=repeat)
-    print(json.dumps({"sim_s_per_s": B * T1 / t}))
+        refs = jax.device_put(refs, sharding)
+        sims = [jax.jit(sim, in_shardings=sharding, out_shardings=sharding) for sim in sims]
+    for sim in sims:
+        _wall(sim, refs)  # compiles
+    t = _best_interleaved([(sim, (refs,)) for sim in sims], repeat)
+    print(json.dumps({f"{p}_sim_s_per_s": B * T1 / ti for p, ti in zip(precisions, t)}))
 
 
-def _pinned(B, cores):
+def _pinned(B, cores, f32=False):
     """The total throughput of ``sim_worker`` processes run at once, one pinned to each
-    of ``cores``; None without taskset."""
+    of ``cores`` (float64, and with ``f32`` float32: a dict of the two); None without
+    taskset."""
     import shutil
     import subprocess
     import sys
@@ -232,24 +245,25 @@ def _pinned(B, cores):
     if shutil.which("taskset") is None:
         print("taskset not found: no pinned rows")
         return None
-    cmd = lambda c: ["taskset", "-c", str(c), sys.executable, __file__, "--sim-worker", str(B)]
+    flags = ["--f32"] if f32 else []
+    cmd = lambda c: ["taskset", "-c", str(c), sys.executable, __file__, "--sim-worker", str(B), *flags]
     procs = [subprocess.Popen(cmd(c), stdout=subprocess.PIPE, text=True) for c in cores]
-    outs = [p.communicate()[0] for p in procs]
-    return sum(json.loads(o.strip().splitlines()[-1])["sim_s_per_s"] for o in outs)
+    outs = [json.loads(p.communicate()[0].strip().splitlines()[-1]) for p in procs]
+    total = {k: sum(o[k] for o in outs) for k in outs[0]}
+    return total if f32 else total["float64_sim_s_per_s"]
 
 
 def _sharded(B):
-    """``sim_worker``'s throughput with one CPU device per core of this process, the
-    batch sharded over them, XLA's threads within a device off (each device then runs
-    its shard on one thread, independently of the other); None if it gave no result in
-    time (forced host devices have hung in XLA's CPU client)."""
+    """``sim_worker``'s throughputs (float64, float32) with one CPU device per core of
+    this process, the batch sharded over them, XLA's threads within a device off (each
+    device then runs its shard on one thread, independently of the other); None if it
+    gave no result in time (forced host devices have hung in XLA's CPU client)."""
     env = {
         **os.environ,
         "JAX_NUM_CPU_DEVICES": str(len(os.sched_getaffinity(0))),
         "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} {ONE_THREAD_PER_DEVICE}".strip(),
     }
-    out = _worker(["--sim-worker", str(B), "--sharded"], env=env)
-    return out and out["sim_s_per_s"]
+    return _worker(["--sim-worker", str(B), "--sharded", "--f32"], env=env)
 
 
 def _sweep(args):
@@ -283,9 +297,10 @@ def main():
     parser.add_argument("--grad-worker", help=argparse.SUPPRESS)
     parser.add_argument("--sim-worker", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--sharded", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--f32", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.sim_worker:
-        return sim_worker(args.sim_worker, args.sharded)
+        return sim_worker(args.sim_worker, args.sharded, args.f32)
     if args.grad_worker:
         return grad_worker(args.grad_worker)
     if args.sweep_worker:
@@ -487,20 +502,32 @@ def _processes(B, rate_2core):
 def _measure_processes(B, rate_2core):
     out = {}
     cores = sorted(os.sched_getaffinity(0))
-    one, two = _pinned(B, cores[:1]), _pinned(B, cores)
+    one, two = _pinned(B, cores[:1], f32=True), _pinned(B, cores)
     if one and two:
+        one, one_32 = one["float64_sim_s_per_s"], one["float32_sim_s_per_s"]
         print(f"{B:>6} {'arfbl_jax_1core':>14} {'':>12} {'':>9} {one:>10.1f}")
         print(f"{B:>6} {'arfbl_jax_2proc':>14} {'':>12} {'':>9} {two:>10.1f}")
         print(f"two cores / one core: one process {rate_2core / one:.2f}x, two pinned processes {two / one:.2f}x")
+        print(f"{B:>6} float32 on one core: {one_32:.1f} sim-s/s ({one_32 / one:.2f}x float64 on one core)")
         out.update(
-            arfbl_jax_1core=one, two_cores_vs_one=rate_2core / one, arfbl_jax_2proc=two, two_procs_vs_one=two / one
+            arfbl_jax_1core=one,
+            two_cores_vs_one=rate_2core / one,
+            arfbl_jax_2proc=two,
+            two_procs_vs_one=two / one,
+            arfbl_jax_f32_1core=one_32,
+            f32_vs_f64_1core=one_32 / one,
         )
         sharded = _sharded(B)
         if sharded:
-            print(
-                f"{B:>6} {'arfbl_jax_sharded':>14} {'':>12} {'':>9} {sharded:>10.1f}  ({sharded / one:.2f}x one core)"
+            sh, sh_32 = sharded["float64_sim_s_per_s"], sharded["float32_sim_s_per_s"]
+            print(f"{B:>6} {'arfbl_jax_sharded':>14} {'':>12} {'':>9} {sh:>10.1f}  ({sh / one:.2f}x one core)")
+            print(f"{B:>6} float32 sharded: {sh_32:.1f} sim-s/s ({sh_32 / sh:.2f}x float64 sharded)")
+            out.update(
+                arfbl_jax_sharded=sh,
+                sharded_vs_one_core=sh / one,
+                arfbl_jax_f32_sharded=sh_32,
+                f32_vs_f64_sharded=sh_32 / sh,
             )
-            out.update(arfbl_jax_sharded=sharded, sharded_vs_one_core=sharded / one)
 
     # The sweep engine (chunks of B, streamed to a store) against raw simulate of one
     # batch of B with the same controller and T, timed in the same subprocess.
