@@ -510,24 +510,16 @@ def _measure_processes(B, rate_2core):
         print(f"two cores / one core: one process {rate_2core / one:.2f}x, two pinned processes {two / one:.2f}x")
         print(f"{B:>6} float32 on one core: {one_32:.1f} sim-s/s ({one_32 / one:.2f}x float64 on one core)")
         out.update(
-            arfbl_jax_1core=one,
-            two_cores_vs_one=rate_2core / one,
-            arfbl_jax_2proc=two,
-            two_procs_vs_one=two / one,
-            arfbl_jax_f32_1core=one_32,
-            f32_vs_f64_1core=one_32 / one,
+            arfbl_jax_1core=one, two_cores_vs_one=rate_2core / one, arfbl_jax_2proc=two, two_procs_vs_one=two / one
         )
+        out.update(arfbl_jax_f32_1core=one_32, f32_vs_f64_1core=one_32 / one)
         sharded = _sharded(B)
         if sharded:
             sh, sh_32 = sharded["float64_sim_s_per_s"], sharded["float32_sim_s_per_s"]
             print(f"{B:>6} {'arfbl_jax_sharded':>14} {'':>12} {'':>9} {sh:>10.1f}  ({sh / one:.2f}x one core)")
             print(f"{B:>6} float32 sharded: {sh_32:.1f} sim-s/s ({sh_32 / sh:.2f}x float64 sharded)")
-            out.update(
-                arfbl_jax_sharded=sh,
-                sharded_vs_one_core=sh / one,
-                arfbl_jax_f32_sharded=sh_32,
-                f32_vs_f64_sharded=sh_32 / sh,
-            )
+            out.update(arfbl_jax_sharded=sh, sharded_vs_one_core=sh / one)
+            out.update(arfbl_jax_f32_sharded=sh_32, f32_vs_f64_sharded=sh_32 / sh)
 
     # The sweep engine (chunks of B, streamed to a store) against raw simulate of one
     # batch of B with the same controller and T, timed in the same subprocess.
