@@ -235,9 +235,9 @@ def sim_worker(B, sharded=False, f32=False, repeat=2):
 
 
 def _pinned(B, cores, f32=False):
-    """The total throughput of ``sim_worker`` processes run at once, one pinned to each
-    of ``cores`` (float64, and with ``f32`` float32: a dict of the two); None without
-    taskset."""
+    """The total throughputs of ``sim_worker`` processes run at once, one pinned to each
+    of ``cores`` (``{"float64_sim_s_per_s": ...}``, with ``f32`` float32's too); None
+    without taskset."""
     import shutil
     import subprocess
     import sys
@@ -249,8 +249,7 @@ def _pinned(B, cores, f32=False):
     cmd = lambda c: ["taskset", "-c", str(c), sys.executable, __file__, "--sim-worker", str(B), *flags]
     procs = [subprocess.Popen(cmd(c), stdout=subprocess.PIPE, text=True) for c in cores]
     outs = [json.loads(p.communicate()[0].strip().splitlines()[-1]) for p in procs]
-    total = {k: sum(o[k] for o in outs) for k in outs[0]}
-    return total if f32 else total["float64_sim_s_per_s"]
+    return {k: sum(o[k] for o in outs) for k in outs[0]}
 
 
 def _sharded(B):
@@ -504,7 +503,7 @@ def _measure_processes(B, rate_2core):
     cores = sorted(os.sched_getaffinity(0))
     one, two = _pinned(B, cores[:1], f32=True), _pinned(B, cores)
     if one and two:
-        one, one_32 = one["float64_sim_s_per_s"], one["float32_sim_s_per_s"]
+        one, one_32, two = one["float64_sim_s_per_s"], one["float32_sim_s_per_s"], two["float64_sim_s_per_s"]
         print(f"{B:>6} {'arfbl_jax_1core':>14} {'':>12} {'':>9} {one:>10.1f}")
         print(f"{B:>6} {'arfbl_jax_2proc':>14} {'':>12} {'':>9} {two:>10.1f}")
         print(f"two cores / one core: one process {rate_2core / one:.2f}x, two pinned processes {two / one:.2f}x")
