@@ -52,7 +52,7 @@ def _reproduce(args):
 
 # One thread per device: with XLA's threads shared, two devices' programs compete
 # for them and gain less (docs/usage.md, Speed).
-ONE_THREAD_PER_DEVICE = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+ONE_THREAD_PER_DEVICE = "--xla_cpu_multi_thread_eigen=false"
 
 
 def _cpu_devices(n: int) -> None:
