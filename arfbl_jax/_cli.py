@@ -53,6 +53,15 @@ def _reproduce(args):
 # One thread per device: with XLA's threads shared, two devices' programs compete
 # for them and gain less (docs/usage.md, Speed).
 ONE_THREAD_PER_DEVICE = "--xla_cpu_multi_thread_eigen=false"
+# XLA's CPU backend compiles a while loop it deems small (by the bytes its body
+# accesses) as one function on one thread, with no runtime dispatch between the
+# loop's operations; a threshold no loop reaches makes every loop so (docs/usage.md,
+# Speed).
+FUSED_LOOPS = f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={2**62}"
+
+
+def _add_xla_flags(flags: str) -> None:
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip()
 
 
 def _cpu_devices(n: int) -> None:
@@ -68,7 +77,15 @@ def _cpu_devices(n: int) -> None:
         jax.config.update("jax_num_cpu_devices", n)
     except RuntimeError:  # JAX refuses once its backend has started
         raise ValueError("--devices: JAX has already started in this process; run the command on its own") from None
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {ONE_THREAD_PER_DEVICE}".strip()
+    _add_xla_flags(ONE_THREAD_PER_DEVICE)
+
+
+def _fused_loops() -> None:
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():  # XLA reads its flags once, as it starts
+        raise ValueError("--fused-loops: JAX has already started in this process; run the command on its own")
+    _add_xla_flags(FUSED_LOOPS)
 
 
 def _sweep(args):
@@ -77,6 +94,8 @@ def _sweep(args):
     if args.devices > 1 and args.jobs > 1:
         raise ValueError("--devices: each of --jobs' processes runs on one core; use one or the other")
     _cpu_devices(args.devices)
+    if args.fused_loops:
+        _fused_loops()
     spec = SweepSpec.load(args.spec)
     counts = run_sweep(spec, args.out, trajectories=args.trajectories, shard=args.shard, jobs=args.jobs)
     print(
@@ -154,6 +173,12 @@ def main(argv=None) -> int:
         default=1,
         help="run on this many CPU devices of one thread each, the batch split over them (e.g. one per core; "
         "sweeps whose programs call LAPACK, RFBL on arms of more than 2 joints and GP models, are refused)",
+    )
+    p.add_argument(
+        "--fused-loops",
+        action="store_true",
+        help="compile each simulation loop as one function on one thread (faster per core, slower to compile; "
+        "for one device per core: --devices or --jobs)",
     )
     p.set_defaults(func=_sweep)
     p = sub.add_parser("report", help="summary tables and plots of a sweep store")

@@ -18,9 +18,11 @@ program in a process pinned to one core (``taskset``), ``arfbl_jax_2proc`` one s
 process per core at once (two on a 2-core machine; what ``arfbl-jax sweep --jobs N``
 does), and
 ``arfbl_jax_sharded`` one process with one CPU device per core
-(``JAX_NUM_CPU_DEVICES``, each device on one thread), the batch sharded over them.
-The one-core and sharded processes time the float32 program too, interleaved with the
-float64 one (``f32_vs_f64_1core``, ``f32_vs_f64_sharded``).
+(``JAX_NUM_CPU_DEVICES``, each device on one thread), the batch sharded over them;
+``arfbl_jax_sharded_fused`` the same with every loop compiled as one function
+(``arfbl-jax sweep --fused-loops``).  The one-core and sharded processes time the
+float32 program too, interleaved with the float64 one (``f32_vs_f64_1core``,
+``f32_vs_f64_sharded``, ``f32_vs_f64_sharded_fused``).
 
 Figures are simulated seconds per wall-clock second; compile time is excluded and
 reported separately.  The last line printed is one JSON object.
@@ -41,7 +43,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 import arfbl_jax as aj
-from arfbl_jax._cli import ONE_THREAD_PER_DEVICE
+from arfbl_jax._cli import FUSED_LOOPS, ONE_THREAD_PER_DEVICE
 from arfbl_jax._misc import sincos
 
 T1, DT = 1.0, 1e-3
@@ -252,16 +254,15 @@ def _pinned(B, cores, f32=False):
     return {k: sum(o[k] for o in outs) for k in outs[0]}
 
 
-def _sharded(B):
+def _sharded(B, fused=False):
     """``sim_worker``'s throughputs (float64, float32) with one CPU device per core of
     this process, the batch sharded over them, XLA's threads within a device off (each
-    device then runs its shard on one thread, independently of the other); None if it
-    gave no result in time (forced host devices have hung in XLA's CPU client)."""
-    env = {
-        **os.environ,
-        "JAX_NUM_CPU_DEVICES": str(len(os.sched_getaffinity(0))),
-        "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} {ONE_THREAD_PER_DEVICE}".strip(),
-    }
+    device then runs its shard on one thread, independently of the other), with
+    ``fused`` every loop compiled as one function (``arfbl-jax sweep --fused-loops``);
+    None if it gave no result in time (forced host devices have hung in XLA's CPU
+    client)."""
+    flags = [os.environ.get("XLA_FLAGS", ""), ONE_THREAD_PER_DEVICE, FUSED_LOOPS if fused else ""]
+    env = {**os.environ, "JAX_NUM_CPU_DEVICES": str(len(os.sched_getaffinity(0))), "XLA_FLAGS": " ".join(flags)}
     return _worker(["--sim-worker", str(B), "--sharded", "--f32"], env=env)
 
 
@@ -519,6 +520,13 @@ def _measure_processes(B, rate_2core):
             print(f"{B:>6} float32 sharded: {sh_32:.1f} sim-s/s ({sh_32 / sh:.2f}x float64 sharded)")
             out.update(arfbl_jax_sharded=sh, sharded_vs_one_core=sh / one)
             out.update(arfbl_jax_f32_sharded=sh_32, f32_vs_f64_sharded=sh_32 / sh)
+        fused = sharded and _sharded(B, fused=True)
+        if fused:
+            fu, fu_32 = fused["float64_sim_s_per_s"], fused["float32_sim_s_per_s"]
+            print(f"{B:>6} {'arfbl_jax_sharded_fused':>14} {'':>12} {'':>9} {fu:>10.1f}  ({fu / sh:.2f}x sharded)")
+            print(f"{B:>6} float32 sharded, fused loops: {fu_32:.1f} sim-s/s ({fu_32 / fu:.2f}x float64)")
+            out.update(arfbl_jax_sharded_fused=fu, fused_vs_sharded=fu / sh)
+            out.update(arfbl_jax_f32_sharded_fused=fu_32, f32_vs_f64_sharded_fused=fu_32 / fu)
 
     # The sweep engine (chunks of B, streamed to a store) against raw simulate of one
     # batch of B with the same controller and T, timed in the same subprocess.

@@ -264,6 +264,37 @@ def test_several_cpu_devices_run_a_sweep_and_refuse_lapack(tmp_path, reference_r
     assert "--devices: each of --jobs' processes runs on one core" in err and not (tmp_path / "not-run").exists()
 
 
+FUSED_PROBE = """
+import sys
+import jax, jax.numpy as jnp
+if sys.argv[1] == "fused":
+    from arfbl_jax._cli import _fused_loops
+    _fused_loops()
+loop = jax.jit(lambda x: jax.lax.fori_loop(0, 10, lambda i, y: 2 * y + 1, x))
+print("xla_cpu_small_call" in loop.lower(jnp.ones(4096)).compile().as_text())
+"""
+
+
+def test_fused_loops_compile_a_loop_as_one_function(tmp_path, reference_run, capsys):
+    """``--fused-loops``: XLA compiles a loop over a 32 kB array, which it would run
+    operation by operation, as one function; a sweep so made (on two devices) agrees
+    with the default's to rounding.  A process whose JAX has started says it cannot."""
+    probe = [sys.executable, "-c", FUSED_PROBE]
+    assert [subprocess.run([*probe, m], capture_output=True, text=True).stdout for m in ("fused", "default")] == [
+        "True\n",
+        "False\n",
+    ]
+    spec, store = _spec(tmp_path), tmp_path / "fused"
+    cli = [sys.executable, "-m", "arfbl_jax._cli", "sweep", str(spec), "--out", str(store)]
+    proc = subprocess.run([*cli, "--devices", "2", "--fused-loops"], capture_output=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr.decode()[-2000:]
+    for k, v in _records(reference_run).items():
+        np.testing.assert_allclose(aj.open_sweep(store)[k].values, v, rtol=1e-9, err_msg=k)
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "not-run"), "--fused-loops"]) == 2
+    assert "--fused-loops: JAX has already started in this process" in capsys.readouterr().err
+    assert not (tmp_path / "not-run").exists()
+
+
 def test_jobs_make_the_one_process_store(tmp_path, reference_run, capsys):
     """``--jobs 2``: the shards in two child processes, pinned to a core each, make the
     store of one process, bit for bit; bad counts are refused."""
