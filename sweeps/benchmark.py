@@ -513,20 +513,18 @@ def _measure_processes(B, rate_2core):
             arfbl_jax_1core=one, two_cores_vs_one=rate_2core / one, arfbl_jax_2proc=two, two_procs_vs_one=two / one
         )
         out.update(arfbl_jax_f32_1core=one_32, f32_vs_f64_1core=one_32 / one)
-        sharded = _sharded(B)
-        if sharded:
-            sh, sh_32 = sharded["float64_sim_s_per_s"], sharded["float32_sim_s_per_s"]
-            print(f"{B:>6} {'arfbl_jax_sharded':>14} {'':>12} {'':>9} {sh:>10.1f}  ({sh / one:.2f}x one core)")
-            print(f"{B:>6} float32 sharded: {sh_32:.1f} sim-s/s ({sh_32 / sh:.2f}x float64 sharded)")
-            out.update(arfbl_jax_sharded=sh, sharded_vs_one_core=sh / one)
-            out.update(arfbl_jax_f32_sharded=sh_32, f32_vs_f64_sharded=sh_32 / sh)
-        fused = sharded and _sharded(B, fused=True)
-        if fused:
-            fu, fu_32 = fused["float64_sim_s_per_s"], fused["float32_sim_s_per_s"]
-            print(f"{B:>6} {'arfbl_jax_sharded_fused':>14} {'':>12} {'':>9} {fu:>10.1f}  ({fu / sh:.2f}x sharded)")
-            print(f"{B:>6} float32 sharded, fused loops: {fu_32:.1f} sim-s/s ({fu_32 / fu:.2f}x float64)")
-            out.update(arfbl_jax_sharded_fused=fu, fused_vs_sharded=fu / sh)
-            out.update(arfbl_jax_f32_sharded_fused=fu_32, f32_vs_f64_sharded_fused=fu_32 / fu)
+        # One device per core, then the same with fused loops, each against the one before.
+        base, base_name = one, "one core"
+        for name, ratio_key in (("sharded", "sharded_vs_one_core"), ("sharded_fused", "fused_vs_sharded")):
+            res = _sharded(B, fused=name == "sharded_fused")
+            if not res:
+                break
+            f64, f32 = res["float64_sim_s_per_s"], res["float32_sim_s_per_s"]
+            print(f"{B:>6} {'arfbl_jax_' + name:>14} {'':>12} {'':>9} {f64:>10.1f}  ({f64 / base:.2f}x {base_name})")
+            print(f"{B:>6} float32 {name}: {f32:.1f} sim-s/s ({f32 / f64:.2f}x float64)")
+            out.update({f"arfbl_jax_{name}": f64, ratio_key: f64 / base})
+            out.update({f"arfbl_jax_f32_{name}": f32, f"f32_vs_f64_{name}": f32 / f64})
+            base, base_name = f64, "sharded"
 
     # The sweep engine (chunks of B, streamed to a store) against raw simulate of one
     # batch of B with the same controller and T, timed in the same subprocess.
