@@ -261,8 +261,12 @@ def _sharded(B, fused=False):
     ``fused`` every loop compiled as one function (``arfbl-jax sweep --fused-loops``);
     None if it gave no result in time (forced host devices have hung in XLA's CPU
     client)."""
-    flags = [os.environ.get("XLA_FLAGS", ""), ONE_THREAD_PER_DEVICE, FUSED_LOOPS if fused else ""]
-    env = {**os.environ, "JAX_NUM_CPU_DEVICES": str(len(os.sched_getaffinity(0))), "XLA_FLAGS": " ".join(flags)}
+    flags = [os.environ.get("XLA_FLAGS"), ONE_THREAD_PER_DEVICE, FUSED_LOOPS if fused else None]
+    env = {
+        **os.environ,
+        "JAX_NUM_CPU_DEVICES": str(len(os.sched_getaffinity(0))),
+        "XLA_FLAGS": " ".join(filter(None, flags)),
+    }
     return _worker(["--sim-worker", str(B), "--sharded", "--f32"], env=env)
 
 
