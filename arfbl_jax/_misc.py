@@ -116,12 +116,16 @@ def materialised(*arrays: Float[Array, "..."]) -> list[Array]:
 
     XLA's CPU fusion recomputes an elementwise producer inside every fusion that
     consumes it: the barrier makes XLA compute it once, where it has many consumers
-    (a tangent program; a later RK stage's state on a serial chain).  One
-    concatenated array, because barriers on separate arrays do not have that effect.
+    (a tangent program; a later RK stage's state on a serial chain).  One array,
+    because barriers on separate arrays do not have that effect: the arrays as rows,
+    each raveled and padded to the longest, which under vmap fuse into a loop over
+    whole rows.  (A concatenation of the raveled arrays along the batch's inner axis
+    picks its source element by element: the RR loop runs 1.2x slower in float32,
+    1.05x in float64.)
     """
-    flat = jax.lax.optimization_barrier(jnp.concatenate([jnp.ravel(a) for a in arrays]))
-    parts = jnp.split(flat, np.cumsum([a.size for a in arrays])[:-1])
-    return [p.reshape(a.shape) for p, a in zip(parts, arrays)]
+    m = max(a.size for a in arrays)
+    rows = jax.lax.optimization_barrier(jnp.stack([jnp.pad(jnp.ravel(a), (0, m - a.size)) for a in arrays]))
+    return [row[: a.size].reshape(a.shape) for row, a in zip(rows, arrays)]
 
 
 def concrete(x) -> np.ndarray | None:
