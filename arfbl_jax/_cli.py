@@ -50,9 +50,6 @@ def _reproduce(args):
     return 0
 
 
-# One thread per device: with XLA's threads shared, two devices' programs compete
-# for them and gain less (docs/usage.md, Speed).
-ONE_THREAD_PER_DEVICE = "--xla_cpu_multi_thread_eigen=false"
 # XLA's CPU backend compiles a while loop it deems small (by the bytes its body
 # accesses) as one function on one thread, with no runtime dispatch between the
 # loop's operations; a threshold no loop reaches makes every loop so (docs/usage.md,
@@ -65,8 +62,8 @@ def _add_xla_flags(flags: str) -> None:
 
 
 def _cpu_devices(n: int) -> None:
-    """Give this process ``n`` CPU devices of one thread each.  JAX reads both settings
-    when its backend starts, so that must not have happened yet."""
+    """Give this process ``n`` CPU devices.  JAX reads the setting when its backend
+    starts, so that must not have happened yet."""
     import jax
 
     if n < 1:
@@ -77,7 +74,6 @@ def _cpu_devices(n: int) -> None:
         jax.config.update("jax_num_cpu_devices", n)
     except RuntimeError:  # JAX refuses once its backend has started
         raise ValueError("--devices: JAX has already started in this process; run the command on its own") from None
-    _add_xla_flags(ONE_THREAD_PER_DEVICE)
 
 
 def _fused_loops() -> None:
@@ -171,7 +167,7 @@ def main(argv=None) -> int:
         "--devices",
         type=int,
         default=1,
-        help="run on this many CPU devices of one thread each, the batch split over them (e.g. one per core; "
+        help="run on this many CPU devices, the batch split over them (e.g. one per core; "
         "sweeps whose programs call LAPACK, RFBL on arms of more than 2 joints and GP models, are refused)",
     )
     p.add_argument(

@@ -43,7 +43,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 import arfbl_jax as aj
-from arfbl_jax._cli import FUSED_LOOPS, ONE_THREAD_PER_DEVICE
+from arfbl_jax._cli import FUSED_LOOPS
 from arfbl_jax._misc import sincos
 
 T1, DT = 1.0, 1e-3
@@ -256,12 +256,11 @@ def _pinned(B, cores, f32=False):
 
 def _sharded(B, fused=False):
     """``sim_worker``'s throughputs (float64, float32) with one CPU device per core of
-    this process, the batch sharded over them, XLA's threads within a device off (each
-    device then runs its shard on one thread, independently of the other), with
-    ``fused`` every loop compiled as one function (``arfbl-jax sweep --fused-loops``);
+    this process, the batch sharded over them (each device runs its shard
+    independently of the other), with ``fused`` every loop compiled as one function (``arfbl-jax sweep --fused-loops``);
     None if it gave no result in time (forced host devices have hung in XLA's CPU
     client)."""
-    flags = [os.environ.get("XLA_FLAGS"), ONE_THREAD_PER_DEVICE, FUSED_LOOPS if fused else None]
+    flags = [os.environ.get("XLA_FLAGS"), FUSED_LOOPS if fused else None]
     env = {
         **os.environ,
         "JAX_NUM_CPU_DEVICES": str(len(os.sched_getaffinity(0))),

@@ -225,7 +225,7 @@ RFBL_SPEC = (
 
 
 def test_several_cpu_devices_run_a_sweep_and_refuse_lapack(tmp_path, reference_run, capsys):
-    """``--devices 2``: one process with two CPU devices (one thread each), the batch
+    """``--devices 2``: one process with two CPU devices, the batch
     sharded over them; the store agrees with one device's (to rounding: the halves
     compile as programs of their own), RFBL's with its bounds too.  A GP sweep, whose
     fits call LAPACK, is refused before it runs instead of deadlocking.  A process whose JAX has started cannot
