@@ -61,26 +61,29 @@ def _add_xla_flags(flags: str) -> None:
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip()
 
 
+def _before_jax_starts(option: str) -> None:
+    """Refuse ``option`` once JAX's backend has started: JAX reads its device count and
+    XLA its flags only then."""
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():
+        raise ValueError(f"{option}: JAX has already started in this process; run the command on its own")
+
+
 def _cpu_devices(n: int) -> None:
-    """Give this process ``n`` CPU devices.  JAX reads the setting when its backend
-    starts, so that must not have happened yet."""
+    """Give this process ``n`` CPU devices."""
     import jax
 
     if n < 1:
         raise ValueError(f"--devices: need at least 1, got {n}")
     if n == 1:
         return
-    try:
-        jax.config.update("jax_num_cpu_devices", n)
-    except RuntimeError:  # JAX refuses once its backend has started
-        raise ValueError("--devices: JAX has already started in this process; run the command on its own") from None
+    _before_jax_starts("--devices")
+    jax.config.update("jax_num_cpu_devices", n)
 
 
 def _fused_loops() -> None:
-    from jax._src import xla_bridge
-
-    if xla_bridge.backends_are_initialized():  # XLA reads its flags once, as it starts
-        raise ValueError("--fused-loops: JAX has already started in this process; run the command on its own")
+    _before_jax_starts("--fused-loops")
     _add_xla_flags(FUSED_LOOPS)
 
 
