@@ -18,7 +18,7 @@ program in a process pinned to one core (``taskset``), ``arfbl_jax_2proc`` one s
 process per core at once (two on a 2-core machine; what ``arfbl-jax sweep --jobs N``
 does), and
 ``arfbl_jax_sharded`` one process with one CPU device per core
-(``JAX_NUM_CPU_DEVICES``, each device on one thread), the batch sharded over them;
+(``JAX_NUM_CPU_DEVICES``), the batch sharded over them;
 ``arfbl_jax_sharded_fused`` the same with every loop compiled as one function
 (``arfbl-jax sweep --fused-loops``).  The one-core and sharded processes time the
 float32 program too, interleaved with the float64 one (``f32_vs_f64_1core``,
@@ -256,10 +256,10 @@ def _pinned(B, cores, f32=False):
 
 def _sharded(B, fused=False):
     """``sim_worker``'s throughputs (float64, float32) with one CPU device per core of
-    this process, the batch sharded over them (each device runs its shard
-    independently of the other), with ``fused`` every loop compiled as one function (``arfbl-jax sweep --fused-loops``);
-    None if it gave no result in time (forced host devices have hung in XLA's CPU
-    client)."""
+    this process, the batch sharded over them (each device runs its shard independently
+    of the other), with ``fused`` every loop compiled as one function (``arfbl-jax sweep
+    --fused-loops``); None if it gave no result in time (forced host devices have hung
+    in XLA's CPU client)."""
     flags = [os.environ.get("XLA_FLAGS"), FUSED_LOOPS if fused else None]
     env = {
         **os.environ,
