@@ -57,10 +57,6 @@ def _reproduce(args):
 FUSED_LOOPS = f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={2**62}"
 
 
-def _add_xla_flags(flags: str) -> None:
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip()
-
-
 def _before_jax_starts(option: str) -> None:
     """Refuse ``option`` once JAX's backend has started: JAX reads its device count and
     XLA its flags only then."""
@@ -84,7 +80,7 @@ def _cpu_devices(n: int) -> None:
 
 def _fused_loops() -> None:
     _before_jax_starts("--fused-loops")
-    _add_xla_flags(FUSED_LOOPS)
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FUSED_LOOPS}".strip()
 
 
 def _sweep(args):
