@@ -20,8 +20,12 @@ from ._misc import joint_friction, materialised, matvec, sincos
 @jax.custom_jvp
 def _trig(q: Float[Array, " 2"]) -> Float[Array, " 4"]:
     """``(cos q1, cos q2, sin q2, cos(q1 + q2))``: the trigonometry of the RR arm."""
-    sin, cos = sincos(jnp.stack([q[1], q[0], q[0] + q[1]]))
-    return jnp.stack([cos[1], cos[0], sin[0], cos[2]])
+    # Materialised, each angle's sincos apart: XLA's CPU fusion otherwise splits a
+    # sincos into several loops over the batch whose pieces every reader of the
+    # trigonometry combines again (the float64 loop runs 1.3x slower; float32 1.07x).
+    s2, c2 = sincos(q[1])
+    c1, c12 = sincos(q[0])[1], sincos(q[0] + q[1])[1]
+    return jnp.stack(materialised(c1, c2, s2, c12))
 
 
 @_trig.defjvp

@@ -23,7 +23,7 @@ import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from ._dynamics import AbstractRigidBody
-from ._misc import joint_friction, sincos
+from ._misc import joint_friction, materialised, sincos
 
 # -- vectors of three scalars, with static coefficients --------------------------------
 # A "scalar" here is a JAX scalar or the Python float 0.0; a product with a static 0.0
@@ -315,7 +315,9 @@ class SerialArm(AbstractRigidBody):
         ]
 
     def _trig(self, q, joints):
-        sin, cos = sincos(q)
+        # Materialised (see _dynamics._trig): the Panda's loop runs 1.15x faster, its
+        # 1 kHz loop 1.4x.
+        sin, cos = materialised(*sincos(q))
         return [None if j.prismatic else (cos[i], sin[i]) for i, j in enumerate(joints)]
 
     @property
