@@ -577,6 +577,9 @@ def _cholesky_solve(A, b):
     for i in range(n):
         s = _add(b[i], *(_neg(_mul(L[i][k], y[k])) for k in range(i)))
         y[i] = _mul(s, inv_diag[i])
+    # Each row of the back substitution reads every y: without the barrier XLA would
+    # redo the forward substitution in each fusion that computes one (1.1x on the Panda).
+    y = _barrier(y)[0]
     x = [None] * n
     for i in reversed(range(n)):
         s = _add(y[i], *(_neg(_mul(L[k][i], x[k])) for k in range(i + 1, n)))
