@@ -4,7 +4,9 @@ of the same equations run in the same process:
 
 - ``jax_scan``: a bare ``jax.lax.scan`` RK4 over a hand-fused structure-of-arrays
   vector field (no metrics, no outputs), and ``jax_scan_sincos`` the same with the
-  package's vectorised ``sincos`` for XLA's sines and cosines (the loop's ceiling here);
+  package's vectorised ``sincos`` for XLA's sines and cosines (these equations alone),
+  ``jax_scan_sincos_f32`` that scan in float32 (``f32_vs_f64_scan``: what float32 gains
+  on these equations alone);
 - ``numpy_batched``: the same structure-of-arrays RK4 in NumPy over the batch;
 - ``scipy_loop``: SciPy ``solve_ivp`` (RK45, rtol 1e-6, atol 1e-9) per trajectory, over
   the first 0.01 s (the hard law's chattering takes it over 10^5 steps per second).
@@ -329,7 +331,7 @@ def main():
     f32 = aj.Integrator(precision="float32")
     sim_f32 = jax.jit(jax.vmap(lambda r: aj.simulate(plant, ctrl, r, t1=T1, integrator=f32)))
 
-    def make_scan(**trig):
+    def make_scan(f32=False, **trig):
         def scan(omega, y0):
             f = lambda t, y: soa_field(jnp, t, y, P, Ph, omega, 0.25, Q, **trig)
 
@@ -339,7 +341,11 @@ def main():
 
             return jax.lax.scan(step, (0, y0), length=n_steps)[0][1]
 
-        return jax.jit(scan)
+        def scan_f32(omega, y0):
+            with jax.enable_x64(False):  # every constant traced in float32 too
+                return scan(omega, y0)
+
+        return jax.jit(scan_f32 if f32 else scan)
 
     # Where the bare scan's time goes: the same program with the sines and cosines
     # replaced by a bounded sawtooth (three cheap operations; wrong values, same data flow).
@@ -350,8 +356,10 @@ def main():
     scan = make_scan()
     scan_no_ref_trig = make_scan(ref_trig=sawtooth)
     scan_no_trig = make_scan(ref_trig=sawtooth, arm_trig=sawtooth)
-    # The bare scan's own ceiling: the package's vectorised sincos in place of XLA's.
+    # The bare scan with the package's vectorised sincos in place of XLA's.
     scan_sincos = make_scan(ref_trig=sincos, arm_trig=sincos)
+    # What float32 gains on these equations alone: the yardstick of arfbl_jax_f32's ratio.
+    scan_sincos_f32 = make_scan(f32=True, ref_trig=sincos, arm_trig=sincos)
     for B in batches:
         refs = jax.vmap(aj.SinusoidReference.random)(jax.random.split(jax.random.key(1), B))
         omega = np.moveaxis(np.asarray(refs.omega), 0, -1)
@@ -385,21 +393,24 @@ def main():
             for k in range(steps):
                 y = rk4_step(f, k * DT, y, DT)
             row["numpy_batched"] = (0.0, (time.perf_counter() - t0) * n_steps / steps)
-        if not args.quick:  # a smoke run skips the three ablation programs
+        if not args.quick:  # a smoke run skips the four ablation programs
             ablations = [(f, scan_args) for f in (scan, scan_no_ref_trig, scan_no_trig, scan_sincos)]
+            ablations.append((scan_sincos_f32, jax.tree.map(lambda x: x.astype(jnp.float32), scan_args)))
             for f, a in ablations[1:]:
                 _wall(f, *a)  # compiles
-            t_full, t_ref, t_none, t_sincos = _best_interleaved(ablations, 1)
+            t_full, t_ref, t_none, t_sincos, t_sincos_32 = _best_interleaved(ablations, 1)
             print(
                 f"{B:>6} bare scan with the package's sincos: {B * T1 / t_sincos:.1f} sim-s/s "
-                f"(arfbl_jax runs at {t_sincos / row['arfbl_jax'][1]:.2f}x it)"
+                f"(arfbl_jax runs at {t_sincos / row['arfbl_jax'][1]:.2f}x it); in float32 "
+                f"{B * T1 / t_sincos_32:.1f} ({t_sincos / t_sincos_32:.2f}x float64)"
             )
             print(
                 f"{B:>6} bare scan without the reference's sin/cos: {t_ref / t_full:.0%} of its time; "
                 f"without any sin/cos: {t_none / t_full:.0%}"
             )
             trig_share = {"reference": 1 - t_ref / t_full, "all": 1 - t_none / t_full}
-            scan_ceiling = B * T1 / t_sincos
+            rate_sincos = B * T1 / t_sincos
+            rate_sincos_32 = B * T1 / t_sincos_32
         for name, (c, t) in row.items():
             results[(B, name)] = B * T1 / t
             print(f"{B:>6} {name:>14} {c:>12.2f} {t:>9.2f} {B * T1 / t:>10.1f}")
@@ -469,7 +480,9 @@ def main():
     if not args.quick:
         summary["trig_share_reference"] = trig_share["reference"]
         summary["trig_share_all"] = trig_share["all"]
-        summary["jax_scan_sincos"] = scan_ceiling
+        summary["jax_scan_sincos"] = rate_sincos
+        summary["jax_scan_sincos_f32"] = rate_sincos_32
+        summary["f32_vs_f64_scan"] = rate_sincos_32 / rate_sincos
     summary["slowdown_vs_scan"] = summary["jax_scan"] / summary["arfbl_jax"]
     summary["speedup_vs_numpy"] = summary["arfbl_jax"] / summary["numpy_batched"]
     summary["speedup_vs_scipy"] = summary["arfbl_jax"] / summary["scipy_loop"]
