@@ -23,9 +23,12 @@ from ._controllers import FBL as FBL
 from ._controllers import GPRFBL as GPRFBL
 from ._controllers import RFBL as RFBL
 from ._controllers import AbstractController as AbstractController
+from ._controllers import AbstractRobustFBL as AbstractRobustFBL
 from ._controllers import Gains as Gains
+from ._controllers import Response as Response
 from ._controllers import Signals as Signals
 from ._controllers import SlidingMode as SlidingMode
+from ._controllers import Slopes as Slopes
 from ._controllers import Surfaces as Surfaces
 from ._controllers import Switching as Switching
 from ._controllers import rfbl_rho_limit as rfbl_rho_limit

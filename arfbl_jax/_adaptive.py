@@ -20,9 +20,9 @@ is the torque at ``theta_hat`` and ``Y^T r`` one reverse-mode pullback.
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Float
 
-from ._controllers import Gains
+from ._controllers import AbstractController, Gains, lyapunov_diagnostics
 from ._dynamics import AbstractRigidBody
 from ._misc import check_range
 
@@ -59,7 +59,7 @@ def matched_gains(model: AbstractRigidBody, gains: Gains, q) -> tuple[Array, Arr
     return half - root, (half + root) * jnp.diag(model.M(q))
 
 
-class SlotineLi(eqx.Module):
+class SlotineLi(AbstractController):
     """Slotine and Li's adaptive computed torque, in this project's sign convention
     ``e = q^d - q``:
 
@@ -69,7 +69,7 @@ class SlotineLi(eqx.Module):
     (``r = -s`` of the usual ``s = qdot - qdot_r``).  With ``V = 1/2 s^T M s + 1/2
     theta_tilde^T Gamma^{-1} theta_tilde``, ``V_dot = -s^T K_D s`` when the plant is in
     the model's class: ``s -> 0``, so ``e -> 0``; ``theta_hat`` need not converge.  The
-    adaptive state is ``theta_hat``, starting at ``model.parameters()``.  ``Gamma =
+    controller's state is ``theta_hat``, starting at ``model.parameters()``.  ``Gamma =
     diag(adaptation)`` (a number for all).  With ``adaptation = 0`` it is the
     passivity-based computed torque of the model.  ``gains`` is the Lyapunov weight with
     which ``z`` and ``V_dot`` are observed, as for the other controllers; it does not act.
@@ -95,16 +95,18 @@ class SlotineLi(eqx.Module):
         """With the gains of :func:`matched_gains` at the configuration ``q``."""
         return cls(model, gains, *matched_gains(model, gains, q), adaptation)
 
-    @property
-    def uses_surfaces(self) -> bool:
-        return False
+    def init_state(self, n_joints):
+        return self.model.parameters()
 
-    def feasible(self) -> Bool[Array, ""]:
-        return jnp.asarray(True)
-
-    def torque(self, theta_hat, q, qdot, e, edot, qdd_des) -> tuple[Array, Array]:
+    def torque(self, theta_hat, s) -> tuple[Array, Array]:
         """``(tau, theta_hat_dot)``."""
-        r = edot + self.lam * e
-        qdot_r, qdd_r = qdot + r, qdd_des + self.lam * edot  # qdot^d = qdot + edot
+        q, qdot = s.q, s.qdot
+        r = s.edot + self.lam * s.e
+        qdot_r, qdd_r = qdot + r, s.qdd_des + self.lam * s.edot  # qdot^d = qdot + edot
         tau, pullback = jax.vjp(lambda th: christoffel_torque(self.model, th, q, qdot, qdot_r, qdd_r), theta_hat)
         return tau + self.k_d * r, self.adaptation * pullback(r)[0]
+
+    def diagnostics(self, theta_hat, s, tau, response):
+        # rho = 0: no robust term; z and V_dot as the other controllers observe them.
+        lyap = lyapunov_diagnostics(self.gains, s, response)
+        return {"rho": jnp.zeros_like(lyap["z_norm"]), **lyap}

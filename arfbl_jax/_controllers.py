@@ -9,11 +9,11 @@ from typing import Literal, NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Bool, Float, PyTree
 
 from ._bounds import RobustBounds
 from ._dynamics import AbstractModel
-from ._misc import check_range, dot, solve
+from ._misc import check_range, dot, matvec, safe_norm, solve
 
 
 class Switching(eqx.Module):
@@ -108,16 +108,132 @@ class Gains(eqx.Module):
 
 
 class Signals(NamedTuple):
-    """What a controller measures at one instant: the state and the tracking errors."""
+    """What a controller sees at one instant: the time, the (measured) state, the
+    reference and the tracking errors ``e = q^d - q``, ``edot = qdot^d - qdot``."""
 
+    t: Float[Array, ""]
     q: Float[Array, " joint"]
     qdot: Float[Array, " joint"]
-    e: Float[Array, " joint"]  # q^d - q
-    edot: Float[Array, " joint"]
+    q_des: Float[Array, " joint"]
+    qdot_des: Float[Array, " joint"]
     qdd_des: Float[Array, " joint"]
+    e: Float[Array, " joint"]
+    edot: Float[Array, " joint"]
 
     def xi_norm(self) -> Float[Array, ""]:
+        """``||xi||``, ``xi = [e; edot]``."""
         return jnp.sqrt(dot(self.e, self.e) + dot(self.edot, self.edot))
+
+
+class Response(NamedTuple):
+    """What the loop knows of the plant's reply to the applied torque, for a law whose
+    state's rate needs it (:meth:`AbstractController.response_rate`).
+
+    A continuous-time loop knows the plant's acceleration ``qdd`` (the paper's
+    ``V_dot = 2 xi^T Q xidot`` uses it).  A sampled-data loop does not: it gives the
+    controller's diagnostics of the previous period (``previous``: zeros in the first
+    period, where ``first`` is true; ``None`` while the loop learns their structure)
+    and the period ``period`` [s]."""
+
+    qdd: Float[Array, " joint"] | None = None
+    previous: dict | None = None
+    first: Bool[Array, ""] | None = None
+    period: float | None = None
+
+
+class Slopes(NamedTuple):
+    """How the controller's diagnostics respond, at a fixed step's evaluation: ``flow``,
+    their time derivative along the closed loop's flow at a fixed controller state;
+    ``state``, their derivative along the state direction of ones (each leaf ``+1``).
+    Each is a dict with the diagnostics' keys."""
+
+    flow: dict
+    state: dict
+
+
+class AbstractController(eqx.Module):
+    """A trajectory-tracking controller: what :func:`arfbl_jax.simulate`, sweeps,
+    tuning and the report run.  A controller of one's own subclasses it (an
+    ``equinox.Module``: its array fields are traced, so new values never recompile).
+
+    Two methods are required:
+
+    - :meth:`init_state`: the controller's own state at ``t = 0``, any pytree (``()``
+      for none, rho for ARFBL, ``theta_hat`` for Slotine-Li);
+    - :meth:`torque`: the commanded torque and the state's rate.
+
+    The others have defaults and are overridden only by laws that need them:
+    :meth:`diagnostics` (named scalars the :class:`arfbl_jax.Solution` records; the
+    metrics of rho and ``||z||`` read ``"rho"`` and ``"z_norm"``), :meth:`response_rate`
+    and :attr:`uses_slopes` (a state whose rate needs the plant's response, as
+    ARFBL's adaptation does) and :meth:`feasible`.
+    """
+
+    @abc.abstractmethod
+    def init_state(self, n_joints: int) -> PyTree:
+        """The controller's state at ``t = 0``."""
+
+    @abc.abstractmethod
+    def torque(self, state: PyTree, s: Signals) -> tuple[Float[Array, " joint"], PyTree | None]:
+        """``(tau, state_rate)``: the commanded torque (the loop saturates it) and the
+        state's time derivative, with the state's structure; ``None`` when the rate needs
+        the plant's response (then :meth:`response_rate` gives it)."""
+
+    def diagnostics(self, state: PyTree, s: Signals, tau, response: Response) -> dict[str, Float[Array, ""]]:
+        """Named scalars recorded by the :class:`arfbl_jax.Solution` (``obs.<name>``),
+        given the applied torque ``tau`` and what the loop knows of the plant's
+        :class:`Response`; none by default.  A name that starts with ``_`` is internal:
+        :meth:`response_rate` and the :class:`Slopes` see it, the solution does not."""
+        return {}
+
+    def response_rate(self, state: PyTree, diagnostics: dict, slopes: Slopes | None) -> PyTree:
+        """The state's rate when :meth:`torque` gave ``None``: from this evaluation's
+        :meth:`diagnostics` and, if :attr:`uses_slopes`, their :class:`Slopes` (in a
+        continuous loop with a fixed step; else ``None``)."""
+        raise NotImplementedError(f"{type(self).__name__}.torque gave no state rate, and response_rate is not defined")
+
+    @property
+    def uses_slopes(self) -> bool:
+        """Whether :meth:`response_rate` needs the :class:`Slopes` of the diagnostics."""
+        return False
+
+    def feasible(self) -> Bool[Array, ""]:
+        """Whether the law is defined (RFBL's eq. 11 needs ``alpha < 1``); a run of an
+        infeasible controller has status ``INFEASIBLE``."""
+        return jnp.asarray(True)
+
+
+def _blocks(Q):
+    n = Q.shape[0] // 2
+    return Q[:n, :n], Q[:n, n:], Q[n:, :n], Q[n:, n:]
+
+
+def sliding_variable(gains: Gains, s: Signals) -> tuple[Float[Array, " joint"], Float[Array, ""]]:
+    """``(z, ||z||)``, ``z = D^T Q xi``: the robust term's direction (eq. 12)."""
+    _, _, Q21, Q22 = _blocks(gains.Q())
+    # xi = [e; edot] is kept in its two halves: no concatenation in the hot path.
+    z = matvec(Q21, s.e) + matvec(Q22, s.edot)
+    return z, safe_norm(z)
+
+
+def lyapunov_diagnostics(gains: Gains, s: Signals, response: Response) -> dict[str, Float[Array, ""]]:
+    """``||z||`` and ``V_dot`` of ``V = xi^T Q xi``.  With the plant's acceleration
+    (a continuous loop) ``V_dot = 2 xi^T Q xidot`` (docs/conventions.md), and the
+    internal ``_z_rate = d||z||/dt``; in a sampled loop ``V_dot`` is the backward
+    difference of the measured ``V`` over a period (the internal ``_V``: the next
+    period's difference needs it)."""
+    Q11, Q12, Q21, Q22 = _blocks(gains.Q())
+    e, edot = s.e, s.edot
+    z, z_norm = sliding_variable(gains, s)
+    if response.qdd is None:
+        V = dot(e, matvec(Q11, e) + 2 * matvec(Q12, edot)) + dot(edot, matvec(Q22, edot))
+        V_prev = V if response.previous is None else response.previous["_V"]
+        V_dot = jnp.where(response.first, 0.0, (V - V_prev) / response.period)
+        return {"z_norm": z_norm, "V_dot": V_dot, "_V": V}
+    r = s.qdd_des - response.qdd  # xidot = [edot; r]
+    V_dot = 2 * (dot(e, matvec(Q11, edot) + matvec(Q12, r)) + dot(edot, matvec(Q21, edot) + matvec(Q22, r)))
+    z_rate = dot(z, matvec(Q21, edot) + matvec(Q22, r)) / jnp.where(z_norm > 0, z_norm, 1.0)
+    return {"z_norm": z_norm, "V_dot": V_dot, "_z_rate": z_rate}
 
 
 class Surfaces(NamedTuple):
@@ -131,19 +247,21 @@ class Surfaces(NamedTuple):
     z_rate_rate: Float[Array, ""]  # d(d||z||/dt)/dt along the flow at fixed rho
 
 
-class AbstractController(eqx.Module):
-    """``tau = M_hat(q) (qdd^d + K_P e + K_D edot + w) + n_hat(q, qdot)`` (eq. 14).
+class AbstractRobustFBL(AbstractController):
+    """``tau = M_hat(q) (qdd^d + K_P e + K_D edot + w) + n_hat(q, qdot)`` (eq. 14), the
+    family of the paper's controllers: feedback linearisation with the model's
+    ``M_hat``, ``n_hat`` and a robust term ``w`` of size ``rho``.
 
-    Final subclasses say how large the robust term is (``rho``), how it is shaped
-    (``w``), how the adaptive state evolves (``rho_dot``) and whether the law is
-    defined at all (``feasible``).
+    Final subclasses say how large the robust term is (:meth:`rho`), how it is shaped
+    (:meth:`w`) and what the state is; the state's rate is 0 unless they override
+    :meth:`response_rate` (ARFBL).  They record ``rho``, ``||z||`` and ``V_dot``.
     """
 
     model: eqx.AbstractVar[AbstractModel]
     gains: eqx.AbstractVar[Gains]
 
     @abc.abstractmethod
-    def rho(self, rho_state, signals: Signals) -> Float[Array, ""]:
+    def rho(self, state, s: Signals) -> Float[Array, ""]:
         """The size of the robust term used now."""
 
     @abc.abstractmethod
@@ -151,38 +269,37 @@ class AbstractController(eqx.Module):
         """The robust term added to the auxiliary control (eq. 13)."""
 
     @abc.abstractmethod
-    def rho_dot(self, rho_state, V_dot, z_norm, surfaces: "Surfaces | None" = None) -> Float[Array, ""]:
-        """Time derivative of the adaptive state; ``surfaces`` is given when
-        :attr:`uses_surfaces` is true in a continuous loop (else None: the pointwise
-        law)."""
+    def adapts(self) -> bool:
+        """Whether the state (rho) changes: its rate is then :meth:`response_rate`'s."""
 
-    @property
-    def uses_surfaces(self) -> bool:
-        """Whether :meth:`rho_dot` needs the :class:`Surfaces` terms."""
-        return False
+    def torque(self, state, s):
+        z, z_norm = sliding_variable(self.gains, s)
+        w = self.w(self.rho(state, s), z, z_norm)
+        u = s.qdd_des + self.gains.kp * s.e + self.gains.kd * s.edot + w
+        tau = self.model.inverse_dynamics(s.q, s.qdot, u)
+        return tau, (None if self.adapts() else jnp.zeros_like(state))
 
-    @abc.abstractmethod
-    def feasible(self) -> Bool[Array, ""]:
-        """Whether the law is defined (RFBL's eq. 11 needs ``alpha < 1``)."""
+    def diagnostics(self, state, s, tau, response):
+        return {"rho": self.rho(state, s), **lyapunov_diagnostics(self.gains, s, response)}
 
 
-class FBL(AbstractController):
+class FBL(AbstractRobustFBL):
     """Plain feedback linearisation with the model's ``M_hat``, ``n_hat`` (eq. 7)."""
 
     model: AbstractModel
     gains: Gains
 
-    def rho(self, rho_state, signals):
-        return jnp.zeros_like(rho_state)
+    def init_state(self, n_joints):
+        return jnp.zeros(())
+
+    def rho(self, state, s):
+        return jnp.zeros_like(state)
 
     def w(self, rho, z, z_norm):
         return jnp.zeros_like(z)
 
-    def rho_dot(self, rho_state, V_dot, z_norm, surfaces=None):
-        return jnp.zeros_like(V_dot)
-
-    def feasible(self):
-        return jnp.asarray(True)
+    def adapts(self):
+        return False
 
 
 def _boundary_layer(switching: Switching, eps, rho, z, z_norm):
@@ -206,7 +323,7 @@ def rfbl_rho_limit(gains: Gains, eps, dt) -> Float[Array, ""]:
     return jnp.min(eps * (RK4_STABILITY / dt - gains.kd) / q_vv)
 
 
-class RFBL(AbstractController):
+class RFBL(AbstractRobustFBL):
     """Robust feedback linearisation from known bounds: eq. 14 with ``w`` of eq. 12 and
     ``rho`` of eq. 11 evaluated online with the current ``||xi||``, times
     ``1 + margin``."""
@@ -222,8 +339,11 @@ class RFBL(AbstractController):
         check_range("eps", self.eps, lambda v: v > 0, "> 0")
         check_range("margin", self.margin, lambda v: v >= 0, ">= 0")
 
-    def rho(self, rho_state, signals):
-        b, xi_norm = self.bounds, signals.xi_norm()
+    def init_state(self, n_joints):
+        return jnp.zeros(())
+
+    def rho(self, state, s):
+        b, xi_norm = self.bounds, s.xi_norm()
         return (
             (1 + self.margin)
             * (b.alpha * b.Q_M + b.alpha * self.gains.K_norm() * xi_norm + b.M_max * b.Phi)
@@ -233,14 +353,14 @@ class RFBL(AbstractController):
     def w(self, rho, z, z_norm):
         return _boundary_layer(self.switching, self.eps, rho, z, z_norm)
 
-    def rho_dot(self, rho_state, V_dot, z_norm, surfaces=None):
-        return jnp.zeros_like(V_dot)
+    def adapts(self):
+        return False
 
     def feasible(self):
         return self.bounds.alpha < 1
 
 
-class SlidingMode(AbstractController):
+class SlidingMode(AbstractRobustFBL):
     """Classical sliding-mode control with a boundary layer and a fixed gain: eq. 14 with
     ``w`` of eq. 12 and a constant ``rho = k``.  The sliding variable is ``z = D^T Q xi``,
     and ``k`` must exceed ``||eta||`` on the trajectory, as RFBL's rho does, but it is
@@ -256,17 +376,17 @@ class SlidingMode(AbstractController):
         check_range("k", self.k, lambda v: v > 0, "> 0")
         check_range("eps", self.eps, lambda v: v > 0, "> 0")
 
-    def rho(self, rho_state, signals):
-        return self.k + jnp.zeros_like(rho_state)
+    def init_state(self, n_joints):
+        return jnp.zeros(())
+
+    def rho(self, state, s):
+        return self.k + jnp.zeros_like(state)
 
     def w(self, rho, z, z_norm):
         return _boundary_layer(self.switching, self.eps, rho, z, z_norm)
 
-    def rho_dot(self, rho_state, V_dot, z_norm, surfaces=None):
-        return jnp.zeros_like(V_dot)
-
-    def feasible(self):
-        return jnp.asarray(True)
+    def adapts(self):
+        return False
 
 
 def _check_variance_model(model, owner: str) -> None:
@@ -289,7 +409,7 @@ def variance_bound(model: AbstractModel, gains: Gains, signals: Signals) -> Floa
     return jnp.sqrt(jnp.sum(M_inv**2)) * jnp.sqrt(dot(std, std))
 
 
-class GPRFBL(AbstractController):
+class GPRFBL(AbstractRobustFBL):
     """Robust feedback linearisation with a GP model, the robust term sized by the GP's
     posterior standard deviation (after Giacomuzzo et al., arXiv 2507.11170): eq. 14 with
     ``w`` of eq. 12 and ``rho = beta`` :func:`variance_bound`.  ``beta`` plays the role of
@@ -308,20 +428,20 @@ class GPRFBL(AbstractController):
         check_range("beta", self.beta, lambda v: v > 0, "> 0")
         check_range("eps", self.eps, lambda v: v > 0, "> 0")
 
-    def rho(self, rho_state, signals):
-        return self.beta * variance_bound(self.model, self.gains, signals) + jnp.zeros_like(rho_state)
+    def init_state(self, n_joints):
+        return jnp.zeros(())
+
+    def rho(self, state, s):
+        return self.beta * variance_bound(self.model, self.gains, s) + jnp.zeros_like(state)
 
     def w(self, rho, z, z_norm):
         return _boundary_layer(self.switching, self.eps, rho, z, z_norm)
 
-    def rho_dot(self, rho_state, V_dot, z_norm, surfaces=None):
-        return jnp.zeros_like(V_dot)
-
-    def feasible(self):
-        return jnp.asarray(True)
+    def adapts(self):
+        return False
 
 
-class ARFBL(AbstractController):
+class ARFBL(AbstractRobustFBL):
     """Adaptive robust feedback linearisation: eq. 14 with ``w`` of eq. 12 and
 
         rho_dot = k_rho  if  V_dot >= -eps1  and  ||z|| >= eps,  else 0
@@ -387,6 +507,7 @@ class ARFBL(AbstractController):
     k_dec: Float[Array, ""] = eqx.field(default=0.0, converter=jnp.asarray)
     gamma: Float[Array, ""] = eqx.field(default=0.5, converter=jnp.asarray)
     rho_min: Float[Array, ""] = eqx.field(default=0.0, converter=jnp.asarray)
+    rho0: Float[Array, ""] = eqx.field(default=0.0, converter=jnp.asarray)
     beta: Float[Array, ""] | None = eqx.field(default=None, converter=lambda x: x if x is None else jnp.asarray(x))
 
     def __check_init__(self):
@@ -405,23 +526,37 @@ class ARFBL(AbstractController):
         check_range("k_dec", self.k_dec, lambda v: v >= 0, ">= 0")
         check_range("gamma", self.gamma, lambda v: (v > 0) & (v <= 1), "in (0, 1]")
         check_range("rho_min", self.rho_min, lambda v: v >= 0, ">= 0")
+        check_range("rho0", self.rho0, lambda v: v >= 0, ">= 0")
 
-    def rho(self, rho_state, signals):
+    def init_state(self, n_joints):
+        return self.rho0
+
+    def rho(self, state, s):
         if self.beta is None:
-            return rho_state
-        return rho_state + self.beta * variance_bound(self.model, self.gains, signals)
+            return state
+        return state + self.beta * variance_bound(self.model, self.gains, s)
 
     def w(self, rho, z, z_norm):
         return _boundary_layer(self.switching, self.eps, rho, z, z_norm)
 
-    def feasible(self):
-        return jnp.asarray(True)
+    def adapts(self):
+        return True
 
     @property
-    def uses_surfaces(self) -> bool:
+    def uses_slopes(self) -> bool:
         return self.switching.law == "hard" and self.sliding == "equivalent"
 
-    def rho_dot(self, rho_state, V_dot, z_norm, surfaces=None):
+    def response_rate(self, state, diagnostics, slopes):
+        d = diagnostics
+        surfaces = None
+        if slopes is not None:
+            f, r = slopes.flow, slopes.state
+            surfaces = Surfaces(r["V_dot"], d["_z_rate"], r["_z_rate"], f["V_dot"], f["_z_rate"])
+        return self.rho_dot(state, d["V_dot"], d["z_norm"], surfaces)
+
+    def rho_dot(self, rho_state, V_dot, z_norm, surfaces: Surfaces | None = None) -> Float[Array, ""]:
+        """The adaptive law's rate; ``surfaces`` given: the equivalent-control treatment
+        of the hard law's faces, else the pointwise law (and a sampled controller's)."""
         return self._growth(V_dot, z_norm, surfaces) - self._decay(rho_state, V_dot, z_norm)
 
     def _decay(self, rho_state, V_dot, z_norm):

@@ -78,6 +78,11 @@ class AbstractModel(eqx.Module):
     def forward_dynamics(self, q, qdot, tau) -> Float[Array, " joint"]:
         """``qdd = M(q)^{-1} (tau - n(q, qdot))``."""
 
+    def at(self, t) -> "AbstractModel":
+        """The plant at time ``t``: a model that does not change in time is itself
+        (:class:`arfbl_jax.TimedPayload` is the one that does)."""
+        return self
+
 
 class AbstractRigidBody(AbstractModel):
     """A rigid-body model whose dynamics are linear in a vector of dynamic parameters

@@ -829,6 +829,7 @@ class Experiment(Section):
             k_dec=p.k_dec if law == "layer" else jnp.zeros(()),
             gamma=self.controller.gamma,
             rho_min=self.controller.rho_min,
+            rho0=self.run.rho0,
             beta=None if known_zero(p.beta) else p.beta,
         )
 
@@ -852,7 +853,6 @@ class Experiment(Section):
             reference,
             e0=p.e0,
             t1=self.run.t1,
-            rho0=self.run.rho0,
             integrator=self.make_integrator(),
             divergence_threshold=self.run.divergence_threshold,
             loop=self.make_loop(p),

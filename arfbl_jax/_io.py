@@ -43,10 +43,11 @@ def solution_dataset(sol: Solution, experiment=None) -> xr.Dataset:
     metrics, the status and the experiment (TOML, and one attribute per key) are
     attributes."""
     data = {}
-    for f in dataclasses.fields(Observation):
-        x = np.asarray(getattr(sol.obs, f.name))
+    series = {f.name: getattr(sol.obs, f.name) for f in dataclasses.fields(Observation) if f.name != "diagnostics"}
+    for name, x in {**series, **sol.obs.diagnostics}.items():
+        x = np.asarray(x)
         dims = ("time", "joint") if x.ndim == 2 else ("time",)
-        data[f.name] = xr.Variable(dims, x, {"units": _UNITS[f.name]})
+        data[name] = xr.Variable(dims, x, {"units": _UNITS[name]} if name in _UNITS else {})
     ds = xr.Dataset(
         data, coords={"time": np.asarray(sol.ts), "joint": np.arange(1, np.asarray(sol.obs.q).shape[-1] + 1)}
     )

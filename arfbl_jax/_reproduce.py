@@ -24,7 +24,7 @@ if TYPE_CHECKING:
 
 
 @eqx.filter_jit
-def _simulate(plant, controller, reference, e0, rho0, threshold, loop, key, *, t1, integrator):
+def _simulate(plant, controller, reference, e0, threshold, loop, key, *, t1, integrator):
     return simulate(
         plant,
         controller,
@@ -32,7 +32,6 @@ def _simulate(plant, controller, reference, e0, rho0, threshold, loop, key, *, t
         e0=e0,
         t1=t1,
         integrator=integrator,
-        rho0=rho0,
         divergence_threshold=threshold,
         loop=loop,
         key=key,
@@ -45,12 +44,11 @@ def _run(exp: Experiment, plant, controller, reference):
     # Only the horizon and the integrator are static: runs that differ in a gain share
     # one compiled program.
     exp = exp.replace(integrator={"save_dt": exp.integrator.sample_dt})
-    values = (jnp.asarray(exp.run.e0, dtype=float), jnp.asarray(exp.run.rho0, dtype=float))
     sol = _simulate(
         plant,
         controller,
         reference,
-        *values,
+        jnp.asarray(exp.run.e0, dtype=float),
         jnp.asarray(exp.run.divergence_threshold, dtype=float),
         exp.make_loop(),
         jax.random.key(exp.loop.seed),

@@ -9,13 +9,12 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, Int, PRNGKeyArray
+from jaxtyping import Array, Float, Int, PRNGKeyArray, PyTree
 
-from ._adaptive import SlotineLi
-from ._controllers import AbstractController, Signals, Surfaces
+from ._controllers import AbstractController, Response, Signals, Slopes
 from ._dynamics import AbstractModel
 from ._loop import Loop
-from ._misc import check_range, dot, materialised, matvec, safe_norm, sum_terms
+from ._misc import dot, materialised, sum_terms
 from ._payload import TimedPayload
 from ._references import Phasor, SinusoidReference, rotate
 
@@ -68,19 +67,27 @@ class RK4(diffrax.AbstractERK):
 
 
 class Observation(eqx.Module):
-    """What is recorded of the closed loop at one instant (or, stacked, over time)."""
+    """What is recorded of the closed loop at one instant (or, stacked, over time): the
+    state, the reference, the errors, the applied torque and the controller's named
+    :meth:`~arfbl_jax.AbstractController.diagnostics`, also read as attributes
+    (``obs.rho``, ``obs.z_norm``, ``obs.V_dot`` for the paper's controllers)."""
 
     q: Float[Array, "*time joint"]
     q_des: Float[Array, "*time joint"]
     e: Float[Array, "*time joint"]
     edot: Float[Array, "*time joint"]
     tau: Float[Array, "*time joint"]
-    rho: Float[Array, "*time"]
-    z_norm: Float[Array, "*time"]
-    V_dot: Float[Array, "*time"]
+    diagnostics: dict[str, Float[Array, "*time"]]
+
+    def __getattr__(self, name):
+        diagnostics = self.__dict__.get("diagnostics") or {}
+        if name in diagnostics:
+            return diagnostics[name]
+        raise AttributeError(f"{type(self).__name__} has no field or diagnostic {name!r}")
 
 
-State = tuple[Array, Array, Array]  # (q, qdot, the adaptive state: rho, or SlotineLi's theta_hat)
+# (q, qdot, the controller's state: rho for ARFBL, theta_hat for SlotineLi, any pytree)
+State = tuple[Array, Array, PyTree]
 
 
 @jax.custom_jvp
@@ -93,96 +100,74 @@ def _tracking_errors(q_des, qdot_des, qdd_des, q, qdot):
 def _tracking_errors_jvp(primals, tangents):
     # The plain derivative, its values materialised (see _dynamics._materialised):
     # without that XLA recomputes the reference's sines and cosines inside the tangent
-    # fusions that use them; with it the forward-mode tuning gradient is 1.2x faster
-    # again (docs/tuning.md).
+    # fusions that use them.
     q_des, qdot_des, qdd_des, q, qdot = primals
     dq_des, dqdot_des, dqdd_des, dq, dqdot = tangents
     return tuple(materialised(q_des - q, qdot_des - qdot, qdd_des)), (dq_des - dq, dqdot_des - dqdot, dqdd_des)
 
 
-def _blocks(Q):
-    n = Q.shape[0] // 2
-    return Q[:n, :n], Q[:n, n:], Q[n:, :n], Q[n:, n:]
-
-
-def _control(t, q, qdot, rho_state, controller, reference, Q, loop, phasor=None):
-    """The controller at ``(t, q, qdot, rho_state)``: the reference, the tracking
-    errors, ``z``, ``||z||``, rho, the applied (saturated) torque, and the adaptive
-    state's rate where the torque gives it (:class:`arfbl_jax.SlotineLi`; else None)."""
+def _signals(t, q, qdot, reference, phasor=None) -> Signals:
+    """What the controller sees at ``(t, q, qdot)``."""
     q_des, qdot_des, qdd_des = reference(t, phasor)
     e, edot, qdd_des = _tracking_errors(q_des, qdot_des, qdd_des, q, qdot)
-    _, _, Q21, Q22 = _blocks(Q)
-    # xi = [e; edot] is kept in its two halves: no concatenation in the hot path.
-    z = matvec(Q21, e) + matvec(Q22, edot)  # z = D^T Q xi
-    z_norm = safe_norm(z)
-    if isinstance(controller, SlotineLi):  # not eq. 14: no robust term
-        tau, rate = controller.torque(rho_state, q, qdot, e, edot, qdd_des)
-        rho = jnp.zeros_like(z_norm)
-    else:
-        rho = controller.rho(rho_state, Signals(q, qdot, e, edot, qdd_des))
-        w = controller.w(rho, z, z_norm)
-        gains = controller.gains
-        u = qdd_des + gains.kp * e + gains.kd * edot + w
-        tau, rate = controller.model.inverse_dynamics(q, qdot, u), None
-    return (q_des, qdot_des, qdd_des), e, edot, z, z_norm, rho, loop.saturate(tau), rate
+    return Signals(t, q, qdot, q_des, qdot_des, qdd_des, e, edot)
 
 
-def _at(plant, t) -> AbstractModel:
-    """The plant at time ``t`` (a :class:`arfbl_jax.TimedPayload` changes in time)."""
-    return plant.at(t) if isinstance(plant, TimedPayload) else plant
+def _evaluate(t, q, qdot, state, plant, controller, reference, loop, phasor=None):
+    """The plant's acceleration, what is observed at ``(t, q, qdot, state)``, the
+    controller's diagnostics (the internal ones too) and the state's rate if the torque
+    gave it (else None)."""
+    s = _signals(t, q, qdot, reference, phasor)
+    tau, rate = controller.torque(state, s)
+    tau = loop.saturate(tau)
+    qdd = plant.at(t).forward_dynamics(q, qdot, tau)
+    diagnostics = controller.diagnostics(state, s, tau, Response(qdd=qdd))
+    return qdd, _observation(q, s, tau, diagnostics), diagnostics, rate
 
 
-def _evaluate(t, q, qdot, rho_state, plant, controller, reference, Q, loop, phasor=None):
-    """The plant's acceleration, what is observed at ``(t, q, qdot, rho_state)``,
-    ``d||z||/dt`` and the adaptive state's rate if the torque gave it."""
-    (q_des, _, qdd_des), e, edot, z, z_norm, rho, tau, rate = _control(
-        t, q, qdot, rho_state, controller, reference, Q, loop, phasor
-    )
-    Q11, Q12, Q21, Q22 = _blocks(Q)
-    qdd = _at(plant, t).forward_dynamics(q, qdot, tau)
-    r = qdd_des - qdd  # xidot = [edot; r]
-    V_dot = 2 * (dot(e, matvec(Q11, edot) + matvec(Q12, r)) + dot(edot, matvec(Q21, edot) + matvec(Q22, r)))
-    z_rate = dot(z, matvec(Q21, edot) + matvec(Q22, r)) / jnp.where(z_norm > 0, z_norm, 1.0)
-    return qdd, Observation(q, q_des, e, edot, tau, rho, z_norm, V_dot), z_rate, rate
+def _observation(q, s: Signals, tau, diagnostics) -> "Observation":
+    recorded = {k: v for k, v in diagnostics.items() if not k.startswith("_")}
+    return Observation(q, s.q_des, s.e, s.edot, tau, recorded)
 
 
 def closed_loop(
     t,
     y: State,
     plant: AbstractModel,
-    controller: AbstractController | SlotineLi,
+    controller: AbstractController,
     reference: SinusoidReference,
-    Q: Float[Array, "2*joint 2*joint"],
     loop: Loop | None = None,
     phasor: Phasor | None = None,
 ) -> tuple[State, Observation]:
     """Vector field of the closed loop, and what is observed at ``(t, y)``;
     ``phasor`` is ``reference.phasor(t)`` if the caller has it.
 
-    ``V_dot = 2 xi^T Q xidot`` uses the plant's actual acceleration (docs/conventions.md).
-    A controller that :attr:`~arfbl_jax.ARFBL.uses_surfaces` also gets their
-    derivatives with respect to rho, from one forward-mode pass through the few
-    quantities that depend on it.
+    A controller whose :meth:`~arfbl_jax.AbstractController.torque` gives no state rate
+    gets it from :meth:`~arfbl_jax.AbstractController.response_rate`, with the
+    :class:`~arfbl_jax.Slopes` of its diagnostics if it
+    :attr:`~arfbl_jax.AbstractController.uses_slopes` (one forward-mode pass through the
+    few quantities that depend on the state).
     """
-    q, qdot, rho_state = y
+    q, qdot, state = y
     t = jnp.asarray(t, dtype=float)
-    args = (plant, controller, reference, Q, Loop() if loop is None else loop, phasor)
-    if not controller.uses_surfaces:
-        qdd, obs, _, rate = _evaluate(t, q, qdot, rho_state, *args)
+    args = (plant, controller, reference, Loop() if loop is None else loop, phasor)
+    if not controller.uses_slopes:
+        qdd, obs, diagnostics, rate = _evaluate(t, q, qdot, state, *args)
         if rate is None:
-            rate = controller.rho_dot(rho_state, obs.V_dot, obs.z_norm)
+            rate = controller.response_rate(state, diagnostics, None)
         return (qdot, qdd, rate), obs
     one = jnp.ones_like(t)
-    # The flow direction linearised once; the rho direction by its own JVP, which sees
+    # The flow direction linearised once; the state direction by its own JVP, which sees
     # symbolic zeros for t, q and qdot, so it costs a linear solve, not a second pass
     # through the dynamics' tangents (its primal is XLA's to share). One linearisation
     # in all four arguments, applied twice, would run 2.5x slower on the RR arm.
-    field = lambda t, q, qdot, rho: _evaluate(t, q, qdot, rho, *args)[:3]
-    (qdd, obs, z_rate), flow = jax.linearize(lambda *x: field(*x, rho_state), t, q, qdot)
-    _, f_obs, f_z_rate = flow(one, qdot, qdd)
-    _, (_, d_obs, d_z_rate) = jax.jvp(lambda r: field(t, q, qdot, r), (rho_state,), (one,))
-    surfaces = Surfaces(d_obs.V_dot, z_rate, d_z_rate, f_obs.V_dot, f_z_rate)
-    return (qdot, qdd, controller.rho_dot(rho_state, obs.V_dot, obs.z_norm, surfaces)), obs
+    field = lambda t, q, qdot, x: _evaluate(t, q, qdot, x, *args)[:3]
+    (qdd, obs, diagnostics), flow = jax.linearize(lambda *x: field(*x, state), t, q, qdot)
+    _, _, f_diagnostics = flow(one, qdot, qdd)
+    ones = jax.tree.map(jnp.ones_like, state)
+    _, (_, _, d_diagnostics) = jax.jvp(lambda x: field(t, q, qdot, x), (state,), (ones,))
+    slopes = Slopes(f_diagnostics, d_diagnostics)
+    return (qdot, qdd, controller.response_rate(state, diagnostics, slopes)), obs
 
 
 def _metric(doc: str, unit: str, per_joint: bool = False):
@@ -192,7 +177,9 @@ def _metric(doc: str, unit: str, per_joint: bool = False):
 class Metrics(eqx.Module):
     """Per-trajectory metrics on the sample grid (1 ms).  ``T/2`` and ``0.75 T`` are
     the first samples at or after those times; both ends of a window are included.
-    The fields' metadata (``doc``, ``unit``) drive what is written and reported."""
+    The fields' metadata (``doc``, ``unit``) drive what is written and reported.
+    Those of rho and ``||z||`` read the controller's diagnostics ``"rho"`` and
+    ``"z_norm"``: NaN for a controller that records neither."""
 
     ss_rms: Float[Array, ""] = _metric("sqrt(mean ||e||^2) over t >= T/2 (steady-state RMS error)", "rad")
     max_e: Float[Array, ""] = _metric("max ||e|| over the run", "rad")
@@ -208,6 +195,11 @@ class Metrics(eqx.Module):
     mean_tau2: Float[Array, ""] = _metric("mean ||tau||^2 over all samples (control effort)", "N^2 m^2")
     rho_q3: Float[Array, ""] = _metric("rho at t = 0.75 T", "rad/s^2")
     max_z_q4: Float[Array, ""] = _metric("max ||z|| over t >= 0.75 T", "1")
+
+
+def _diagnostic(obs: Observation, name: str):
+    # The metrics of rho and ||z|| of a controller that records none are NaN.
+    return obs.diagnostics.get(name, jnp.full(obs.tau.shape[:-1], jnp.nan, obs.tau.dtype))
 
 
 class _Accumulator(eqx.Module):
@@ -236,6 +228,7 @@ class _Accumulator(eqx.Module):
     def update(self, obs: Observation, k, marks) -> "_Accumulator":
         """Take in sample ``k``; ``marks`` = the first samples with t >= T/2, 0.75 T."""
         e2, tau, ss, q4 = dot(obs.e, obs.e), obs.tau, k >= marks[0], k >= marks[1]
+        rho, z_norm = (_diagnostic(obs, name) for name in ("rho", "z_norm"))
         return _Accumulator(
             sum_e2_ss=self.sum_e2_ss + jnp.where(ss, e2, 0.0),
             sum_e2_ss_joint=self.sum_e2_ss_joint + jnp.where(ss, obs.e * obs.e, 0.0),
@@ -243,12 +236,12 @@ class _Accumulator(eqx.Module):
             peak_tau=jnp.maximum(self.peak_tau, jnp.abs(tau)),
             tv=self.tv + jnp.where(k > 0, sum_terms(jnp.abs(tau - self.prev_tau)), 0.0),
             prev_tau=tau,
-            sum_rho_ss=self.sum_rho_ss + jnp.where(ss, obs.rho, 0.0),
-            max_z_ss=jnp.maximum(self.max_z_ss, jnp.where(ss, obs.z_norm, 0.0)),
+            sum_rho_ss=self.sum_rho_ss + jnp.where(ss, rho, 0.0),
+            max_z_ss=jnp.maximum(self.max_z_ss, jnp.where(ss, z_norm, 0.0)),
             sum_e2=self.sum_e2 + e2,
             sum_tau2=self.sum_tau2 + dot(tau, tau),
-            rho_q3=jnp.where(k == marks[1], obs.rho, self.rho_q3),
-            max_z_q4=jnp.maximum(self.max_z_q4, jnp.where(q4, obs.z_norm, 0.0)),
+            rho_q3=jnp.where(k == marks[1], rho, self.rho_q3),
+            max_z_q4=jnp.maximum(self.max_z_q4, jnp.where(q4, z_norm, 0.0)),
         )
 
     def finish(self, n_ss, n_all, t1, final_rho) -> Metrics:
@@ -328,21 +321,22 @@ def _ratio(name_a, a, name_b, b) -> int:
 
 def simulate(
     plant: AbstractModel | TimedPayload,
-    controller: AbstractController | SlotineLi,
+    controller: AbstractController,
     reference: SinusoidReference,
     *,
     e0: Float[Array, "*joint"] | float = 0.0,
     t1: float = 10.0,
     integrator: Integrator | None = None,
-    rho0: float | Float[Array, ""] = 0.0,
+    state0: PyTree | None = None,
     divergence_threshold: float | Float[Array, ""] = math.inf,
     loop: Loop | None = None,
     key: PRNGKeyArray | None = None,
     throw: bool = True,
 ) -> Solution:
-    """Simulate the closed loop from ``q(0) = q^d(0) + e0``, ``qdot(0) = qdot^d(0)``,
-    ``rho(0) = rho0`` (ARFBL's adaptive state; unused by FBL and RFBL; a
-    :class:`arfbl_jax.SlotineLi` starts from its model's parameters) over ``[0, t1]``.
+    """Simulate the closed loop from ``q(0) = q^d(0) + e0``, ``qdot(0) = qdot^d(0)`` and
+    the controller's state ``state0`` (default: its
+    :meth:`~arfbl_jax.AbstractController.init_state`; ARFBL's is its ``rho0``,
+    Slotine-Li's its model's parameters) over ``[0, t1]``.
 
     ``loop`` says how the controller meets the plant (:class:`arfbl_jax.Loop`: by
     default continuously); a sampled-data loop draws its measurement noise from
@@ -366,7 +360,7 @@ def simulate(
     # backend when the package is imported, before the command line can configure it.
     integrator = Integrator() if integrator is None else integrator
     loop = Loop() if loop is None else loop
-    args = (plant, controller, reference, e0, rho0, divergence_threshold, loop)
+    args = (plant, controller, reference, e0, state0, divergence_threshold, loop)
     run = lambda *a: _simulate(*a, key, t1, integrator, throw)
     if integrator.precision == "float64":
         return run(*args)
@@ -380,7 +374,7 @@ def simulate(
     return jax.tree.map(lambda x: x.astype(float if jnp.issubdtype(x.dtype, jnp.floating) else int), sol)
 
 
-def _simulate(plant, controller, reference, e0, rho0, divergence_threshold, loop, key, t1, integrator, throw):
+def _simulate(plant, controller, reference, e0, state0, divergence_threshold, loop, key, t1, integrator, throw):
     n_samples = _ratio("t1", t1, "sample_dt", integrator.sample_dt)
     per_save = _ratio("save_dt", integrator.save_dt, "sample_dt", integrator.sample_dt)
     _ratio("t1", t1, "save_dt", integrator.save_dt)
@@ -389,11 +383,9 @@ def _simulate(plant, controller, reference, e0, rho0, divergence_threshold, loop
     marks = (k_ss, math.ceil(0.75 * n_samples - 1e-9))
 
     q_des0, qdot_des0, _ = reference(jnp.asarray(0.0))
-    check_range("rho0", rho0, lambda v: v >= 0, ">= 0")
-    adaptive0 = controller.model.parameters() if isinstance(controller, SlotineLi) else jnp.asarray(rho0, dtype=float)
-    y0 = (q_des0 + e0, qdot_des0, adaptive0)
-    Q = controller.gains.Q()
-    args = (plant, controller, reference, Q, loop)
+    state0 = controller.init_state(q_des0.shape[-1]) if state0 is None else state0
+    y0 = (q_des0 + e0, qdot_des0, jax.tree.map(lambda x: jnp.asarray(x, dtype=float), state0))
+    args = (plant, controller, reference, loop)
 
     def observe(t, y):
         # The observation alone: without the linearisation of the surfaces' terms.
@@ -411,7 +403,7 @@ def _simulate(plant, controller, reference, e0, rho0, divergence_threshold, loop
         obs, acc, y1, status = _fixed(observe, y0, args, n_samples, per_save, marks, integrator)
     ts = jnp.arange(n_samples // per_save + 1, dtype=float) * integrator.save_dt
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in y1]))
-    metrics = acc.finish(n_ss, n_samples + 1, t1, obs.rho[-1])
+    metrics = acc.finish(n_ss, n_samples + 1, t1, _diagnostic(obs, "rho")[-1])
     # A failed solver's state is often non-finite too: the failure is the better name.
     status = jnp.where((status == Status.SUCCESS) & ~finite, Status.NONFINITE, status)
     diverged = (status == Status.SUCCESS) & ~(metrics.max_e <= divergence_threshold)
@@ -541,12 +533,9 @@ class _Memory(eqx.Module):
 
     q_prev: Array  # the last measured q
     v_prev: Array  # the last velocity estimate
-    V_prev: Array  # the last measured V = xi^T Q xi
     held: Array  # torques computed but not yet applied (delay, oldest first)
     applied: Array  # the torque being applied
-    rho: Array  # this period's rho, ||z|| and V_dot estimate (observed between periods)
-    z_norm: Array
-    V_dot: Array
+    diagnostics: dict  # this period's diagnostics (observed between periods; the next period's previous)
 
 
 def _sampled(y0, args, key, n_samples, per_save, marks, integ):
@@ -556,53 +545,60 @@ def _sampled(y0, args, key, n_samples, per_save, marks, integ):
     The loop advances in ticks of ``min(control_dt, sample_dt)``.  A period longer than
     a sample spans several ticks: the reference and the true state are observed at
     every tick, but only a period's first tick measures and updates the controller."""
-    plant, controller, reference, Q, loop = args
+    plant, controller, reference, loop = args
     tableau = (integ.solver or RK4()).tableau
     cdt = loop.control_dt
     tick = min(cdt, integ.sample_dt)
     per_sample = _ratio("sample_dt", integ.sample_dt, "the tick", tick)
     per_period = _ratio("control_dt", cdt, "the tick", tick)
     substeps = _ratio("the tick", tick, "dt", integ.dt)
-    Q11, Q12, _, Q22 = _blocks(Q)
+
+    def measure(k, y, mem):
+        """Tick ``k``'s measured signals, torque, its rate and the diagnostics."""
+        q, qdot, state = y
+        period = k if per_period == 1 else k // per_period
+        q_m, v_measured = loop.measure(jax.random.fold_in(key, period), q, qdot)
+        v = loop.velocity_estimate(q_m, mem.q_prev, mem.v_prev, v_measured)
+        s = _signals(k.astype(float) * tick, q_m, v, reference)
+        tau, rate = controller.torque(state, s)
+        tau = loop.saturate(tau)
+        response = Response(previous=mem.diagnostics, first=k == 0, period=cdt)
+        return s, v, tau, rate, controller.diagnostics(state, s, tau, response)
 
     def control(k, y, mem):
         """Tick ``k``: what is observed, the torque applied until the next tick, the next
-        rho and memory."""
-        q, qdot, rho_state = y
-        period, first = (k, True) if per_period == 1 else (k // per_period, k % per_period == 0)
-        t = k.astype(float) * tick
-        q_m, v_measured = loop.measure(jax.random.fold_in(key, period), q, qdot)
-        v = loop.velocity_estimate(q_m, mem.q_prev, mem.v_prev, v_measured)
-        (q_des, qdot_des, _), e, edot, _, z_norm, rho, tau, rate = _control(
-            t, q_m, v, rho_state, controller, reference, Q, loop
-        )
-        V = dot(e, matvec(Q11, e) + 2 * matvec(Q12, edot)) + dot(edot, matvec(Q22, edot))
-        V_dot = jnp.where(k > 0, (V - mem.V_prev) / cdt, 0.0)
+        controller state and memory."""
+        q, qdot, state = y
+        first = True if per_period == 1 else k % per_period == 0
+        s, v, tau, rate, diagnostics = measure(k, y, mem)
+        q_m = s.q
         if rate is None:
-            rate = controller.rho_dot(rho_state, V_dot, z_norm)
-        rho_next = rho_state + cdt * rate
+            rate = controller.response_rate(state, diagnostics, None)
+        state_next = jax.tree.map(lambda x, r: x + cdt * r, state, rate)
         held = jnp.concatenate([mem.held, tau[None]])
-        new = _Memory(q_m, v, V, held[1:], held[0], rho, z_norm, V_dot)
+        new = _Memory(q_m, v, held[1:], held[0], diagnostics)
         if per_period > 1:
             new = jax.tree.map(lambda a, b: jnp.where(first, a, b), new, mem)
-            rho_next = jnp.where(first, rho_next, rho_state)
-        obs = Observation(q, q_des, q_des - q, qdot_des - qdot, new.applied, new.rho, new.z_norm, new.V_dot)
-        return obs, new.applied, rho_next, new
+            state_next = jax.tree.map(lambda a, b: jnp.where(first, a, b), state_next, state)
+        q_des, qdot_des = s.q_des, s.qdot_des
+        # The true state's errors; the diagnostics (held between periods) are the controller's.
+        obs = _observation(q, s._replace(e=q_des - q, edot=qdot_des - qdot), new.applied, new.diagnostics)
+        return obs, new.applied, state_next, new
 
     def advance(k, y, mem):
-        obs, tau, rho_next, mem = control(k, y, mem)
-        field = lambda t, x: (x[1], _at(plant, t).forward_dynamics(x[0], x[1], tau))
+        obs, tau, state_next, mem = control(k, y, mem)
+        field = lambda t, x: (x[1], plant.at(t).forward_dynamics(x[0], x[1], tau))
         t0 = k.astype(float) * tick
 
         def step(j, x):
             tj = t0 + j * integ.dt
             return _erk_step(tableau, field, tj, x, field(tj, x), integ.dt)
 
-        # A loop even for a few steps: unrolled, the RR plant's 4 steps run 1.6x slower.
+        # A loop even for a few steps: unrolled, the RR plant's 4 steps run slower.
         x = step(0.0, (y[0], y[1]))
         if substeps > 1:
             x = jax.lax.fori_loop(1, substeps, lambda j, x: step(j.astype(float), x), x)
-        return (x[0], x[1], rho_next), mem, obs
+        return (x[0], x[1], state_next), mem, obs
 
     def sample(carry):
         i, k, y, mem, acc = carry
@@ -618,12 +614,13 @@ def _sampled(y0, args, key, n_samples, per_save, marks, integ):
         return carry, obs
 
     # The filter starts in steady state on the initial velocity; a delayed torque
-    # starts as the first one computed.
-    q0, qdot0, _ = y0
+    # starts as the first one computed; the diagnostics start at 0.
+    q0, qdot0, state0 = y0
     q_m0 = loop.measure(jax.random.fold_in(key, 0), q0, qdot0)[0]
     n = q0.shape[-1]
-    zero = jnp.zeros(())
-    mem0 = _Memory(q_m0 - cdt * qdot0, qdot0, zero, jnp.zeros((loop.delay, n)), jnp.zeros(n), zero, zero, zero)
+    memory = lambda diagnostics: _Memory(q_m0 - cdt * qdot0, qdot0, jnp.zeros((loop.delay, n)), jnp.zeros(n), diagnostics)
+    shapes = jax.eval_shape(lambda: measure(jnp.asarray(0), y0, memory(None))[-1])
+    mem0 = memory(jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes))
     if loop.delay:
         tau0 = control(jnp.asarray(0), y0, mem0)[3].held[-1]
         mem0 = eqx.tree_at(lambda m: m.held, mem0, jnp.broadcast_to(tau0, (loop.delay, n)))

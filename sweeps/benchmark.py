@@ -446,7 +446,7 @@ def main():
     states = (jnp.zeros((4096, 2)) + 0.1, jnp.ones((4096, 2)), jnp.full(4096, 5.0))
     ref0 = aj.SinusoidReference.random(jax.random.key(0))
     for name, c in (("analytic", ctrl), ("gp", ctrl_gp)):
-        f = jax.jit(jax.vmap(lambda y, c=c: aj.closed_loop(0.3, y, plant, c, ref0, gains.Q())[0]))
+        f = jax.jit(jax.vmap(lambda y, c=c: aj.closed_loop(0.3, y, plant, c, ref0)[0]))
         _, _, t = _timed(f, states, repeat=20)
         rhs_ns[name] = t / 4096 * 1e9
     # The GP loop's floor: its exponentials alone (two kernel factors, q and qdot, per

@@ -66,7 +66,6 @@ def test_lyapunov_derivative_is_minus_s_kd_s(plant, model, gains, reference):
     true = aj.RRArm(viscous=jnp.array([0.3, 0.2]), coulomb=jnp.array([0.5, 0.1]))
     gamma = jnp.linspace(0.5, 3.0, 9)
     ctrl = aj.SlotineLi.matched(model, gains, jnp.zeros(2), adaptation=gamma)
-    Q = gains.Q()
     theta = true.parameters()
 
     def V(t, y):
@@ -79,7 +78,7 @@ def test_lyapunov_derivative_is_minus_s_kd_s(plant, model, gains, reference):
     for k, (q, qdot, _, _) in enumerate(_states(2, seed=3)):
         t = jnp.asarray(0.37 * k + 0.1)
         y = (q, qdot, model.parameters() * (1 + 0.1 * jnp.arange(9.0)))
-        f = aj.closed_loop(t, y, true, ctrl, reference, Q)[0]
+        f = aj.closed_loop(t, y, true, ctrl, reference)[0]
         V_dot = jax.jvp(V, (t, y), (jnp.ones(()), f))[1]
         q_des, qdot_des, _ = reference(t)
         s = qdot - qdot_des - ctrl.lam * (q_des - q)

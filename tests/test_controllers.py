@@ -127,7 +127,7 @@ def test_equivalent_rate_follows_the_sliding_faces(model, gains):
             ),
         )
     )
-    assert ctrl.uses_surfaces
+    assert ctrl.uses_slopes
     assert f(5.0, 0.7) == 1000.0  # far below the V face, outside the layer: k_rho
     assert f(-5.0, 0.7) == 0.0  # above it: frozen
     # Above it and rising fast: still frozen, as eq. 15 says (a rate anticipating the
@@ -142,8 +142,8 @@ def test_equivalent_rate_follows_the_sliding_faces(model, gains):
     # A face whose slope is not negative falls back to its indicator.
     assert f(1e-3, 0.7, vdot_slope=0.5) == 1000.0
     # The pointwise law and the smoothed law read the indicators only.
-    assert not aj.ARFBL(model, gains, sliding="pointwise").uses_surfaces
-    assert not aj.ARFBL(model, gains, switching=aj.Switching("smooth")).uses_surfaces
+    assert not aj.ARFBL(model, gains, sliding="pointwise").uses_slopes
+    assert not aj.ARFBL(model, gains, switching=aj.Switching("smooth")).uses_slopes
 
 
 def test_decreasing_laws_pointwise(model, gains):
@@ -173,10 +173,10 @@ def test_decreasing_laws_pointwise(model, gains):
 @pytest.fixture(scope="module")
 def runs():
     @eqx.filter_jit
-    def run(controller, t1=1.0, rho0=0.0):
+    def run(controller, t1=1.0):
         exp = aj.Experiment()
         plant, reference = exp.make_plant(), exp.make_reference()
-        return aj.simulate(plant, controller, reference, t1=t1, rho0=rho0)
+        return aj.simulate(plant, controller, reference, t1=t1)
 
     return run
 
@@ -196,8 +196,8 @@ def test_decreasing_laws_at_rate_zero_are_the_papers(model, gains, runs):
 def test_leakage_decays_exponentially_when_tracking_is_exact(plant, gains, runs):
     """An exact model keeps xi = 0 inside the layer, where nothing grows: the leakage
     law is then rho_dot = -sigma (rho - rho_min), solved by an exponential."""
-    ctrl = aj.ARFBL(plant, gains, decrease=True, sigma=2.0, rho_min=1.0)
-    sol = runs(ctrl, rho0=5.0)
+    ctrl = aj.ARFBL(plant, gains, decrease=True, sigma=2.0, rho_min=1.0, rho0=5.0)
+    sol = runs(ctrl)
     want = 1.0 + 4.0 * np.exp(-2.0 * np.asarray(sol.ts))
     np.testing.assert_allclose(np.asarray(sol.obs.rho), want, rtol=1e-10)
 

@@ -187,7 +187,8 @@ def test_variance_term_sets_rho_and_differentiates(gp, plant, reference, gains):
     _, _, m = gp
     ctrl = aj.GPRFBL(m, gains, beta=2.0)
     q, qdot, qdd = reference(jnp.asarray(0.3))
-    sig = aj.Signals(q + 0.01, qdot, -0.01 * jnp.ones(2), jnp.zeros(2), qdd)
+    t = jnp.asarray(0.3)
+    sig = aj.Signals(t, q + 0.01, qdot, q, qdot, qdd, -0.01 * jnp.ones(2), jnp.zeros(2))
     u0 = qdd + gains.kp * sig.e
     bound = np.linalg.norm(np.linalg.inv(m.M(sig.q))) * np.linalg.norm(m.posterior_std(sig.q, qdot, u0))
     np.testing.assert_allclose(ctrl.rho(jnp.asarray(0.0), sig), 2.0 * bound, rtol=1e-12)

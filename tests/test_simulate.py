@@ -49,9 +49,8 @@ def test_metrics_match_definitions(plant, model, reference, gains):
     assert float(m.max_z_q4) == pytest.approx(np.max(np.asarray(sol.obs.z_norm)[q4]), rel=1e-12)
     # The streamed (e, tau) come from the solver's first stage: check them against a
     # direct evaluation of the closed loop on the saved states.
-    Q = gains.Q()
     qdot = jax.vmap(reference)(sol.ts)[1] - sol.obs.edot
-    direct = jax.vmap(lambda t, q, v, r: aj.closed_loop(t, (q, v, r), plant, ctrl, reference, Q)[1])(
+    direct = jax.vmap(lambda t, q, v, r: aj.closed_loop(t, (q, v, r), plant, ctrl, reference)[1])(
         sol.ts, sol.obs.q, qdot, sol.obs.rho
     )
     np.testing.assert_allclose(direct.tau, sol.obs.tau, rtol=1e-9, atol=1e-9)
@@ -191,17 +190,17 @@ def test_sliding_surfaces_match_finite_differences(monkeypatch, plant, model, re
     """The terms that locate the hard law's sliding surfaces (the rho direction by its
     own JVP, the flow direction by a linearisation) against central differences of the
     closed loop's observation, at a state off the boundary layer (||z|| > eps)."""
-    ctrl, Q = aj.ARFBL(model, gains), gains.Q()
+    ctrl = aj.ARFBL(model, gains)
     seen = []
     rho_dot = aj.ARFBL.rho_dot
     monkeypatch.setattr(aj.ARFBL, "rho_dot", lambda self, *a: seen.append(a[-1]) or rho_dot(self, *a))
     t, q, qdot, rho = 0.3, jnp.array([0.2, -0.4]), jnp.array([0.5, 1.5]), 4.0
-    (_, qdd, _), _ = aj.closed_loop(t, (q, qdot, jnp.asarray(rho)), plant, ctrl, reference, Q)
+    (_, qdd, _), _ = aj.closed_loop(t, (q, qdot, jnp.asarray(rho)), plant, ctrl, reference)
 
     def at(h_flow, h_rho):
         """(V_dot, ||z||, the surfaces) a step h_flow along the flow, h_rho along rho."""
         y = (q + h_flow * qdot, qdot + h_flow * qdd, jnp.asarray(rho + h_rho))
-        _, obs = aj.closed_loop(t + h_flow, y, plant, ctrl, reference, Q)
+        _, obs = aj.closed_loop(t + h_flow, y, plant, ctrl, reference)
         return float(obs.V_dot), float(obs.z_norm), seen[-1]
 
     v_dot, z_norm, surfaces = at(0.0, 0.0)
@@ -220,8 +219,8 @@ def test_sliding_surfaces_match_finite_differences(monkeypatch, plant, model, re
 
 
 def test_initial_rho(plant, model, reference, gains):
-    sol = jax.jit(lambda r0: aj.simulate(plant, aj.ARFBL(model, gains), reference, t1=0.1, rho0=r0))(5.0)
+    sol = jax.jit(lambda r0: aj.simulate(plant, aj.ARFBL(model, gains, rho0=r0), reference, t1=0.1))(5.0)
     rho = np.asarray(sol.obs.rho)
     assert rho[0] == 5.0 and np.all(np.diff(rho) >= 0)  # eq. 15 never decreases rho
     with pytest.raises(ValueError, match="rho0"):
-        aj.simulate(plant, aj.ARFBL(model, gains), reference, t1=0.1, rho0=-1.0)
+        aj.ARFBL(model, gains, rho0=-1.0)
