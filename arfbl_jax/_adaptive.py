@@ -17,6 +17,8 @@ that torque with respect to ``theta``; the controller never forms it: ``Y theta_
 is the torque at ``theta_hat`` and ``Y^T r`` one reverse-mode pullback.
 """
 
+import math
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -25,6 +27,7 @@ from jaxtyping import Array, Float
 from ._controllers import AbstractController, Gains, lyapunov_diagnostics
 from ._dynamics import AbstractRigidBody
 from ._misc import check_range
+from ._registry import Param, register_controller
 
 
 def christoffel_torque(model: AbstractRigidBody, theta, q, qdot, v, a) -> Float[Array, " joint"]:
@@ -110,3 +113,13 @@ class SlotineLi(AbstractController):
         # rho = 0: no robust term; z and V_dot as the other controllers observe them.
         lyap = lyapunov_diagnostics(self.gains, s, response)
         return {"rho": jnp.zeros_like(lyap["z_norm"]), **lyap}
+
+
+register_controller(
+    "slotine_li",
+    lambda model, gains, p, home: SlotineLi.matched(model, gains, home, adaptation=p["adaptation"]),
+    {"adaptation": Param(1.0, 0.0, math.inf, "Slotine-Li: Gamma = adaptation I, the parameter adaptation gain")},
+    needs=("home",),
+    model="rigid_body",
+    doc="Slotine and Li's adaptive computed torque (gains matched to the PD loop's at home)",
+)

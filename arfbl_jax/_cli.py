@@ -137,6 +137,20 @@ def _tune(args):
     return 0
 
 
+def _controllers(args):
+    from ._registry import load_plugins, registered_controllers
+
+    load_plugins(tuple(args.plugins))
+    for name, entry in registered_controllers().items():
+        needs = f"; model: {entry.model}" if entry.model != "any" else ""
+        print(f"{name}: {entry.doc}{needs}")
+        for key, p in entry.params.items():
+            print(f"  {key} = {p.default!r}  parameter, {p.allowed()}: {p.doc}")
+        for key, o in entry.options.items():
+            print(f"  {key} = {o.default!r}  option, {o.allowed()}: {o.doc}")
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="arfbl-jax", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -184,13 +198,16 @@ def main(argv=None) -> int:
     p.add_argument("spec", help="tuning spec (TOML)")
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=_tune)
+    p = sub.add_parser("controllers", help="list the registered controllers and their parameters")
+    p.add_argument("--plugins", nargs="*", default=[], metavar="MODULE", help="modules that register more")
+    p.set_defaults(func=_controllers)
     args = parser.parse_args(argv)
 
     import arfbl_jax  # noqa: F401  (float64)
 
     try:
         return args.func(args)
-    except (ValueError, OSError) as err:  # ConfigError, SweepError, TuneError are ValueErrors
+    except (ValueError, OSError, ImportError) as err:  # ConfigError, SweepError, TuneError are ValueErrors
         print(f"arfbl-jax {args.command}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

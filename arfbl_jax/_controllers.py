@@ -4,6 +4,7 @@ law that lets rho decrease), with hard or smoothed switching.
 """
 
 import abc
+import math
 from typing import Literal, NamedTuple
 
 import equinox as eqx
@@ -13,7 +14,8 @@ from jaxtyping import Array, Bool, Float, PyTree
 
 from ._bounds import RobustBounds
 from ._dynamics import AbstractModel
-from ._misc import check_range, dot, matvec, safe_norm, solve
+from ._misc import check_range, dot, known_zero, matvec, safe_norm, solve
+from ._registry import Option, Param, register_controller
 
 
 class Switching(eqx.Module):
@@ -586,3 +588,105 @@ class ARFBL(AbstractRobustFBL):
         reach_rate = surfaces.z_rate_rate + surfaces.z_rate / (4 * tau)
         rate_z = jnp.where(outside > 0, rate_to(reach, reach_rate, surfaces.z_rate_slope, outside), 0.0)
         return jnp.clip(jnp.minimum(rate_v, rate_z), 0.0, self.k_rho)
+
+
+# The package's controllers, registered as a user's are (arfbl_jax.register_controller).
+_INF = math.inf
+_EPS = Param(0.5, 0.0, _INF, "boundary-layer width of w (eq. 12)", low_open=True, box=(1e-3, 10.0))
+_SWITCHED = ("switching",)
+
+register_controller(
+    "fbl",
+    lambda model, gains, p: FBL(model, gains),
+    doc="plain feedback linearisation with the model (eq. 7)",
+)
+register_controller(
+    "rfbl",
+    lambda model, gains, p, switching, bounds: RFBL(
+        model, gains, bounds, eps=p["eps"], margin=p["margin"], switching=switching
+    ),
+    {"eps": _EPS},
+    options={
+        "margin": Option(1e-3, "RFBL: rho of eq. 11 times (1 + margin)", low=0.0),
+        "velocity_factor": Option(
+            1.5, "RFBL: Phi's box |qdot_i| <= this x max_t |qdot^d_i|", low=0.0, low_open=True
+        ),
+    },
+    needs=(*_SWITCHED, "bounds"),
+    doc="robust feedback linearisation from a-priori bounds (eqs. 11, 12, 14)",
+)
+register_controller(
+    "smc",
+    lambda model, gains, p, switching: SlidingMode(model, gains, k=p["k_smc"], eps=p["eps"], switching=switching),
+    {
+        "k_smc": Param(50.0, 0.0, _INF, "sliding mode: its fixed gain, the rho of eq. 12 [rad/s^2]", low_open=True),
+        "eps": _EPS,
+    },
+    needs=_SWITCHED,
+    doc="sliding mode with a boundary layer and a fixed gain",
+)
+register_controller(
+    "gprfbl",
+    lambda model, gains, p, switching: GPRFBL(model, gains, beta=p["beta"], eps=p["eps"], switching=switching),
+    {
+        "beta": Param(2.0, 0.0, _INF, "the GP-variance term's multiplier: rho = beta ||M_hat^-1||_F ||sigma||",
+                      low_open=True),
+        "eps": _EPS,
+    },
+    needs=_SWITCHED,
+    model="gp",
+    doc="robust feedback linearisation sized by a GP's posterior standard deviation",
+)
+
+
+def _arfbl(model, gains, p, switching, sliding, relaxation, rho0):
+    law = p["decrease"]
+    return ARFBL(
+        model,
+        gains,
+        k_rho=p["k_rho"],
+        eps=p["eps"],
+        eps1=p["eps1"],
+        switching=switching,
+        sliding=sliding,
+        relaxation=relaxation,
+        decrease=law != "none",
+        # A strong-typed 0 for the unused rate: a weak-typed one would compile anew.
+        sigma=p["sigma"] if law == "leakage" else jnp.zeros(()),
+        k_dec=p["k_dec"] if law == "layer" else jnp.zeros(()),
+        gamma=p["gamma"],
+        rho_min=p["rho_min"],
+        rho0=rho0,
+        beta=None if known_zero(p["beta"]) else p["beta"],
+    )
+
+
+register_controller(
+    "arfbl",
+    _arfbl,
+    {
+        "k_rho": Param(1000.0, 0.0, _INF, "ARFBL: growth rate of rho (eqs. 15, 18)", low_open=True, box=(1.0, 1e6)),
+        "eps": _EPS,
+        "eps1": Param(0.0, 0.0, _INF, "ARFBL: eq. 18's margin on V_dot (0 is eq. 15)", box=(1e-4, 10.0)),
+        "sigma": Param(0.0, 0.0, _INF, "ARFBL, `leakage`: rho's leakage rate [1/s]", box=(1e-3, 1e3)),
+        "k_dec": Param(0.0, 0.0, _INF, "ARFBL, `layer`: rho's decay rate inside the inner layer [1/s]",
+                       box=(1e-3, 1e3)),
+        "beta": Param(
+            0.0, 0.0, _INF, "ARFBL: the GP-variance term added to the adapted rho (0: none; a GP model)",
+            static_zero=True,
+        ),
+    },
+    options={
+        "decrease": Option(
+            "none",
+            "ARFBL: how rho may fall (docs/theory.md): `none` (the paper's), `leakage` (-sigma (rho - rho_min), "
+            "always), `layer` (-k_dec (rho - rho_min) while ||z|| < gamma eps and V_dot < -eps1)",
+            choices=("none", "leakage", "layer"),
+        ),
+        "gamma": Option(0.5, "ARFBL, `layer`: the inner layer ||z|| < gamma eps (hysteresis)", low=0.0, high=1.0,
+                        low_open=True),
+        "rho_min": Option(0.0, "ARFBL, `leakage` and `layer`: the value rho decays toward", low=0.0),
+    },
+    needs=(*_SWITCHED, "sliding", "relaxation", "rho0"),
+    doc="adaptive robust feedback linearisation (eqs. 14, 12 with eq. 15 or 18)",
+)

@@ -12,7 +12,7 @@ import functools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import ClassVar, Literal
 
 import diffrax
 import equinox as eqx
@@ -22,25 +22,24 @@ import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from . import robots
-from ._adaptive import SlotineLi
+from ._adaptive import SlotineLi  # noqa: F401  (registers slotine_li)
 from ._bounds import BoundsGrid, RobustBounds, joint_box, robust_bounds
-from ._controllers import (
-    ARFBL,
-    FBL,
-    GPRFBL,
-    RFBL,
-    AbstractController,
-    Gains,
-    SlidingMode,
-    Switching,
-    rfbl_rho_limit,
-)
+from ._controllers import AbstractController, Gains, Switching, rfbl_rho_limit
 from ._dynamics import FACTOR_NAMES, AbstractModel, RRArm, nominal_model, random_perturbation
 from ._gp import MIN_SAMPLES, GPData, GPFit, GPModel, fit_gp, identification_data
 from ._loop import Loop
 from ._misc import known_zero
 from ._payload import TimedPayload
 from ._references import SinusoidReference
+from ._registry import (
+    EXPERIMENT_PARAMS,
+    Option,
+    Param,
+    controller_entry,
+    load_plugins,
+    registered_controllers,
+    spec_folder,
+)
 from ._schema import (
     NONNEGATIVE,
     POSITIVE,
@@ -48,6 +47,7 @@ from ._schema import (
     ConfigError,
     Section,
     at_least,
+    convert,
     from_dict,
     half_open,
     read_toml,
@@ -58,13 +58,23 @@ from ._serial import SerialArm
 from ._simulate import GP_IN_FLOAT32, RK4, Integrator, Solution, simulate
 
 SOLVERS = {"rk4": RK4, "tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "dopri8": diffrax.Dopri8, "heun": diffrax.Heun}
-Controller = Literal["fbl", "rfbl", "arfbl", "smc", "gprfbl", "slotine_li"]
+
+
+def check_controller(key: str, name: str) -> None:
+    """``ConfigError`` naming ``key`` unless ``name`` is a registered controller."""
+    if name not in registered_controllers():
+        raise ConfigError(f"{key}: unknown controller {name!r}; registered: {', '.join(registered_controllers())}")
 
 
 @dataclass(frozen=True)
 class RunSettings(Section):
     name = "run"
-    controller: Controller = setting("arfbl", "controller of `arfbl-jax simulate`")
+    plugins: tuple[str, ...] = setting(
+        (),
+        "modules that register controllers (arfbl_jax.register_controller), imported before the settings "
+        "are checked: from the spec file's folder, else sys.path",
+    )
+    controller: str = setting("arfbl", "controller of `arfbl-jax simulate`: a registered name (`arfbl-jax controllers`)")
     t1: float = setting(10.0, "horizon T [s]", **POSITIVE)
     e0: float | tuple[float, ...] = setting(0.0, "initial error q(0) - q^d(0) [rad]: a number, or one per joint")
     rho0: float = setting(0.0, "ARFBL's rho(0) [rad/s^2]", **NONNEGATIVE)
@@ -74,6 +84,14 @@ class RunSettings(Section):
         **POSITIVE,
         infinite=True,
     )
+
+    def __post_init__(self):
+        super().__post_init__()
+        try:
+            load_plugins(self.plugins)
+        except ImportError as err:
+            raise ConfigError(str(err)) from None
+        check_controller("run.controller", self.controller)
 
 
 def _arm_field(name, doc):
@@ -275,37 +293,85 @@ class GainsSettings(Section):
 
 
 @dataclass(frozen=True)
-class ControllerSettings(Section):
-    name = "controller"
-    k_rho: float = setting(1000.0, "ARFBL: growth rate of rho (eqs. 15, 18)", **POSITIVE)
-    eps: float = setting(0.5, "boundary-layer width of w (eq. 12)", **POSITIVE)
-    eps1: float = setting(0.0, "ARFBL: eq. 18's margin on V_dot (0 is eq. 15)", **NONNEGATIVE)
-    decrease: Literal["none", "leakage", "layer"] = setting(
-        "none",
-        "ARFBL: how rho may fall (docs/theory.md): `none` (the paper's), `leakage` "
-        "(-sigma (rho - rho_min), always), `layer` (-k_dec (rho - rho_min) while ||z|| < gamma eps and V_dot < -eps1)",
-    )
-    sigma: float = setting(0.0, "ARFBL, `leakage`: rho's leakage rate [1/s]", **NONNEGATIVE)
-    k_dec: float = setting(0.0, "ARFBL, `layer`: rho's decay rate inside the inner layer [1/s]", **NONNEGATIVE)
-    gamma: float = setting(
-        0.5,
-        "ARFBL, `layer`: the inner layer ||z|| < gamma eps (hysteresis)",
-        check=lambda v: 0 < v <= 1,
-        allowed="in (0, 1]",
-    )
-    rho_min: float = setting(0.0, "ARFBL, `leakage` and `layer`: the value rho decays toward", **NONNEGATIVE)
-    k_smc: float = setting(50.0, "sliding mode (`smc`): its fixed gain, the rho of eq. 12 [rad/s^2]", **POSITIVE)
-    beta: float = setting(
-        0.0,
-        "GP-variance term beta ||M_hat^-1||_F ||sigma||: rho of `gprfbl` (> 0), added to ARFBL's "
-        "adapted rho (0: none); a GP model only",
-        **NONNEGATIVE,
-    )
-    adaptation: float = setting(
-        1.0, "Slotine-Li (`slotine_li`): Gamma = adaptation I, the parameter adaptation gain", **NONNEGATIVE
-    )
-    margin: float = setting(1e-3, "RFBL: rho of eq. 11 times (1 + margin)", **NONNEGATIVE)
-    velocity_factor: float = setting(1.5, "RFBL: Phi's box |qdot_i| <= this x max_t |qdot^d_i|", **POSITIVE)
+class ControllerSettings:
+    """`[controller]`: the values of the registered controllers' parameters and options
+    (`arfbl-jax controllers` lists them). A key is refused unless a registered
+    controller declares it; a value is checked against the range of each controller
+    that uses it (`run.controller`, a sweep's controllers). A key not given takes each
+    controller's own default."""
+
+    name: ClassVar[str] = "controller"
+    given: tuple[tuple[str, float | str], ...] = ()
+
+    def __post_init__(self):
+        declared = _declarations()
+        values = []
+        for key, value in self.given:
+            if key not in declared:
+                raise ConfigError(f"unknown key controller.{key}; allowed: {', '.join(declared)}")
+            where, decl = f"controller.{key}", declared[key][0][1]
+            value = convert(where, value, str if getattr(decl, "choices", ()) else float)
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ConfigError(f"{where}: must be finite, got {value!r}")
+            if not any(d.admits(value) for _, d in declared[key]):
+                owner, d = declared[key][0]
+                raise ConfigError(f"{where}: must be {d.allowed()} ({owner}), got {value!r}")
+            # A value that is every declaring controller's default is no setting at all.
+            if any(value != d.default for _, d in declared[key]):
+                values.append((key, value))
+        object.__setattr__(self, "given", tuple(sorted(values)))
+
+    @classmethod
+    def from_table(cls, raw: dict, where: str) -> "ControllerSettings":
+        if not isinstance(raw, dict):
+            raise ConfigError(f"[{where}] must be a table")
+        try:
+            return cls(tuple(raw.items()))
+        except ConfigError as err:
+            raise ConfigError(_prefixed(str(err), where)) from None
+
+    def check_for(self, kind: str, where: str = "controller") -> None:
+        """``ConfigError`` naming the key unless every given value is in the range the
+        controller ``kind`` declares for it."""
+        entry = controller_entry(kind)
+        for key, value in self.given:
+            d = {**entry.params, **entry.options}.get(key)
+            if d is not None and not d.admits(value):
+                raise ConfigError(f"{where}.{key}: must be {d.allowed()} for {kind}, got {value!r}")
+
+    def replaced(self, **values) -> "ControllerSettings":
+        return ControllerSettings(tuple({**dict(self.given), **values}.items()))
+
+    def to_table(self) -> dict:
+        return dict(self.given)
+
+    def value(self, kind: str, key: str):
+        """``key``'s value for the controller ``kind``: as given, else its default."""
+        given = dict(self.given)
+        if key in given:
+            return given[key]
+        entry = controller_entry(kind)
+        return {**entry.params, **entry.options}[key].default
+
+    @staticmethod
+    def markdown(where: str) -> list[str]:
+        lines = [f"### `[{where}]`", "", " ".join(ControllerSettings.__doc__.split()), ""]
+        lines += ["| key | controller | kind | default | allowed | meaning |", "|---|---|---|---|---|---|"]
+        for key, decls in _declarations().items():
+            for owner, d in decls:
+                kind = "option" if isinstance(d, Option) else "parameter"
+                doc = d.doc.replace("|", "\\|")
+                lines.append(f"| `{key}` | `{owner}` | {kind} | `{d.default!r}` | {d.allowed()} | {doc} |")
+        return [*lines, ""]
+
+
+def _declarations() -> dict[str, list[tuple[str, Param | Option]]]:
+    """Each name a registered controller declares -> ``(controller, declaration)``s."""
+    out = {}
+    for name, entry in registered_controllers().items():
+        for key, decl in {**entry.params, **entry.options}.items():
+            out.setdefault(key, []).append((name, decl))
+    return out
 
 
 @dataclass(frozen=True)
@@ -410,12 +476,11 @@ def _as_known_float(x):
 
 class Params(eqx.Module):
     """The values a sweep or a tuner varies between trajectories: traced arrays, so
-    changing them never recompiles.  ``kd = None`` means ``2 sqrt(kp)``; ``amplitude``
-    and ``delta`` act on a sweep's draws (reference amplitude, model perturbation)."""
+    changing them never recompiles.  The experiment's own (gains, initial error, the
+    draws' reference amplitude and model perturbation, noise, friction, payload) are
+    fields; the controllers' registered parameters are in ``controller`` and read as
+    attributes too (``params.k_rho``).  ``kd = None`` means ``2 sqrt(kp)``."""
 
-    k_rho: Float[Array, ""] = eqx.field(converter=_as_float)
-    eps: Float[Array, ""] = eqx.field(converter=_as_float)
-    eps1: Float[Array, ""] = eqx.field(converter=_as_float)
     kp: Float[Array, "*joint"] = eqx.field(converter=_as_float)
     kd: Float[Array, "*joint"] | None = eqx.field(converter=_as_float)
     p: Float[Array, ""] = eqx.field(converter=_as_float)
@@ -426,22 +491,23 @@ class Params(eqx.Module):
     q_noise: Float[Array, "*joint"] = eqx.field(converter=_as_float)
     viscous: Float[Array, "*joint"] = eqx.field(converter=_as_float)
     coulomb: Float[Array, "*joint"] = eqx.field(converter=_as_float)
-    sigma: Float[Array, ""] = eqx.field(converter=_as_float)
-    k_dec: Float[Array, ""] = eqx.field(converter=_as_float)
-    k_smc: Float[Array, ""] = eqx.field(converter=_as_float)
     payload_mass: Float[Array, ""] = eqx.field(converter=_as_float)
     t_on: Float[Array, ""] | None = eqx.field(converter=_as_float)
     t_off: Float[Array, ""] | None = eqx.field(converter=_as_float)
-    beta: Float[Array, ""] = eqx.field(converter=_as_known_float)
-    adaptation: Float[Array, ""] = eqx.field(converter=_as_float)
+    controller: dict[str, Float[Array, ""]] = eqx.field(
+        converter=lambda d: {k: _as_known_float(v) for k, v in d.items()}
+    )
+
+    def __getattr__(self, name):
+        controller = self.__dict__.get("controller") or {}
+        if name in controller:
+            return controller[name]
+        raise AttributeError(f"Params has no field or controller parameter {name!r}")
 
 
-PARAMS = tuple(f.name for f in dataclasses.fields(Params))
-# The setting each of Params' fields defaults to: an axis value passes that setting's check.
-PARAM_SETTINGS = {
-    "k_rho": ("controller", "k_rho"),
-    "eps": ("controller", "eps"),
-    "eps1": ("controller", "eps1"),
+assert tuple(f.name for f in dataclasses.fields(Params))[:-1] == EXPERIMENT_PARAMS
+# The setting each experiment parameter defaults to: an axis value passes that setting's check.
+_EXPERIMENT_SETTINGS = {
     "kp": ("gains", "kp"),
     "kd": ("gains", "kd"),
     "p": ("gains", "p"),
@@ -452,15 +518,25 @@ PARAM_SETTINGS = {
     "q_noise": ("loop", "q_noise"),
     "viscous": ("plant", "viscous"),
     "coulomb": ("plant", "coulomb"),
-    "sigma": ("controller", "sigma"),
-    "k_dec": ("controller", "k_dec"),
-    "k_smc": ("controller", "k_smc"),
     "payload_mass": ("plant", "payload_mass"),
     "t_on": ("plant", "payload_t_on"),
     "t_off": ("plant", "payload_t_off"),
-    "beta": ("controller", "beta"),
-    "adaptation": ("controller", "adaptation"),
 }
+
+
+def controller_params() -> tuple[str, ...]:
+    """The names of the registered controllers' parameters (each once)."""
+    return tuple(dict.fromkeys(k for e in registered_controllers().values() for k in e.params))
+
+
+def param_names() -> tuple[str, ...]:
+    """Every :class:`Params` name: the experiment's, then the controllers'."""
+    return (*EXPERIMENT_PARAMS, *controller_params())
+
+
+def param_setting(name: str) -> tuple[str, str]:
+    """``(section, key)`` of the setting the parameter ``name`` defaults to."""
+    return _EXPERIMENT_SETTINGS.get(name, ("controller", name))
 
 
 @dataclass(frozen=True)
@@ -517,17 +593,10 @@ class Experiment(Section):
             self.make_integrator()
         except ValueError as err:
             raise ConfigError(f"integrator: {err}") from None
-        gp, kind = self.model.kind == "gp", run.controller
-        if gp and integ.precision == "float32":
+        if self.model.kind == "gp" and integ.precision == "float32":
             raise ConfigError(f"integrator.precision = float32: {GP_IN_FLOAT32}")
-        if kind == "gprfbl" and not gp:
-            raise ConfigError("run.controller = gprfbl: needs model.kind = gp (the GP's posterior variance)")
-        if kind == "gprfbl" and self.controller.beta <= 0:
-            raise ConfigError("controller.beta: must be > 0 for run.controller = gprfbl")
-        if kind == "slotine_li" and gp:
-            raise ConfigError(
-                "run.controller = slotine_li: needs a model linear in its parameters, not model.kind = gp"
-            )
+        check_model("run.controller", run.controller, self.model.kind == "gp")
+        self.controller.check_for(run.controller)
         if self.loop.control_dt is not None:
             cdt = self.loop.control_dt
             if integ.adaptive:
@@ -550,8 +619,9 @@ class Experiment(Section):
 
     @classmethod
     def load(cls, path: str | Path) -> "Experiment":
-        """Read a run configuration (TOML)."""
-        return cls.from_dict(read_toml(path))
+        """Read a run configuration (TOML); its plugins are looked for in its folder first."""
+        with spec_folder(Path(path).resolve().parent):
+            return cls.from_dict(read_toml(path))
 
     def to_toml(self) -> str:
         return to_toml(self)
@@ -559,15 +629,15 @@ class Experiment(Section):
     def replace(self, **sections: dict) -> "Experiment":
         """This experiment with some keys of some sections replaced:
         ``exp.replace(run={"t1": 2.0}, switching={"law": "hard"})``."""
-        new = {k: dataclasses.replace(getattr(self, k), **v) for k, v in sections.items()}
+        new = {k: _replaced(getattr(self, k), v) for k, v in sections.items()}
         return dataclasses.replace(self, **new)
 
     def check_param(self, name: str, value, where: str) -> None:
         """Raise ``ConfigError`` (naming ``where``) unless ``value`` is a valid value of
         the :class:`Params` field ``name``: the check of the setting it stands for."""
-        section, key = PARAM_SETTINGS[name]
+        section, key = param_setting(name)
         try:
-            dataclasses.replace(getattr(self, section), **{key: value})
+            _replaced(getattr(self, section), {key: value})
         except ConfigError as err:
             raise ConfigError(f"{where}: {str(err).split(': ', 1)[1]}") from None
 
@@ -591,7 +661,7 @@ class Experiment(Section):
         p = self.plant
         names = ("viscous", "coulomb", "payload_mass", "t_on", "t_off")
         if params is None:  # the settings' numbers: known at trace time (no friction terms for 0)
-            viscous, coulomb, mass, t_on, t_off = (getattr(p, PARAM_SETTINGS[k][1]) for k in names)
+            viscous, coulomb, mass, t_on, t_off = (getattr(p, param_setting(k)[1]) for k in names)
         else:
             viscous, coulomb, mass, t_on, t_off = (getattr(params, k) for k in names)
         arm = self.make_arm()
@@ -740,44 +810,32 @@ class Experiment(Section):
             precision=i.precision,
         )
 
-    def make_params(self, **overrides) -> Params:
-        """The settings' values of :class:`Params`, with ``overrides``."""
-        c, g = self.controller, self.gains
-        values = dict(
-            k_rho=c.k_rho,
-            eps=c.eps,
-            eps1=c.eps1,
-            kp=g.kp,
-            kd=g.kd,
-            p=g.p,
-            temperature=self.switching.temperature,
-            e0=self.run.e0,
-            amplitude=self.amplitude,
-            delta=self.model.delta,
-            q_noise=self.loop.q_noise,
-            viscous=self.plant.viscous,
-            coulomb=self.plant.coulomb,
-            sigma=c.sigma,
-            k_dec=c.k_dec,
-            k_smc=c.k_smc,
-            payload_mass=self.plant.payload_mass,
-            t_on=self.plant.payload_t_on,
-            t_off=self.plant.payload_t_off,
-            beta=c.beta,
-            adaptation=c.adaptation,
-        )
-        return Params(**{**values, **overrides})
+    def make_params(self, kind: str | None = None, **overrides) -> Params:
+        """The settings' values of :class:`Params` for the controller ``kind`` (default
+        ``run.controller``: the parameters it does not declare take their first
+        declaration's default), with ``overrides``."""
+        kind = kind or self.run.controller
+        declared = controller_entry(kind).params
+        values = {name: getattr(getattr(self, sec), key) for name, (sec, key) in _EXPERIMENT_SETTINGS.items()}
+        values.update(amplitude=self.amplitude, delta=self.model.delta)
+        owners = {k: n for n, e in reversed(registered_controllers().items()) for k in e.params}
+        controller = {k: self.controller.value(kind if k in declared else owners[k], k) for k in controller_params()}
+        for k in list(overrides):
+            if k in controller:
+                controller[k] = overrides.pop(k)
+        return Params(**{**values, **overrides}, controller=controller)
 
     def make_bounds(self, plant, model: AbstractModel, reference: SinusoidReference) -> RobustBounds:
-        """RFBL's bounds for this experiment's horizon, velocity box and search grid; for
-        a :class:`TimedPayload`, the larger of each bound with and without the payload."""
+        """RFBL's bounds (the context ``bounds``) for this experiment's horizon, velocity
+        box (RFBL's ``velocity_factor``) and search grid; for a :class:`TimedPayload`,
+        the larger of each bound with and without the payload."""
         grid = BoundsGrid(**dataclasses.asdict(self.bounds))  # the same fields
         bounds = functools.partial(
             robust_bounds,
             model=model,
             reference=reference,
             t1=self.run.t1,
-            velocity_factor=self.controller.velocity_factor,
+            velocity_factor=self.controller.value("rfbl", "velocity_factor"),
             grid=grid,
         )
         if isinstance(plant, TimedPayload):
@@ -790,48 +848,33 @@ class Experiment(Section):
         model: AbstractModel,
         params: Params | None = None,
         *,
-        kind: Controller | None = None,
+        kind: str | None = None,
         bounds: RobustBounds | None = None,
     ) -> AbstractController:
-        """The controller ``kind`` (default ``run.controller``) with ``model`` and the
-        values of ``params`` (default: the settings'); RFBL needs ``bounds``."""
-        p = self.make_params() if params is None else params
+        """The registered controller ``kind`` (default ``run.controller``) with ``model``
+        and the values of ``params`` (default: the settings'); a controller that needs
+        ``bounds`` (RFBL) is given them (:meth:`make_bounds`)."""
         kind = kind or self.run.controller
-        gains = self.make_gains(p)
-        s, switching = self.switching, self.make_switching(p)
-        if kind == "fbl":
-            return FBL(model, gains)
-        if kind == "smc":
-            return SlidingMode(model, gains, k=p.k_smc, eps=p.eps, switching=switching)
-        if kind == "gprfbl":
-            return GPRFBL(model, gains, beta=p.beta, eps=p.eps, switching=switching)
-        if kind == "slotine_li":
-            home = jnp.zeros(self.n_joints) if self.reference_home is None else self.reference_home
-            return SlotineLi.matched(model, gains, home, adaptation=p.adaptation)
-        if kind == "rfbl":
-            if bounds is None:
-                raise ValueError("make_controller: RFBL needs its bounds (make_bounds)")
-            return RFBL(model, gains, bounds, eps=p.eps, margin=self.controller.margin, switching=switching)
-        relaxation = s.relaxation or self.integrator.dt / 2
-        law = self.controller.decrease
-        return ARFBL(
-            model,
-            gains,
-            k_rho=p.k_rho,
-            eps=p.eps,
-            eps1=p.eps1,
-            switching=switching,
-            sliding=s.sliding,
-            relaxation=relaxation,
-            decrease=law != "none",
-            # A strong-typed 0 for the unused rate: a weak-typed one would compile anew.
-            sigma=p.sigma if law == "leakage" else jnp.zeros(()),
-            k_dec=p.k_dec if law == "layer" else jnp.zeros(()),
-            gamma=self.controller.gamma,
-            rho_min=self.controller.rho_min,
+        entry = controller_entry(kind)
+        p = self.make_params(kind) if params is None else params
+        if "bounds" in entry.needs and bounds is None:
+            raise ValueError(f"make_controller: {kind!r} needs its bounds (make_bounds)")
+        values = {k: getattr(p, k) for k in entry.params}
+        values.update({k: self.controller.value(kind, k) for k in entry.options})
+        context = dict(
+            switching=self.make_switching(p),
+            sliding=self.switching.sliding,
+            relaxation=self.switching.relaxation or self.integrator.dt / 2,
             rho0=self.run.rho0,
-            beta=None if known_zero(p.beta) else p.beta,
+            home=jnp.zeros(self.n_joints) if self.reference_home is None else self.reference_home,
+            bounds=bounds,
         )
+        ctrl = entry.build(model, self.make_gains(p), values, **context)
+        if not isinstance(ctrl, AbstractController):
+            raise ValueError(
+                f"controller {kind!r}: its factory returned {type(ctrl).__name__}, not an arfbl_jax.AbstractController"
+            )
+        return ctrl
 
     def simulate(
         self,
@@ -891,7 +934,7 @@ class Experiment(Section):
         i = self.integrator
         if i.adaptive or i.solver != "rk4" or self.loop.control_dt is not None:
             return None
-        p = self.make_params() if params is None else params
+        p = self.make_params("rfbl") if params is None else params
         return rfbl_rho_limit(self.make_gains(p), p.eps, i.dt)
 
     def make_switching(self, params: Params) -> Switching:
@@ -900,8 +943,10 @@ class Experiment(Section):
         return Switching(s.law, params.temperature, s.vdot_scale, s.kernel)
 
     def build_controller(self, plant: AbstractModel, model: AbstractModel, reference) -> AbstractController:
-        """``run.controller`` with ``model``, and RFBL's bounds for ``plant`` and ``reference``."""
-        bounds = self.make_bounds(plant, model, reference) if self.run.controller == "rfbl" else None
+        """``run.controller`` with ``model``, and its bounds for ``plant`` and ``reference``
+        if it needs them."""
+        needs = controller_entry(self.run.controller).needs
+        bounds = self.make_bounds(plant, model, reference) if "bounds" in needs else None
         return self.make_controller(model, bounds=bounds)
 
     def build(self) -> tuple[AbstractModel, AbstractController, SinusoidReference]:
@@ -909,6 +954,26 @@ class Experiment(Section):
         plant = self.make_plant()
         reference = self.make_reference()
         return plant, self.build_controller(plant, self.make_model(self.make_arm()), reference), reference
+
+
+def check_model(key: str, kind: str, gp: bool) -> None:
+    """``ConfigError`` naming ``key`` if the controller ``kind`` cannot use the model
+    (``gp``: a GP model; else an analytic one)."""
+    need = controller_entry(kind).model
+    if need == "gp" and not gp:
+        raise ConfigError(f"{key} = {kind}: needs a GP model with its posterior variance (model.kind = gp)")
+    if need == "rigid_body" and gp:
+        raise ConfigError(f"{key} = {kind}: needs a model linear in its parameters, not a GP model")
+
+
+def _prefixed(message: str, where: str) -> str:
+    """A section's error message with the section's place in the file (``base.controller``)."""
+    return f"{where}{message[len('controller') :]}" if message.startswith("controller.") else message
+
+
+def _replaced(section, values: dict):
+    """A settings section with some keys replaced (and checked again)."""
+    return section.replaced(**values) if hasattr(section, "replaced") else dataclasses.replace(section, **values)
 
 
 def before_payload(plant: AbstractModel | TimedPayload) -> AbstractModel:

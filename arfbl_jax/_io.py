@@ -58,7 +58,9 @@ def solution_dataset(sol: Solution, experiment=None) -> xr.Dataset:
     if experiment is not None:
         ds.attrs["config"] = experiment.to_toml()
         for section in dataclasses.fields(experiment):
-            for key, value in dataclasses.asdict(getattr(experiment, section.name)).items():
+            settings = getattr(experiment, section.name)
+            table = settings.to_table() if hasattr(settings, "to_table") else dataclasses.asdict(settings)
+            for key, value in table.items():
                 if value is None:
                     continue
                 if isinstance(value, bool):

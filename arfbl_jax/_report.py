@@ -98,7 +98,7 @@ def claim_rows(ds: xr.Dataset, partner: str) -> list[dict] | None:
     a, b, excluded = _pairs(ds, partner, gp_only=partner == "fbl")
     if a.size == 0:
         return [{"axis": "all", "value": "", "pairs": 0, "excluded_pairs": excluded}]
-    eps = ds["eps"].values[a] if "eps" in ds else np.full(a.size, spec.base.controller.eps)
+    eps = ds["eps"].values[a] if "eps" in ds else np.full(a.size, spec.base.controller.value("arfbl", "eps"))
     decided = [(c, *c.decide(_metrics(ds, a), _metrics(ds, b), eps)) for c in CLAIMS if c.partner == partner]
     step_limited = None  # RFBL's rho(T) beyond what the step integrates stably (rfbl_rho_limit)
     if partner == "rfbl" and (limit := _rfbl_rho_limits(spec, ds["trajectory"].values[b])) is not None:
@@ -131,7 +131,7 @@ def _rfbl_rho_limits(spec, trajectories) -> np.ndarray | None:
     base, sampler = spec.base, spec.sampler()
     if base.rfbl_rho_limit() is None or "control_dt" in spec.axis_names:
         return None
-    limit = jax.jit(jax.vmap(lambda i: base.rfbl_rho_limit(sampler.params(i)[0])))
+    limit = jax.jit(jax.vmap(lambda i: base.rfbl_rho_limit(sampler.params(i, "rfbl")[0])))
     return np.asarray(limit(jnp.asarray(trajectories)))
 
 

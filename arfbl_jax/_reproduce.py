@@ -188,7 +188,7 @@ PANDA_PAYLOAD = {
 
 def claims_experiment4(exp) -> list[dict]:
     base = exp["experiment"]
-    pl, eps = base.plant, base.controller.eps
+    pl, eps = base.plant, base.controller.value("arfbl", "eps")
     released = pl.payload_t_off + pl.payload_ramp
     paper = exp["runs"]["ARFBL"]
 
@@ -294,7 +294,7 @@ def _decide(number, runs, arfbl, partner, eps, **context) -> dict:
 
 
 def claims_experiment5(exp) -> list[dict]:
-    eps, runs = exp["experiment"].controller.eps, exp["runs"]
+    eps, runs = exp["experiment"].controller.value("arfbl", "eps"), exp["runs"]
     claims = [
         _decide(1, runs, "ARFBL", "RFBL", eps),
         _decide(4, runs, "ARFBL_gp", "FBL_gp", eps),
@@ -306,7 +306,7 @@ def claims_experiment5(exp) -> list[dict]:
 
 
 def claims_experiment1(exp) -> list[dict]:
-    eps, runs = exp["experiment"].controller.eps, exp["runs"]
+    eps, runs = exp["experiment"].controller.value("arfbl", "eps"), exp["runs"]
     # RFBL's rho(T) beside the largest rho the step integrates stably in the boundary
     # layer: above it, RFBL's metrics are the step's, not the law's.
     limit = exp["experiment"].rfbl_rho_limit()
@@ -321,7 +321,7 @@ def claims_experiment1(exp) -> list[dict]:
 
 
 def claims_experiment2(exp) -> list[dict]:
-    g, eps, runs = exp["experiment"].gp, exp["experiment"].controller.eps, exp["runs"]
+    g, eps, runs = exp["experiment"].gp, exp["experiment"].controller.value("arfbl", "eps"), exp["runs"]
     return [_decide(n, runs, "ARFBL", "FBL", eps, data_seed=g.data_seed, fit_seed=g.fit_seed) for n in (3, 4, 5, 6)]
 
 
@@ -428,7 +428,7 @@ def _figure_payload(exp4, title: str) -> "Figure":
     """rho, ||z|| and joint 1's torque of every run of experiment 4, with the payload's
     fraction."""
     runs, plant = exp4["runs"], exp4["plant"]
-    eps = exp4["experiment"].controller.eps
+    eps = exp4["experiment"].controller.value("arfbl", "eps")
     fig = new_figure(figsize=(9, 8), layout="tight")
     axes = fig.subplots(3, 1, sharex=True)
     ts = runs["ARFBL"].ts

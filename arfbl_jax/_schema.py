@@ -124,9 +124,15 @@ def from_dict(cls, raw, where: str = ""):
             kind = "section" if all(dataclasses.is_dataclass(f.type) for f in fields.values()) else "key"
             raise ConfigError(f"unknown {kind} {_join(where, key)}; allowed: {', '.join(fields)}")
     values = {}
-    for key, value in raw.items():
-        tp = fields[key].type
-        values[key] = from_dict(tp, value, _join(where, key)) if dataclasses.is_dataclass(tp) else value
+    # In the order of the fields: a run's [run] (its plugins) is read before the rest.
+    for key in (k for k in fields if k in raw):
+        tp, value = fields[key].type, raw[key]
+        if hasattr(tp, "from_table"):  # a section whose keys come from a registry
+            values[key] = tp.from_table(value, _join(where, key))
+        elif dataclasses.is_dataclass(tp):
+            values[key] = from_dict(tp, value, _join(where, key))
+        else:
+            values[key] = value
     return cls(**values)
 
 
@@ -155,7 +161,10 @@ def to_toml(obj, where: str = "") -> str:
     lines, tables = [], []
     for f in dataclasses.fields(obj):
         value = getattr(obj, f.name)
-        if dataclasses.is_dataclass(value):
+        if hasattr(value, "to_table"):
+            table = value.to_table()
+            tables.append("\n".join([f"[{_join(where, f.name)}]", *(f"{k} = {_toml_value(v)}" for k, v in table.items()), ""]))
+        elif dataclasses.is_dataclass(value):
             tables.append(to_toml(value, _join(where, f.name)))
         elif value is not None:
             lines.append(f"{f.name} = {_toml_value(value)}")
@@ -179,6 +188,8 @@ def _toml_value(v):
 
 def section_markdown(cls, where: str) -> list[str]:
     """The documentation table of one settings section, from its fields."""
+    if hasattr(cls, "markdown"):
+        return cls.markdown(where)
     lines = [f"### `[{where}]`", "", "| key | type | default | allowed | meaning |", "|---|---|---|---|---|"]
     for f in dataclasses.fields(cls):
         default = "(none)" if f.default is None else _toml_value(f.default)

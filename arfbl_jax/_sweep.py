@@ -38,7 +38,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, get_args
+from typing import Literal
 
 import equinox as eqx
 import jax
@@ -48,10 +48,20 @@ import xarray as xr
 from tqdm import tqdm
 
 from ._dynamics import AbstractModel
-from ._experiment import PARAM_SETTINGS, PARAMS, Controller, Experiment, Params, before_payload, perturb
+from ._experiment import (
+    Experiment,
+    Params,
+    before_payload,
+    check_controller,
+    check_model,
+    param_names,
+    param_setting,
+    perturb,
+)
 from ._gp import MIN_SAMPLES, GPModel, fit_gp
 from ._io import METRICS, PER_JOINT, atomic_write, to_netcdf
 from ._references import SinusoidReference
+from ._registry import controller_entry, spec_folder
 from ._schema import (
     SEED,
     ConfigError,
@@ -70,8 +80,9 @@ MAX_TRAJECTORIES = 10**9
 # its own programs.  Name -> the setting it overrides.
 STATIC_AXES = {"control_dt": ("loop", "control_dt")}
 # Params whose value, when known, selects a cheaper program (no noise draws, no friction
-# terms): kept concrete unless they are an axis.
-_CONCRETE_UNLESS_AXIS = ("q_noise", "viscous", "coulomb", "payload_mass", "t_on", "t_off", "beta")
+# terms): kept concrete unless they are an axis; so are the controllers' parameters
+# declared with static_zero.
+_CONCRETE_UNLESS_AXIS = ("q_noise", "viscous", "coulomb", "payload_mass", "t_on", "t_off")
 
 
 class SweepError(ValueError):
@@ -95,7 +106,9 @@ class SweepSettings(Section):
         **at_least(1),
     )
     seed: int = setting(0, "draw r's randomness is fold_in(key(seed), r)", **SEED)
-    controllers: tuple[Controller, ...] = setting(("arfbl",), "controllers run on every draw")
+    controllers: tuple[str, ...] = setting(
+        ("arfbl",), "controllers run on every draw: registered names (`arfbl-jax controllers`)"
+    )
     models: tuple[Literal["base", "gp"], ...] = setting(
         ("base",), "`base`: the base model (perturbed per draw if perturbation_delta > 0); `gp`: a GP fitted per draw"
     )
@@ -155,19 +168,27 @@ class SweepSpec:
     base: Experiment = field(default_factory=Experiment)
     store: StoreSettings = field(default_factory=StoreSettings)
     schema_notes = f"""
-`[grid]` and `[random]`: the axes are {", ".join(f"`{p}`" for p in PARAMS)}
-(`arfbl_jax.Params`); a value must pass the check of the setting it overrides (`k_rho`
-that of `controller.k_rho`, `delta` that of `model.delta`, ...). `[grid]` also takes
+`[grid]` and `[random]`: the axes are the fields of `arfbl_jax.Params` and the registered
+controllers' parameters (`arfbl-jax controllers`); a value must pass the check of the
+setting it overrides (`k_rho` that of `controller.k_rho`, `delta` that of `model.delta`,
+...). `[grid]` also takes
 {", ".join(f"`{k}` (`{'.'.join(v)}`)" for k, v in STATIC_AXES.items())}: each of its
 values compiles programs of its own. Random axes are drawn
 in the order of their names, axis n from `fold_in(key, 1000 + n)` of the draw's key."""
 
     def __post_init__(self):
         sw, base = self.sweep, self.base
+        for c in sw.controllers:
+            check_controller("sweep.controllers", c)
+        if not sw.controllers or len(set(sw.controllers)) < len(sw.controllers):
+            raise ConfigError(f"sweep.controllers: a non-empty list of distinct names, got {list(sw.controllers)}")
+        for c in sw.controllers:
+            base.controller.check_for(c, "base.controller")
+        params = param_names()
         grid_names = [a.name for a in self.grid]
         for a in self.grid:
-            if a.name not in PARAMS and a.name not in STATIC_AXES:
-                raise ConfigError(f"unknown grid axis grid.{a.name}; allowed: {', '.join((*PARAMS, *STATIC_AXES))}")
+            if a.name not in params and a.name not in STATIC_AXES:
+                raise ConfigError(f"unknown grid axis grid.{a.name}; allowed: {', '.join((*params, *STATIC_AXES))}")
             if not a.values:
                 raise ConfigError(f"grid.{a.name}: expected a non-empty list of numbers")
             for v in a.values:
@@ -180,18 +201,14 @@ in the order of their names, axis n from `fold_in(key, 1000 + n)` of the draw's 
                 else:
                     base.check_param(a.name, v, f"grid.{a.name}")
         for a in self.random:
-            if a.name not in PARAMS:
-                raise ConfigError(f"unknown random axis random.{a.name}; allowed: {', '.join(PARAMS)}")
+            if a.name not in params:
+                raise ConfigError(f"unknown random axis random.{a.name}; allowed: {', '.join(params)}")
             if a.name in grid_names:
                 raise ConfigError(f"random.{a.name}: {a.name} is already a grid axis")
             if not a.lo < a.hi or (a.kind == "log_uniform" and a.lo <= 0):
                 raise ConfigError(f"random.{a.name}: need lo < hi (and lo > 0 for log_uniform), got [{a.lo}, {a.hi}]")
             for v in (a.lo, a.hi):
                 base.check_param(a.name, v, f"random.{a.name}")
-        if not sw.controllers or len(set(sw.controllers)) < len(sw.controllers):
-            raise ConfigError(
-                f"sweep.controllers: a non-empty list of distinct {', '.join(get_args(Controller))}, got {list(sw.controllers)}"
-            )
         if not sw.models or len(set(sw.models)) < len(sw.models):
             raise ConfigError(f"sweep.models: a non-empty list of distinct 'base', 'gp', got {list(sw.models)}")
         if sw.gp_samples and "gp" not in sw.models:
@@ -204,15 +221,15 @@ in the order of their names, axis n from `fold_in(key, 1000 + n)` of the draw's 
             raise ConfigError(
                 "sweep.models = gp: t_on and t_off cannot be axes (the GP's data are the arm's before it)"
             )
-        needs_gp = "gprfbl" in sw.controllers or base.controller.beta > 0 or "beta" in self.axis_names
-        if needs_gp and "base" in sw.models and base.model.kind != "gp":
-            raise ConfigError("sweep.controllers: gprfbl and controller.beta need GP models (sweep.models = ['gp'])")
-        if "gprfbl" in sw.controllers and base.controller.beta <= 0 and "beta" not in self.axis_names:
-            raise ConfigError("base.controller.beta: must be > 0 for sweep.controllers = gprfbl (or an axis)")
+        for c in sw.controllers:
+            for m in sw.models:
+                check_model("sweep.controllers", c, m == "gp" or base.model.kind == "gp")
+        # ARFBL's GP-variance term (beta > 0) needs a GP's posterior variance too.
+        beta = "arfbl" in sw.controllers and (base.controller.value("arfbl", "beta") > 0 or "beta" in self.axis_names)
+        if beta and "base" in sw.models and base.model.kind != "gp":
+            raise ConfigError("base.controller.beta: ARFBL's GP-variance term needs GP models (sweep.models = ['gp'])")
         if "gp" in sw.models and base.integrator.precision == "float32":
             raise ConfigError(f"sweep.models = gp: base.integrator.precision = float32: {GP_IN_FLOAT32}")
-        if "slotine_li" in sw.controllers and ("gp" in sw.models or base.model.kind == "gp"):
-            raise ConfigError("sweep.controllers: slotine_li needs a model linear in its parameters, not a GP")
         for key in ("data_file", "model_file"):
             if "gp" in sw.models and getattr(base.gp, key) is not None:
                 raise ConfigError(f"sweep.models = gp draws a data set per draw: base.gp.{key} cannot be used")
@@ -248,7 +265,8 @@ in the order of their names, axis n from `fold_in(key, 1000 + n)` of the draw's 
     @classmethod
     def load(cls, path) -> "SweepSpec":
         """Read a sweep spec (TOML)."""
-        return cls.from_dict(read_toml(path))
+        with spec_folder(Path(path).resolve().parent):
+            return cls.from_dict(read_toml(path))
 
     # -- layout ------------------------------------------------------------------
 
@@ -323,22 +341,28 @@ class Sampler(eqx.Module):
     base_model: AbstractModel
     base_reference: SinusoidReference
 
-    def params(self, index) -> tuple[Params, jax.Array]:
-        """Axis values of trajectory ``index`` (traced), and its draw's key."""
+    def params(self, index, kind: str) -> tuple[Params, jax.Array]:
+        """The parameters of trajectory ``index`` for the controller ``kind``, its axis
+        values traced, and its draw's key."""
         spec = self.spec
         _, g, r = spec.split(index)
         values = {}
         if spec.grid:
             idx = jnp.unravel_index(g, tuple(len(a.values) for a in spec.grid))
-            values = {a.name: jnp.asarray(a.values)[i] for a, i in zip(spec.grid, idx) if a.name in PARAMS}
+            values = {a.name: jnp.asarray(a.values)[i] for a, i in zip(spec.grid, idx) if a.name not in STATIC_AXES}
         key = jax.random.fold_in(jax.random.key(spec.sweep.seed), r)
         for n, a in enumerate(spec.random):
             values[a.name] = a.sample(jax.random.uniform(jax.random.fold_in(key, 1000 + n)))
-        return spec.base.make_params(**{"delta": spec.sweep.perturbation_delta, **values}), key
+        return spec.base.make_params(kind, **{"delta": spec.sweep.perturbation_delta, **values}), key
 
-    def draw(self, index) -> tuple[Params, SinusoidReference, AbstractModel]:
-        """Parameters, reference and (base-kind) model of trajectory ``index``."""
-        params, key = self.params(index)
+    def key(self, index) -> jax.Array:
+        """The key of trajectory ``index``'s draw."""
+        return jax.random.fold_in(jax.random.key(self.spec.sweep.seed), self.spec.split(index)[2])
+
+    def draw(self, index, kind: str) -> tuple[Params, SinusoidReference, AbstractModel]:
+        """Parameters (for the controller ``kind``), reference and (base-kind) model of
+        trajectory ``index``."""
+        params, key = self.params(index, kind)
         k_ref, k_model = jax.random.split(jax.random.fold_in(key, 1))
         ref, base = self.base_reference, self.spec.base
         if self.spec.sweep.random_reference:
@@ -350,27 +374,29 @@ class Sampler(eqx.Module):
     def noise_key(self, index) -> jax.Array:
         """The key of trajectory ``index``'s measurement noise (its draw's: paired
         controllers see the same noise)."""
-        return jax.random.fold_in(self.params(index)[1], 3)
+        return jax.random.fold_in(self.key(index), 3)
 
     def gp(self, index, n_samples: int) -> tuple[GPModel, jax.Array]:
         """The GP model of trajectory ``index``, fitted (``base.gp``) to its draw's own
         identification data (``n_samples`` samples of one reference-type trajectory of
         the draw's amplitude), and the fit's summed NMLL."""
-        params, key = self.params(index)
+        params, key = self.params(index, self.spec.sweep.controllers[0])  # its amplitude, which all share
         k_data, k_fit = jax.random.split(jax.random.fold_in(key, 2))
         gp = self.spec.base.gp
         data = self.spec.base.identification_data(k_data, self.plant, n_samples, params.amplitude)
         fit = fit_gp(data, key=k_fit, n_restarts=gp.n_restarts, max_iters=gp.max_iters, gtol=gp.gtol)
         return GPModel.from_fit(data, fit), jnp.sum(fit.nmll)
 
-    def known(self, exp: Experiment, params: Params) -> Params:
-        """``params`` with ``exp``'s values, known at trace time, in place of the fields
-        that select a cheaper program when they are 0 (no noise draws, no friction
-        terms) and are not an axis."""
-        for name in _CONCRETE_UNLESS_AXIS:
+    def known(self, exp: Experiment, params: Params, kind: str) -> Params:
+        """``params`` (for the controller ``kind``) with ``exp``'s values, known at trace
+        time, in place of the fields that select a cheaper program when they are 0 (no
+        noise draws, no friction terms, no term a static-zero parameter sizes) and are
+        not an axis."""
+        static = [k for k, p in controller_entry(kind).params.items() if p.static_zero]
+        for name in (*_CONCRETE_UNLESS_AXIS, *static):
             if name not in self.spec.axis_names:
-                section, key = PARAM_SETTINGS[name]
-                value = getattr(getattr(exp, section), key)
+                section, key = param_setting(name)
+                value = exp.controller.value(kind, key) if section == "controller" else getattr(getattr(exp, section), key)
                 value = None if value is None else np.asarray(value, dtype=float)
                 params = eqx.tree_at(lambda p, name=name: getattr(p, name), params, value, is_leaf=lambda x: x is None)
         return params
@@ -380,16 +406,17 @@ class Sampler(eqx.Module):
         experiment with the static axes' values; both static) and noise key ``key``;
         its record."""
         spec = self.spec
-        params = self.known(exp, params)
+        params = self.known(exp, params, kind)
         ctrl = exp.make_controller(model, params, kind=kind, bounds=bounds)
         sol = exp.simulate(exp.make_plant(params), ctrl, ref, params, key=key, throw=False)
         rec = {name: getattr(sol.metrics, name) for name in METRICS}
         rec.update(
-            status=sol.status, omega=ref.omega, **{a: getattr(params, a) for a in spec.axis_names if a in PARAMS}
+            status=sol.status, omega=ref.omega, **{a: getattr(params, a) for a in spec.axis_names if a not in STATIC_AXES}
         )
         if spec.store.time_series:
             d = spec.store.decimate
-            rec.update(ts_e=sol.obs.e[::d], ts_tau=sol.obs.tau[::d], ts_rho=sol.obs.rho[::d])
+            rho = sol.obs.diagnostics.get("rho", jnp.full(sol.ts.shape, jnp.nan))
+            rec.update(ts_e=sol.obs.e[::d], ts_tau=sol.obs.tau[::d], ts_rho=rho[::d])
         return rec
 
 
@@ -419,13 +446,13 @@ def _run_chunk(sampler: Sampler, variant: tuple, exp: Experiment, idx, gp=None):
     with their static axes' values); ``gp = (models, nmll)``: their GP models, one per
     trajectory (fitted once per draw for all its controllers)."""
     kind, model_kind, n_samples = variant
-    params, ref, model = jax.vmap(sampler.draw)(idx)
+    params, ref, model = jax.vmap(lambda i: sampler.draw(i, kind))(idx)
     nmll = jnp.full(idx.shape, jnp.nan)
     if model_kind == "gp":
         model, nmll = gp
     bounds = None
-    if kind == "rfbl":  # the search grids are large: batches of 16 keep memory at O(grid)
-        make = lambda pmr: exp.make_bounds(exp.make_plant(sampler.known(exp, pmr[0])), *pmr[1:])
+    if "bounds" in controller_entry(kind).needs:  # the search grids are large: batches of 16 keep memory at O(grid)
+        make = lambda pmr: exp.make_bounds(exp.make_plant(sampler.known(exp, pmr[0], kind)), *pmr[1:])
         bounds = jax.lax.map(make, (params, model, ref), batch_size=16)
     keys = jax.vmap(sampler.noise_key)(idx)
     rec = jax.vmap(lambda *a: sampler.trajectory(kind, exp, *a))(params, ref, model, bounds, keys)

@@ -1,5 +1,6 @@
-"""Tuning of a controller's parameters (any subset of ``k_rho``, ``eps``, ``eps1``,
-``kp`` and ``kd`` per joint, ``p``, ``sigma``, ``k_dec``) on any arm: by gradient
+"""Tuning of a controller's parameters (any subset of the registered parameters of
+``base.run.controller``, such as ARFBL's ``k_rho``, ``eps``, ``eps1``, ``sigma``,
+``k_dec``, and of ``kp`` and ``kd`` per joint and ``p``) on any arm: by gradient
 through the smoothed closed loop, or by a black-box tuner (CMA-ES, random search, TPE)
 on the hard law; evaluated on held-out draws with the paper's hard law, against the
 defaults and optionally the best point of a grid.
@@ -25,8 +26,9 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
-from ._experiment import PARAM_SETTINGS, Experiment
+from ._experiment import Experiment, param_setting
 from ._io import check_writable, new_figure, save_figure, write_text
+from ._registry import controller_entry, spec_folder
 from ._schema import (
     NONNEGATIVE,
     POSITIVE,
@@ -45,18 +47,10 @@ from ._sweep import Axis, SweepSettings, SweepSpec, open_sweep, run_sweep
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-BOX = {  # name: (lower, upper) of the default search box
-    "k_rho": (1.0, 1e6),
-    "eps": (1e-3, 10.0),
-    "eps1": (1e-4, 10.0),
-    "kp": (1.0, 1e4),
-    "kd": (0.1, 1e3),
-    "p": (1e-1, 1e6),
-    "sigma": (1e-3, 1e3),
-    "k_dec": (1e-3, 1e3),
-}
+# The gains' default search boxes; a controller parameter's is its registration's
+# (arfbl_jax.Param.box, else its range).
+GAINS_BOX = {"kp": (1.0, 1e4), "kd": (0.1, 1e3), "p": (1e-1, 1e6)}
 PER_JOINT = ("kp", "kd")  # tuned one value per joint
-Tunable = Literal["k_rho", "eps", "eps1", "kp", "kd", "p", "sigma", "k_dec"]
 Method = Literal["gradient", "cmaes", "random", "bayes"]
 # Forward mode costs about 1 + 0.6 d evaluations for d coordinates, reverse mode 6-10
 # whatever d, and compiles 2.5x longer (docs/tuning.md): forward was the faster one at
@@ -71,10 +65,11 @@ class TuneError(ValueError):
 @dataclass(frozen=True)
 class TuneSettings(Section):
     name = "tune"
-    parameters: tuple[Tunable, ...] = setting(
-        ("k_rho", "eps"), "ARFBL parameters to tune (kp and kd: one value per joint)"
+    parameters: tuple[str, ...] = setting(
+        ("k_rho", "eps"),
+        "parameters to tune: kp, kd (one value per joint), p and the registered parameters of base.run.controller",
     )
-    linear: tuple[Tunable, ...] = setting((), "tuned parameters searched in linear space (the others: log space)")
+    linear: tuple[str, ...] = setting((), "tuned parameters searched in linear space (the others: log space)")
     method: Method | tuple[Method, ...] = setting(
         "gradient", "tuner, or list of tuners, to run: gradient, cmaes, random, bayes"
     )
@@ -243,8 +238,10 @@ class TuneSpec:
     schema_notes = (
         """
 `tune.bounds`: a table of `[lower, upper]` per tuned parameter (default: """
-        + ", ".join(f"`{k}` in [{lo:g}, {hi:g}]" for k, (lo, hi) in BOX.items())
-        + """); lower > 0 in log space, >= 0 in linear space.
+        + ", ".join(f"`{k}` in [{lo:g}, {hi:g}]" for k, (lo, hi) in GAINS_BOX.items())
+        + """, a controller parameter's box as registered, e.g. ARFBL's `k_rho` in [1, 1e6],
+`eps` in [0.001, 10]); lower > 0 in log space, >= 0 in linear space. The tuned
+controller is `base.run.controller`.
 `tune.starts`: a list of tables, each giving some of the tuned parameters inside their bounds
 (a number, or one per joint for kp and kd).
 `[grid]` (optional): one list of values per tuned parameter, no other axis; scalar
@@ -255,8 +252,13 @@ parameters only."""
         t = self.tune
         n = self.base.n_joints
         names = t.parameters
-        if not names or len(set(names)) < len(names):
-            raise ConfigError(f"tune.parameters: a non-empty list of distinct names from {', '.join(BOX)}")
+        kind = self.base.run.controller
+        tunable = (*GAINS_BOX, *controller_entry(kind).params)
+        if not names or len(set(names)) < len(names) or set(names) - set(tunable):
+            raise ConfigError(
+                f"tune.parameters: a non-empty list of distinct names from {', '.join(tunable)} "
+                f"(those of base.run.controller = {kind!r}), got {list(names)}"
+            )
         if set(t.linear) - set(names):
             raise ConfigError(f"tune.linear: names among tune.parameters {list(names)}, got {list(t.linear)}")
         if len(set(t.methods)) < len(t.methods):
@@ -273,6 +275,8 @@ parameters only."""
                 f"tune.budget: at least population x train_trajectories = {t.population * t.train_trajectories} "
                 f"(one batch of candidates), got {t.budget}"
             )
+        if t.layer_weight > 0 and "eps" not in controller_entry(kind).params:
+            raise ConfigError(f"tune.layer_weight: needs a controller with a boundary layer eps; {kind!r} has none")
         if t.torque_weight > 0 and t.torque_limit is None:
             raise ConfigError("tune.torque_limit: needed with torque_weight > 0 (a number or one per joint)")
         if isinstance(t.torque_limit, tuple) and len(t.torque_limit) != n:
@@ -294,7 +298,7 @@ parameters only."""
                 self._check_in_box(f"tune.starts[{i}].{name}", name, value, space)
         defaults = self.defaults()
         for name in names:
-            where = ".".join(PARAM_SETTINGS[name])
+            where = ".".join(param_setting(name))
             self._check_in_box(f"tune.parameters: {name} starts at base.{where}", name, defaults[name], space, where)
         if self.grid:
             if {a.name for a in self.grid} != set(names) or len(self.grid) != len(names):
@@ -350,11 +354,20 @@ parameters only."""
     @classmethod
     def load(cls, path) -> "TuneSpec":
         """Read a tuning spec (TOML)."""
-        return cls.from_dict(read_toml(path))
+        with spec_folder(Path(path).resolve().parent):
+            return cls.from_dict(read_toml(path))
 
     def space(self) -> Space:
-        t, box = self.tune, {**BOX, **dict(self.bounds)}
+        t, params = self.tune, controller_entry(self.base.run.controller).params
+        box = {**GAINS_BOX, **{k: p.search_box for k, p in params.items()}, **dict(self.bounds)}
         names = t.parameters
+        for n in names:
+            lo, hi = box[n]
+            if not (math.isfinite(lo) and math.isfinite(hi) and (lo >= 0 if n in t.linear else lo > 0)):
+                raise ConfigError(
+                    f"tune.bounds.{n}: {n}'s box [{lo:g}, {hi:g}] is not a finite one (positive in log space); "
+                    "give tune.bounds"
+                )
         return Space(
             names=names,
             sizes=tuple(self.base.n_joints if n in PER_JOINT else 1 for n in names),
@@ -364,25 +377,28 @@ parameters only."""
         )
 
     def draws(self, seed: int, grid=(), law: str | None = None, trajectories: int = 1) -> SweepSpec:
-        """The ARFBL sweep whose draws this tuning trains, checks and tests on."""
+        """The sweep of the tuned controller whose draws this tuning trains, checks and tests on."""
         base = self.base if law is None else self.base.replace(switching={"law": law})
         sweep = SweepSettings(
             trajectories=trajectories,
             chunk_size=min(trajectories, 4096),
             seed=seed,
-            controllers=("arfbl",),
+            controllers=(self.base.run.controller,),
             perturbation_delta=self.tune.perturbation_delta,
         )
         return SweepSpec(sweep=sweep, grid=tuple(grid), base=base)
 
     def defaults(self) -> dict:
-        """Where every tuner starts: the base experiment's values (``eps1`` at least
-        1e-3: log space; kp and kd one per joint)."""
+        """Where every tuner starts: the base experiment's values (kp and kd one per
+        joint; a controller parameter set to 0, such as ``eps1``, at 1e-3 or its box's
+        lower end: a start in log space)."""
         b, n = self.base, self.base.n_joints
         kp = np.broadcast_to(np.asarray(b.gains.kp, float), (n,))
         kd = 2 * np.sqrt(kp) if b.gains.kd is None else np.broadcast_to(np.asarray(b.gains.kd, float), (n,))
-        values = dict(k_rho=b.controller.k_rho, eps=b.controller.eps, eps1=max(b.controller.eps1, 1e-3), p=b.gains.p)
-        values.update(kp=kp, kd=kd, sigma=b.controller.sigma, k_dec=b.controller.k_dec)
+        values = dict(kp=kp, kd=kd, p=b.gains.p)
+        for k, param in controller_entry(b.run.controller).params.items():
+            v = b.controller.value(b.run.controller, k)
+            values[k] = v if v != 0 else max(1e-3, param.search_box[0])
         return {k: values[k] for k in self.tune.parameters}
 
 
@@ -443,7 +459,7 @@ def _draw_weights(t: TuneSettings, costs: np.ndarray) -> np.ndarray:
 
 
 class BatchCost(eqx.Module):
-    """Each draw's cost (:func:`trajectory_cost`) of ARFBL with given parameter values,
+    """Each draw's cost (:func:`trajectory_cost`) of the tuned controller with given parameter values,
     on fixed draws, with the switching law ``law`` smoothed as ``[tune]`` says; each
     draw's status and tracking cost (``mean ||e||^2``)."""
 
@@ -457,7 +473,7 @@ class BatchCost(eqx.Module):
     @classmethod
     def make(cls, spec: TuneSpec, seed: int, n: int, law: str) -> "BatchCost":
         sampler = spec.draws(seed).sampler()
-        _, refs, models = jax.vmap(sampler.draw)(jnp.arange(n))
+        _, refs, models = jax.vmap(lambda i: sampler.draw(i, spec.base.run.controller))(jnp.arange(n))
         keys = jax.vmap(sampler.noise_key)(jnp.arange(n))
         t = spec.tune
         switching = {"law": law, "temperature": t.temperature, "vdot_scale": t.vdot_scale, "kernel": t.kernel}
@@ -469,10 +485,11 @@ class BatchCost(eqx.Module):
 
         def one(ref, model, key):
             params = exp.make_params(**values)
-            ctrl = exp.make_controller(model, params, kind="arfbl")
+            ctrl = exp.make_controller(model, params)
             sol = exp.simulate(self.plant, ctrl, ref, params, key=key, throw=False)
             m = sol.metrics
-            cost = trajectory_cost(self.terms, m.mean_e2, m.mean_tau2, m.tv_per_s, m.peak_tau, m.max_z_q4, params.eps)
+            eps = params.controller.get("eps")  # the layer term's (checked there with layer_weight)
+            cost = trajectory_cost(self.terms, m.mean_e2, m.mean_tau2, m.tv_per_s, m.peak_tau, m.max_z_q4, eps)
             return cost, sol.status, m.mean_e2
 
         return jax.vmap(one)(self.refs, self.models, self.keys)
@@ -724,7 +741,8 @@ def grid_search(spec: TuneSpec, store, *, progress=False) -> dict:
     if ds.sizes["trajectory"] != n:
         raise TuneError(f"{store}: expected {n} grid trajectories, found {ds.sizes['trajectory']}")
     metrics = [ds[k].values for k in ("mean_e2", "mean_tau2", "tv_per_s", "peak_tau", "max_z_q4")]
-    eps = ds["eps"].values if "eps" in ds else spec.base.controller.eps
+    kind = spec.base.run.controller
+    eps = ds["eps"].values if "eps" in ds else (spec.base.controller.value(kind, "eps") if t.layer_weight else None)
     cost = np.asarray(trajectory_cost(t, *metrics, eps))
     point = ds["grid_point"].values
     costs = np.array([float(aggregate(t, cost[point == g])) for g in range(sweep.n_grid)])
@@ -841,8 +859,8 @@ def run_tune(spec: TuneSpec, out_dir, *, progress=True) -> dict:
             evaluation.update(tuned_vs_grid_best=ratio, tuned_vs_grid_best_se=se)
     first = runs[0]
     fragment = f"# Tuned by arfbl-jax tune ({first['method']}, run 0); paste into a simulate configuration.\n"
-    for section, keys in {"controller": ("k_rho", "eps", "eps1", "sigma", "k_dec"), "gains": ("kp", "kd", "p")}.items():
-        tuned = {k: first["tuned"][k] for k in keys if k in first["tuned"]}
+    for section in ("controller", "gains"):
+        tuned = {k: v for k, v in first["tuned"].items() if param_setting(k)[0] == section}
         if tuned:
             fragment += f"[{section}]\n" + "".join(f"{k} = {v!r}\n" for k, v in tuned.items())
     fragment += f"# The step they were tuned and evaluated with:\n[integrator]\ndt = {spec.base.integrator.dt!r}\n"

@@ -19,7 +19,7 @@ ROOT = Path(__file__).parent.parent
         ("[gainz]\nkp = 1.0\n", "gainz"),
         ("[controller]\nk_rho = 'big'\n", "controller.k_rho"),
         ("[controller]\neps = -0.5\n", "controller.eps"),
-        ("[controller]\nsigma = -1.0\n", "controller.sigma: must be >= 0"),
+        ("[controller]\nsigma = -1.0\n", "controller.sigma: must be in"),
         ("[controller]\ngamma = 0.0\n", "controller.gamma: must be in"),
         ("[controller]\ndecrease = 'fast'\n", "controller.decrease"),
         ("[plant]\npayload_mass = 1.0\npayload_t_on = 3.0\npayload_t_off = 2.0\n", "plant.payload_t_off: must be >="),
@@ -92,7 +92,9 @@ def test_controller_factory(plant, model):
 
 def test_params_are_traced_values():
     p = aj.Experiment().make_params(e0=(0.1, 0.2))
-    assert all(isinstance(x, jnp.ndarray) and x.dtype == jnp.float64 for x in (p.k_rho, p.e0))
+    # The controllers' parameters stay NumPy unless traced (a known 0 selects a program).
+    assert isinstance(p.e0, jnp.ndarray) and p.e0.dtype == jnp.float64
+    assert isinstance(p.k_rho, np.ndarray) and p.k_rho.dtype == np.float64
     assert p.kd is None
 
 

@@ -208,12 +208,15 @@ def test_variance_term_sets_rho_and_differentiates(gp, plant, reference, gains):
 
 
 def test_variance_term_needs_a_gp_model():
-    with pytest.raises(aj.ConfigError, match="gprfbl: needs model.kind = gp"):
+    with pytest.raises(aj.ConfigError, match="gprfbl: needs a GP model"):
         aj.Experiment.from_dict({"run": {"controller": "gprfbl"}, "controller": {"beta": 1.0}})
-    with pytest.raises(aj.ConfigError, match="controller.beta: must be > 0"):
-        aj.Experiment.from_dict({"run": {"controller": "gprfbl"}, "model": {"kind": "gp"}})
-    with pytest.raises(aj.ConfigError, match="base.controller.beta: must be > 0"):
-        aj.SweepSpec.from_dict({"sweep": {"controllers": ["gprfbl"], "models": ["gp"], "gp_samples": [10]}})
+    zero = {"beta": 0.0}  # ARFBL's "none", not a GP-variance controller's
+    with pytest.raises(aj.ConfigError, match=r"controller.beta: must be in \(0, inf\) for gprfbl"):
+        aj.Experiment.from_dict({"run": {"controller": "gprfbl"}, "model": {"kind": "gp"}, "controller": zero})
+    with pytest.raises(aj.ConfigError, match=r"base.controller.beta: must be in \(0, inf\) for gprfbl"):
+        aj.SweepSpec.from_dict(
+            {"sweep": {"controllers": ["gprfbl"], "models": ["gp"], "gp_samples": [10]}, "base": {"controller": zero}}
+        )
     exp = aj.Experiment.from_dict({"controller": {"beta": 1.0}})  # ARFBL with the term, an analytic model
     with pytest.raises(ValueError, match="ARFBL: beta .* got RRArm"):
         exp.make_controller(exp.make_model(exp.make_arm()))

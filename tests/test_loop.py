@@ -282,7 +282,7 @@ def test_a_sweep_over_noise_level_control_rate_and_friction(tmp_path):
             "run": {"t1": 0.05, "controller": "fbl"},
         }
     )
-    _, ref, model = aj.SweepSpec.load(spec).sampler().draw(3)
+    _, ref, model = aj.SweepSpec.load(spec).sampler().draw(3, "arfbl")
     one = exp.simulate(exp.make_plant(), exp.make_controller(model), ref)
     np.testing.assert_allclose(ds["ss_rms"].values[3], one.metrics.ss_rms, rtol=1e-12)
     assert abs(ds["ss_rms"].values[3] / ds["ss_rms"].values[0] - 1) > 1e-3  # rate and friction act

@@ -397,8 +397,8 @@ def test_failures_are_flagged_not_averaged(tmp_path):
         ("[grid]\ngain = [1.0]\n", "grid.gain"),
         ("[random]\nk_rho = {normal = [1.0, 2.0]}\n", "random.k_rho"),
         ("[sweep]\ncontrollers = ['pid']\n", "sweep.controllers"),
-        ("[sweep]\ncontrollers = ['gprfbl']\n", "gprfbl and controller.beta need GP models"),
-        ("[sweep]\ncontrollers = ['slotine_li']\nmodels = ['gp']\ngp_samples = [10]\n", "slotine_li needs a model"),
+        ("[sweep]\ncontrollers = ['gprfbl']\n", "sweep.controllers = gprfbl: needs a GP model"),
+        ("[sweep]\ncontrollers = ['slotine_li']\nmodels = ['gp']\ngp_samples = [10]\n", "slotine_li: needs a model linear in its parameters"),
         ("[sweep]\nmodels = ['gp']\n[base.integrator]\nprecision = 'float32'\n", "precision = float32: a GP model"),
         ("[base.controller]\neps = -1.0\n", "controller.eps"),
         # Axis values pass the check of the setting they override.
@@ -408,7 +408,7 @@ def test_failures_are_flagged_not_averaged(tmp_path):
         ("[grid]\ntemperature = [0.0]\n", "grid.temperature"),
         ("[grid]\ncontrol_dt = [1e-3, 1.5e-3]\n", "grid.control_dt = 0.0015: loop.control_dt"),
         ("[grid]\nviscous = [-1.0]\n", "grid.viscous: must be >= 0"),
-        ("[random]\nk_rho = {uniform = [-10.0, 10.0]}\n", "random.k_rho: must be > 0"),
+        ("[random]\nk_rho = {uniform = [-10.0, 10.0]}\n", "random.k_rho: must be in \\(0, inf\\)"),
         ("[random]\namplitude = {uniform = [0.1]}\n", "random.amplitude"),
         ("[base.run]\ndivergence_threshold = -1.0\n", "run.divergence_threshold"),
         ("[sweep]\nseed = 12345678901234567890\n", "sweep.seed: must be in"),
@@ -446,7 +446,7 @@ def test_rfbl_in_a_sweep_is_the_single_run(tmp_path):
     aj.run_sweep(spec, tmp_path / "s", progress=False)
     ds = aj.open_sweep(tmp_path / "s")
     sampler = spec.sampler()
-    params, ref, model = sampler.draw(1)
+    params, ref, model = sampler.draw(1, "arfbl")
     exp = spec.base
     bounds = exp.make_bounds(sampler.plant, model, ref)
     sol = exp.simulate(sampler.plant, exp.make_controller(model, params, kind="rfbl", bounds=bounds), ref, params)
@@ -477,7 +477,7 @@ def test_baselines_in_a_sweep_are_the_single_runs(tmp_path):
     ):
         ds = aj.open_sweep(tmp_path / store)
         sampler = sp.sampler()
-        params, ref, model = sampler.draw(i)
+        params, ref, model = sampler.draw(i, "arfbl")
         if store == "gp":  # the sweep's fit, by its program (a fit elsewhere rounds differently)
             model = jax.tree.map(lambda x: x[0], _fit_chunk(sampler, 10, jnp.zeros(2, int))[0])
         exp = sp.base

@@ -106,8 +106,13 @@ def _check_black_box_runs(spec, ev, out):
         ("[tune]\neffort_weight = -1.0\n[grid]\nk_rho = [1.0]\neps = [1.0]\n", "tune.effort_weight"),
         ("[tune]\nlearning_rate = inf\n[grid]\nk_rho = [1.0]\neps = [1.0]\n", "tune.learning_rate"),
         (
-            "[tune]\nparameters = ['sigma']\n[grid]\nsigma = [1.0]\n[base.controller]\ndecrease = 'leakage'\n",
-            "tune.parameters: sigma starts at base.controller.sigma = 0.0, outside its box",
+            "[tune]\nparameters = ['sigma']\n[grid]\nsigma = [1.0]\n[base.controller]\ndecrease = 'leakage'\n"
+            "sigma = 5000.0\n",
+            "tune.parameters: sigma starts at base.controller.sigma = 5000.0, outside its box",
+        ),
+        (
+            "[tune]\nparameters = ['adaptation']\n[grid]\nadaptation = [1.0]\n",
+            "tune.parameters: a non-empty list of distinct names from kp, kd, p, k_rho",
         ),
         ("[grid]\nk_rho = [1.0]\neps = [-1.0]\n", "grid.eps"),
     ],
