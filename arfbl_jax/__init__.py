@@ -47,7 +47,16 @@ from ._gp import identification_data as identification_data
 from ._gp import model_quality as model_quality
 from ._loop import Loop as Loop
 from ._payload import TimedPayload as TimedPayload
+from ._references import AbstractReference as AbstractReference
+from ._references import MinJerkReference as MinJerkReference
+from ._references import SampledReference as SampledReference
 from ._references import SinusoidReference as SinusoidReference
+from ._registry import ControllerEntry as ControllerEntry
+from ._registry import Option as Option
+from ._registry import Param as Param
+from ._registry import register_controller as register_controller
+from ._registry import registered_controllers as registered_controllers
+from ._registry import unregister_controller as unregister_controller
 from ._report import claim_rows as claim_rows
 from ._report import report as report
 from ._schema import ConfigError as ConfigError

@@ -10,7 +10,7 @@ from jaxtyping import Array, Float
 
 from ._dynamics import AbstractModel, RRArm
 from ._misc import concrete, safe_norm, solve
-from ._references import SinusoidReference
+from ._references import AbstractReference
 
 
 class RobustBounds(eqx.Module):
@@ -126,7 +126,7 @@ def _refine_in_time(f, ts, qdd_des, t1, iterations=8):
 def robust_bounds(
     plant: AbstractModel,
     model: AbstractModel,
-    reference: SinusoidReference,
+    reference: AbstractReference,
     *,
     t1: float = 10.0,
     velocity_factor: float | Float[Array, ""] = 1.5,

@@ -62,17 +62,35 @@ class Switching(eqx.Module):
         return b + width * jax.nn.softplus((a - b) / width)
 
 
+def _lyapunov_Q(kp, kd, p):
+    """Solution of ``H^T Q + Q H = -p I``.  With diagonal gains it decouples into one
+    2x2 equation per joint, ``[[0, 1], [-kp, -kd]]``, solved in closed form:
+    ``Q_ee = p (1 + kp) / (2 kd) + p kd / (2 kp)``, ``Q_ev = p / (2 kp)``,
+    ``Q_vv = p (1 + kp) / (2 kp kd)``.  (No LAPACK call: in a batch over gains on
+    several CPU devices, XLA's batched LU kernels deadlock its thread pool.)"""
+    ee = jnp.diag(p * (1 + kp) / (2 * kd) + p * kd / (2 * kp))
+    ev = jnp.diag(p / (2 * kp))
+    vv = jnp.diag(p * (1 + kp) / (2 * kp * kd))
+    return jnp.block([[ee, ev], [ev, vv]])
+
+
 class Gains(eqx.Module):
     """Diagonal PD gains ``K_P = diag(kp)``, ``K_D = diag(kd)`` and the Lyapunov weight
-    ``P = p I``."""
+    ``P = p I``; ``Q`` (:meth:`Q`) is solved once, when the gains are made: the closed
+    loop reads it at every evaluation."""
 
-    kp: Float[Array, " joint"] = eqx.field(converter=jnp.asarray)
-    kd: Float[Array, " joint"] = eqx.field(converter=jnp.asarray)
-    p: Float[Array, ""] = eqx.field(default=1000.0, converter=jnp.asarray)
+    kp: Float[Array, " joint"]
+    kd: Float[Array, " joint"]
+    p: Float[Array, ""]
+    _Q: Float[Array, "2*joint 2*joint"]
 
-    def __check_init__(self):
+    def __init__(self, kp, kd, p=1000.0):
+        self.kp, self.kd, self.p = jnp.asarray(kp), jnp.asarray(kd), jnp.asarray(p)
         if self.kp.ndim != 1 or self.kd.shape != self.kp.shape:
             raise ValueError(f"kp and kd must be vectors of one length, got {self.kp.shape} and {self.kd.shape}")
+        self._Q = _lyapunov_Q(self.kp, self.kd, self.p)
+
+    def __check_init__(self):
         check_range("kp", self.kp, lambda v: v > 0, "> 0")
         check_range("kd", self.kd, lambda v: v > 0, "> 0")
         check_range("p", self.p, lambda v: v > 0, "> 0")
@@ -93,16 +111,8 @@ class Gains(eqx.Module):
         return jnp.block([[jnp.zeros((n, n)), jnp.eye(n)], [-jnp.diag(self.kp), -jnp.diag(self.kd)]])
 
     def Q(self) -> Float[Array, "2*joint 2*joint"]:
-        """Solution of ``H^T Q + Q H = -p I``.  With diagonal gains it decouples into
-        one 2x2 equation per joint, ``[[0, 1], [-kp, -kd]]``, solved in closed form:
-        ``Q_ee = p (1 + kp) / (2 kd) + p kd / (2 kp)``, ``Q_ev = p / (2 kp)``,
-        ``Q_vv = p (1 + kp) / (2 kp kd)``.  (No LAPACK call: in a batch over gains on
-        several CPU devices, XLA's batched LU kernels deadlock its thread pool.)"""
-        kp, kd, p = self.kp, self.kd, self.p
-        ee = jnp.diag(p * (1 + kp) / (2 * kd) + p * kd / (2 * kp))
-        ev = jnp.diag(p / (2 * kp))
-        vv = jnp.diag(p * (1 + kp) / (2 * kp * kd))
-        return jnp.block([[ee, ev], [ev, vv]])
+        """Solution of ``H^T Q + Q H = -p I``."""
+        return self._Q
 
     def K_norm(self) -> Float[Array, ""]:
         """Spectral norm of ``K = [K_P K_D]`` (eq. 11)."""

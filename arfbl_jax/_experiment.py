@@ -30,7 +30,7 @@ from ._gp import MIN_SAMPLES, GPData, GPFit, GPModel, fit_gp, identification_dat
 from ._loop import Loop
 from ._misc import known_zero
 from ._payload import TimedPayload
-from ._references import SinusoidReference
+from ._references import AbstractReference, MinJerkReference, SampledReference, SinusoidReference
 from ._registry import (
     EXPERIMENT_PARAMS,
     Option,
@@ -262,9 +262,23 @@ class GPSettings(Section):
 
 @dataclass(frozen=True)
 class ReferenceSettings(Section):
-    """The reference of eq. 19, `q^d_i = A sum_k sin(omega_ik t)`."""
+    """The reference: the sinusoids of eq. 19, `q^d_i = home_i + A sum_k sin(omega_ik t)`
+    (`sinusoid`), a minimum-jerk move through via points (`min_jerk`), or the C2
+    interpolant of samples in a CSV file (`samples`)."""
 
     name = "reference"
+    kind: Literal["sinusoid", "min_jerk", "samples"] = setting(
+        "sinusoid",
+        "`sinusoid` (eq. 19; a sweep draws omega per draw), `min_jerk` (via, durations; a sweep draws the via "
+        "points after the first as home + U[-amplitude, amplitude]), `samples` (file; the same for every draw)",
+    )
+    via: tuple[tuple[float, ...], ...] | None = setting(
+        None, "`min_jerk`: the via points [rad], one list of joint angles each; not given: home, then home + amplitude"
+    )
+    durations: tuple[float, ...] | None = setting(
+        None, "`min_jerk`: the time of each move between via points [s]; not given: 1 s each", **POSITIVE
+    )
+    file: str | None = setting(None, "`samples`: CSV file with one header line and the columns t, q_1 .. q_N")
     seed: int = setting(0, "key of the random frequencies", **SEED)
     omega: tuple[tuple[float, ...], ...] | None = setting(
         None, "the frequencies instead, one list per joint [rad/s]", **POSITIVE
@@ -567,6 +581,21 @@ class Experiment(Section):
             raise ConfigError(f"plant.urdf: {err}") from None
         if ref.omega_max < ref.omega_min:
             raise ConfigError("reference.omega_max: must be >= reference.omega_min")
+        if (ref.kind == "samples") != (ref.file is not None):
+            raise ConfigError("reference.file: give a samples file exactly when reference.kind = 'samples'")
+        if ref.kind != "min_jerk" and (ref.via, ref.durations) != (None, None):
+            raise ConfigError("reference.via: via points and durations are read only with reference.kind = 'min_jerk'")
+        if ref.via is not None and (len(ref.via) < 2 or any(len(v) != n for v in ref.via)):
+            raise ConfigError(f"reference.via: at least 2 points of {n} joint angles each, got {[list(v) for v in ref.via]}")
+        if ref.durations is not None and len(ref.durations) != len(ref.via or (0, 0)) - 1:
+            raise ConfigError(f"reference.durations: one per move between via points, got {list(ref.durations)}")
+        if ref.kind == "samples":
+            try:
+                samples = SampledReference.from_csv(ref.file)
+            except ValueError as err:
+                raise ConfigError(f"reference.file: {err}") from None
+            if samples.coefficients.shape[-1] != n:
+                raise ConfigError(f"reference.file: samples of {samples.coefficients.shape[-1]} joints for an arm of {n}")
         if ref.omega is not None and (len(ref.omega) != n or len({len(w) for w in ref.omega}) != 1 or not ref.omega[0]):
             raise ConfigError(
                 f"reference.omega: expected {n} lists of one length (one per joint), got {[list(w) for w in ref.omega]}"
@@ -772,7 +801,7 @@ class Experiment(Section):
 
     def _check_reference_limits(self):
         r = self.reference
-        if self.plant.robot == "rr":
+        if self.plant.robot == "rr" or r.kind != "sinusoid":
             return
         lo, hi = joint_box(self.make_arm(), self.n_joints)
         reach = r.n_terms * np.broadcast_to(np.asarray(self.amplitude, dtype=float), lo.shape)
@@ -785,11 +814,14 @@ class Experiment(Section):
                     f"home {home[i]:.4g} +- n_terms x amplitude = {reach[i]:.4g}"
                 )
 
-    def make_reference(self) -> SinusoidReference:
-        r, home = self.reference, self.reference_home
-        if r.omega is not None:
-            return SinusoidReference(jnp.asarray(r.omega, dtype=float), jnp.asarray(self.amplitude, dtype=float), home)
-        return SinusoidReference.random(jax.random.key(r.seed), n_joints=self.n_joints, **self.reference_distribution)
+    def make_reference(self) -> AbstractReference:
+        """``[reference]``'s reference of this run."""
+        return _REFERENCES[self.reference.kind][0](self)
+
+    def draw_reference(self, key, amplitude, base: AbstractReference, random: bool) -> AbstractReference:
+        """A sweep's reference of one draw: ``base`` (:meth:`make_reference`'s) with the
+        amplitude ``amplitude`` (traced), drawn anew from ``key`` if ``random``."""
+        return _REFERENCES[self.reference.kind][1](self, key, amplitude, base, random)
 
     @property
     def reference_home(self) -> jax.Array | None:
@@ -954,6 +986,49 @@ class Experiment(Section):
         plant = self.make_plant()
         reference = self.make_reference()
         return plant, self.build_controller(plant, self.make_model(self.make_arm()), reference), reference
+
+
+def _sinusoid(exp: "Experiment") -> SinusoidReference:
+    r, home = exp.reference, exp.reference_home
+    if r.omega is not None:
+        return SinusoidReference(jnp.asarray(r.omega, dtype=float), jnp.asarray(exp.amplitude, dtype=float), home)
+    return SinusoidReference.random(jax.random.key(r.seed), n_joints=exp.n_joints, **exp.reference_distribution)
+
+
+def _draw_sinusoid(exp: "Experiment", key, amplitude, base: SinusoidReference, random: bool) -> SinusoidReference:
+    omega = base.omega
+    if random:
+        omega = SinusoidReference.random(key, n_joints=exp.n_joints, **exp.reference_distribution).omega
+    return SinusoidReference(omega, amplitude, base.home)
+
+
+def _min_jerk(exp: "Experiment") -> MinJerkReference:
+    r, home = exp.reference, jnp.asarray(exp.home, dtype=float)
+    via = jnp.stack([home, home + jnp.asarray(exp.amplitude, dtype=float)]) if r.via is None else r.via
+    durations = jnp.ones(len(via) - 1) if r.durations is None else r.durations
+    return MinJerkReference(jnp.asarray(via, dtype=float), jnp.asarray(durations, dtype=float))
+
+
+def _draw_min_jerk(exp: "Experiment", key, amplitude, base: MinJerkReference, random: bool) -> MinJerkReference:
+    # The first via point stays (the arm starts at rest there); the others are drawn around home.
+    if not random:
+        return base
+    n_points, n = base.via.shape
+    home = jnp.asarray(exp.home, dtype=float)
+    offsets = jax.random.uniform(key, (n_points - 1, n), minval=-1.0, maxval=1.0) * amplitude
+    return MinJerkReference(jnp.concatenate([base.via[:1], home + offsets]), base.durations)
+
+
+def _samples(exp: "Experiment") -> SampledReference:
+    return SampledReference.from_csv(exp.reference.file)
+
+
+# Each reference kind: (its reference, a sweep draw's); the samples are every draw's.
+_REFERENCES = {
+    "sinusoid": (_sinusoid, _draw_sinusoid),
+    "min_jerk": (_min_jerk, _draw_min_jerk),
+    "samples": (_samples, lambda exp, key, amplitude, base, random: base),
+}
 
 
 def check_model(key: str, kind: str, gp: bool) -> None:

@@ -16,7 +16,7 @@ from ._dynamics import AbstractModel
 from ._loop import Loop
 from ._misc import dot, materialised, sum_terms
 from ._payload import TimedPayload
-from ._references import Phasor, SinusoidReference, rotate
+from ._references import AbstractReference
 
 # The GP's torque is a sum of representer weights whose magnitudes add up to 1e6-1e7
 # times the torque itself (experiment 2's fit): float32's 6e-8 leaves errors of newton
@@ -106,18 +106,18 @@ def _tracking_errors_jvp(primals, tangents):
     return tuple(materialised(q_des - q, qdot_des - qdot, qdd_des)), (dq_des - dq, dqdot_des - dqdot, dqdd_des)
 
 
-def _signals(t, q, qdot, reference, phasor=None) -> Signals:
+def _signals(t, q, qdot, reference, phase=None) -> Signals:
     """What the controller sees at ``(t, q, qdot)``."""
-    q_des, qdot_des, qdd_des = reference(t, phasor)
+    q_des, qdot_des, qdd_des = reference(t, phase)
     e, edot, qdd_des = _tracking_errors(q_des, qdot_des, qdd_des, q, qdot)
     return Signals(t, q, qdot, q_des, qdot_des, qdd_des, e, edot)
 
 
-def _evaluate(t, q, qdot, state, plant, controller, reference, loop, phasor=None):
+def _evaluate(t, q, qdot, state, plant, controller, reference, loop, phase=None):
     """The plant's acceleration, what is observed at ``(t, q, qdot, state)``, the
     controller's diagnostics (the internal ones too) and the state's rate if the torque
     gave it (else None)."""
-    s = _signals(t, q, qdot, reference, phasor)
+    s = _signals(t, q, qdot, reference, phase)
     tau, rate = controller.torque(state, s)
     tau = loop.saturate(tau)
     qdd = plant.at(t).forward_dynamics(q, qdot, tau)
@@ -135,12 +135,12 @@ def closed_loop(
     y: State,
     plant: AbstractModel,
     controller: AbstractController,
-    reference: SinusoidReference,
+    reference: AbstractReference,
     loop: Loop | None = None,
-    phasor: Phasor | None = None,
+    phase: PyTree | None = None,
 ) -> tuple[State, Observation]:
     """Vector field of the closed loop, and what is observed at ``(t, y)``;
-    ``phasor`` is ``reference.phasor(t)`` if the caller has it.
+    ``phase`` is ``reference.phase(t)`` if the caller has it.
 
     A controller whose :meth:`~arfbl_jax.AbstractController.torque` gives no state rate
     gets it from :meth:`~arfbl_jax.AbstractController.response_rate`, with the
@@ -150,7 +150,7 @@ def closed_loop(
     """
     q, qdot, state = y
     t = jnp.asarray(t, dtype=float)
-    args = (plant, controller, reference, Loop() if loop is None else loop, phasor)
+    args = (plant, controller, reference, Loop() if loop is None else loop, phase)
     if not controller.uses_slopes:
         qdd, obs, diagnostics, rate = _evaluate(t, q, qdot, state, *args)
         if rate is None:
@@ -322,7 +322,7 @@ def _ratio(name_a, a, name_b, b) -> int:
 def simulate(
     plant: AbstractModel | TimedPayload,
     controller: AbstractController,
-    reference: SinusoidReference,
+    reference: AbstractReference,
     *,
     e0: Float[Array, "*joint"] | float = 0.0,
     t1: float = 10.0,
@@ -402,7 +402,7 @@ def _simulate(plant, controller, reference, e0, state0, divergence_threshold, lo
     else:
         obs, acc, y1, status = _fixed(observe, y0, args, n_samples, per_save, marks, integrator)
     ts = jnp.arange(n_samples // per_save + 1, dtype=float) * integrator.save_dt
-    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in y1]))
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(y1)]))
     metrics = acc.finish(n_ss, n_samples + 1, t1, _diagnostic(obs, "rho")[-1])
     # A failed solver's state is often non-finite too: the failure is the better name.
     status = jnp.where((status == Status.SUCCESS) & ~finite, Status.NONFINITE, status)
@@ -421,7 +421,7 @@ def _stage_state(tree):
     # picked by the stage index) inside every fusion that reads it, about 30 per
     # evaluation on the Panda (1.4x slower there).
     leaves, treedef = jax.tree.flatten(tree)
-    return jax.tree.unflatten(treedef, materialised(*leaves))
+    return jax.tree.unflatten(treedef, materialised(*leaves)) if leaves else tree
 
 
 def _erk_step(tableau, field, t, y, f0, dt, extras=None):
@@ -460,16 +460,16 @@ def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
     tableau = (integ.solver or RK4()).tableau
     substeps = _ratio("sample_dt", integ.sample_dt, "dt", integ.dt)
     reference = args[2]
-    field = lambda t, y, p: closed_loop(t, y, *args, phasor=p)[0]
+    field = lambda t, y, p: closed_loop(t, y, *args, phase=p)[0]
     # The closed loop is traced about 3 times, not 10 (RK stages in a loop, fixed steps
     # in a loop, one sample per block body): against unrolled stages the RR loop
     # compiles 1.8x faster and runs 1.35x faster (pointwise law, B = 4096; the GP
     # model's pointwise loop 0.9x, its sliding treatment 1.3x).
-    # Sines and cosines would be most of an evaluation's cost: the reference's phasor
-    # is computed once per save block and advanced by rotations (a complex product per
-    # stage) from there, which stays within 1e-15 of the sines over a block.
-    offsets = jnp.asarray(np.append(tableau.c, 1.0) * integ.dt, reference.omega.dtype)
-    rotations = reference.phasor(offsets)
+    # A reference's phase (the sinusoid's sines and cosines, most of an evaluation's
+    # cost) is computed once per save block and shifted from there (a rotation, a
+    # complex product per stage, within 1e-15 of the sines over a block).
+    offsets = jnp.asarray(np.append(tableau.c, 1.0) * integ.dt, jnp.result_type(float))
+    rotations = reference.phase(offsets)
     stage_rotations, step_rotation = jax.tree.map(lambda x: x[:-1], rotations), jax.tree.map(lambda x: x[-1], rotations)
 
     def step(t, y, p, f0):
@@ -477,11 +477,11 @@ def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
         # evaluation: all stages' phasors formed at once (two fusions over (B, stage,
         # K, joint) per step, then picked by the loop's stage counter) run 1.1-1.2x
         # slower on two threads at B = 4096 (the same on one core).
-        stage_field = lambda t, y, r: field(t, y, rotate(p, r))
+        stage_field = lambda t, y, r=None: field(t, y, reference.shift(p, r))  # r: None without a phase
         y = _erk_step(tableau, stage_field, t, y, f0, integ.dt, stage_rotations)
         # Materialised together: two fusions, one for each of the sines and cosines,
         # would each read the step's phasor and rotation again.
-        return y, tuple(materialised(*rotate(p, step_rotation)))
+        return y, _stage_state(reference.shift(p, step_rotation))
 
     def sample(carry):
         # The observation at (t, y) is the first stage of the step from (t, y): one
@@ -489,7 +489,7 @@ def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
         # its stage loop materialises a stage buffer that costs 1.4x at B = 4096).
         k, y, p, acc = carry
         t = k.astype(float) * integ.sample_dt
-        f0, obs = closed_loop(t, y, *args, phasor=p)
+        f0, obs = closed_loop(t, y, *args, phase=p)
         yp = step(t, y, p, f0)
 
         def substep(j, yp):
@@ -508,7 +508,7 @@ def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
     @jax.checkpoint
     def block(carry, _):
         k, y, acc = carry
-        carry = (k, y, reference.phasor(k.astype(float) * integ.sample_dt), acc)
+        carry = (k, y, reference.phase(k.astype(float) * integ.sample_dt), acc)
 
         def body(c, j):
             carry, first = c

@@ -60,7 +60,7 @@ from ._experiment import (
 )
 from ._gp import MIN_SAMPLES, GPModel, fit_gp
 from ._io import METRICS, PER_JOINT, atomic_write, to_netcdf
-from ._references import SinusoidReference
+from ._references import AbstractReference
 from ._registry import controller_entry, spec_folder
 from ._schema import (
     SEED,
@@ -339,7 +339,7 @@ class Sampler(eqx.Module):
     plant: AbstractModel  # [plant]'s true arm: the GP data (a friction axis makes its own per trajectory)
     arm: AbstractModel  # the plant as its model knows it (no payload, no friction)
     base_model: AbstractModel
-    base_reference: SinusoidReference
+    base_reference: AbstractReference
 
     def params(self, index, kind: str) -> tuple[Params, jax.Array]:
         """The parameters of trajectory ``index`` for the controller ``kind``, its axis
@@ -359,15 +359,13 @@ class Sampler(eqx.Module):
         """The key of trajectory ``index``'s draw."""
         return jax.random.fold_in(jax.random.key(self.spec.sweep.seed), self.spec.split(index)[2])
 
-    def draw(self, index, kind: str) -> tuple[Params, SinusoidReference, AbstractModel]:
+    def draw(self, index, kind: str) -> tuple[Params, AbstractReference, AbstractModel]:
         """Parameters (for the controller ``kind``), reference and (base-kind) model of
         trajectory ``index``."""
         params, key = self.params(index, kind)
         k_ref, k_model = jax.random.split(jax.random.fold_in(key, 1))
-        ref, base = self.base_reference, self.spec.base
-        if self.spec.sweep.random_reference:
-            ref = SinusoidReference.random(k_ref, n_joints=base.n_joints, **base.reference_distribution)
-        ref = SinusoidReference(ref.omega, params.amplitude, self.base_reference.home)
+        random = self.spec.sweep.random_reference
+        ref = self.spec.base.draw_reference(k_ref, params.amplitude, self.base_reference, random)
         model = perturb(k_model, self.arm, params.delta) if self.spec.perturbed else self.base_model
         return params, ref, model
 
@@ -411,8 +409,9 @@ class Sampler(eqx.Module):
         sol = exp.simulate(exp.make_plant(params), ctrl, ref, params, key=key, throw=False)
         rec = {name: getattr(sol.metrics, name) for name in METRICS}
         rec.update(
-            status=sol.status, omega=ref.omega, **{a: getattr(params, a) for a in spec.axis_names if a not in STATIC_AXES}
+            status=sol.status, **{a: getattr(params, a) for a in spec.axis_names if a not in STATIC_AXES}
         )
+        rec.update({name: value for name, (value, _) in ref.record().items()})
         if spec.store.time_series:
             d = spec.store.decimate
             rho = sol.obs.diagnostics.get("rho", jnp.full(sol.ts.shape, jnp.nan))
@@ -518,7 +517,6 @@ def _run(sampler: Sampler, indices: np.ndarray) -> dict:
 
 _DIMS = {
     **dict.fromkeys(PER_JOINT, ("trajectory", "joint")),
-    "omega": ("trajectory", "joint", "term"),
     "ts_e": ("trajectory", "time", "joint"),
     "ts_tau": ("trajectory", "time", "joint"),
     "ts_rho": ("trajectory", "time"),
@@ -526,7 +524,10 @@ _DIMS = {
 
 
 def _chunk_dataset(rec: dict, spec: SweepSpec) -> xr.Dataset:
-    data = {k: (_DIMS.get(k, ("trajectory",)), v) for k, v in rec.items() if k != "index"}
+    # What the reference records of each draw, with its dimensions (the sinusoid's omega).
+    reference = {k: ("trajectory", *dims) for k, (_, dims) in spec.base.make_reference().record().items()}
+    dims = {**_DIMS, **reference}
+    data = {k: (dims.get(k, ("trajectory",)), v) for k, v in rec.items() if k != "index"}
     index = rec["index"].astype(np.int64)
     variant, grid_point, draw = spec.split(index)
     coords = {"trajectory": index, "variant": ("trajectory", variant), "grid_point": ("trajectory", grid_point)}

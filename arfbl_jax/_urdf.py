@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._serial import check_inertial, point_inertia, rpy_matrix
+from ._inertia import check_inertial, point_inertia, rpy_matrix
 
 MOVABLE = ("revolute", "continuous", "prismatic")
 

@@ -79,7 +79,7 @@ def test_loop_with_rotated_phasors_equals_loop_with_sines(plant, model, gains):
 
     def field(t, y):
         phase = ref.omega.T * t
-        return aj.closed_loop(t, y, plant, ctrl, ref, phasor=(jnp.sin(phase), jnp.cos(phase)))[0]
+        return aj.closed_loop(t, y, plant, ctrl, ref, phase=(jnp.sin(phase), jnp.cos(phase)))[0]
 
     def step(y, k):
         t = k * dt
@@ -113,3 +113,98 @@ def test_gradient_through_rotated_phasors(plant, model, gains):
     fd = float((f(1.0 + h) - f(1.0 - h)) / (2 * h))
     assert abs(fd) > 0
     assert grad == pytest.approx(fd, rel=1e-5)
+
+
+def _derivatives_agree(ref, ts):
+    """qdot^d and qddot^d are the time derivatives of q^d and qdot^d (autodiff)."""
+    for t in ts:
+        t = jnp.asarray(t)
+        q, qd, qdd = ref(t)
+        np.testing.assert_allclose(jax.jacfwd(lambda s: ref(s)[0])(t), qd, rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(jax.jacfwd(lambda s: ref(s)[1])(t), qdd, rtol=1e-10, atol=1e-9)
+
+
+def test_min_jerk_moves_through_its_via_points_at_rest():
+    via = jnp.array([[0.0, 0.1], [0.5, -0.3], [0.2, 0.4]])
+    ref = aj.MinJerkReference(via, jnp.array([0.8, 1.2]))
+    for t, point in ((0.0, 0), (0.8, 1), (2.0, 2), (3.0, 2)):
+        q, qd, qdd = ref(jnp.asarray(t))
+        np.testing.assert_allclose(q, via[point], atol=1e-15)
+        np.testing.assert_allclose(qd, 0.0, atol=1e-12)
+        np.testing.assert_allclose(qdd, 0.0, atol=1e-9)
+    # Halfway through a move: half the way, at the profile's peak speed 15/8 delta/d.
+    q, qd, _ = ref(jnp.asarray(0.4))
+    np.testing.assert_allclose(q, (via[0] + via[1]) / 2, atol=1e-15)
+    np.testing.assert_allclose(qd, 15 / 8 * (via[1] - via[0]) / 0.8, rtol=1e-12)
+    _derivatives_agree(ref, (0.13, 0.55, 1.1, 1.77))
+    with pytest.raises(ValueError, match="durations"):
+        aj.MinJerkReference(via, jnp.array([1.0]))
+    with pytest.raises(ValueError, match="durations must be > 0"):
+        aj.MinJerkReference(via, jnp.array([1.0, 0.0]))
+
+
+def test_sampled_reference_is_a_c2_interpolant(tmp_path):
+    t = np.linspace(0.0, 2.0, 9)
+    q = np.stack([np.sin(2 * t), 0.3 * t**2], -1)
+    ref = aj.SampledReference.from_samples(t, q)
+    for tk, qk in zip(t, q):
+        np.testing.assert_allclose(ref(jnp.asarray(tk))[0], qk, atol=1e-14)
+    for tk in t[1:-1]:  # continuous acceleration across every knot
+        left, right = ref(jnp.asarray(tk - 1e-9))[2], ref(jnp.asarray(tk + 1e-9))[2]
+        np.testing.assert_allclose(left, right, atol=1e-6)
+    np.testing.assert_allclose(ref(jnp.asarray(0.0))[1], 0.0, atol=1e-14)  # clamped: at rest at the ends
+    np.testing.assert_allclose(ref(jnp.asarray(5.0))[0], q[-1], atol=1e-14)  # held after the end
+    _derivatives_agree(ref, (0.1, 0.77, 1.5, 1.93))
+    # A smooth path is interpolated to the spline's accuracy inside.
+    np.testing.assert_allclose(ref(jnp.asarray(1.1))[0][1], 0.3 * 1.1**2, atol=1e-3)
+    path = tmp_path / "q.csv"
+    np.savetxt(path, np.column_stack([t, q]), delimiter=",", header="t,q1,q2", comments="")
+    from_file = aj.SampledReference.from_csv(path)
+    np.testing.assert_array_equal(from_file.coefficients, ref.coefficients)
+    path.write_text("t,q1\n0.0,1.0\n0.0,2.0\n")
+    with pytest.raises(ValueError, match="strictly increasing"):
+        aj.SampledReference.from_csv(path)
+
+
+class _Hold(aj.AbstractReference):
+    """A user's reference: hold one pose."""
+
+    pose: jax.Array
+
+    def __call__(self, t, phase=None):
+        return self.pose, jnp.zeros_like(self.pose), jnp.zeros_like(self.pose)
+
+
+def test_a_users_reference_runs_through_simulate(plant, gains):
+    pose = jnp.array([0.3, -0.2])
+    sol = aj.simulate(plant, aj.FBL(plant, gains), _Hold(pose), e0=0.05, t1=1.0)
+    # The exact model's error obeys edd + kd edot + kp e = 0: critically damped, kp = 100.
+    t, e0 = np.asarray(sol.ts), -0.05
+    want = e0 * (1 + 10 * t) * np.exp(-10 * t)
+    np.testing.assert_allclose(np.asarray(sol.obs.e)[:, 0], want, atol=1e-8)
+
+
+def test_reference_kinds_from_settings(tmp_path):
+    jerk = aj.Experiment.from_dict({"reference": {"kind": "min_jerk", "via": [[0.0, 0.0], [0.4, 0.2]], "durations": [0.5]}})
+    ref = jerk.make_reference()
+    assert isinstance(ref, aj.MinJerkReference)
+    np.testing.assert_allclose(ref(jnp.asarray(0.7))[0], [0.4, 0.2])
+    spec = aj.SweepSpec(
+        sweep=aj._sweep.SweepSettings(trajectories=4), base=jerk.replace(reference={"via": None, "durations": None})
+    )
+    sampler = spec.sampler()
+    vias = [np.asarray(sampler.draw(i, "arfbl")[1].via) for i in range(2)]
+    np.testing.assert_array_equal(vias[0][0], vias[1][0])  # the start stays
+    assert not np.allclose(vias[0][1], vias[1][1]) and np.all(np.abs(vias[0][1]) <= 0.25)
+    path = tmp_path / "q.csv"
+    np.savetxt(path, [[0.0, 0.0, 0.0], [1.0, 0.3, 0.1]], delimiter=",", header="t,q1,q2", comments="")
+    samples = aj.Experiment.from_dict({"reference": {"kind": "samples", "file": str(path)}})
+    assert isinstance(samples.make_reference(), aj.SampledReference)
+    for raw, key in (
+        ({"kind": "samples"}, "reference.file"),
+        ({"kind": "min_jerk", "via": [[0.0, 0.0]]}, "reference.via"),
+        ({"via": [[0.0, 0.0], [1.0, 1.0]]}, "reference.via"),
+        ({"kind": "samples", "file": str(tmp_path / "none.csv")}, "reference.file"),
+    ):
+        with pytest.raises(aj.ConfigError, match=key):
+            aj.Experiment.from_dict({"reference": raw})

@@ -55,7 +55,7 @@ def test_tune_improves_and_writes_everything(tmp_path):
     # The tuned fragment is a valid piece of a simulate configuration.
     fragment = tomllib.loads((tmp_path / "out" / "tuned.toml").read_text())
     exp = aj.Experiment.from_dict(fragment)
-    assert exp.controller.k_rho == tuned["k_rho"]
+    assert exp.controller.value("arfbl", "k_rho") == tuned["k_rho"]
     assert (tmp_path / "out" / "loss.png").read_bytes()[:4] == b"\x89PNG"
     _check_black_box_runs(aj.TuneSpec.from_dict(tomllib.loads(SPEC)), ev, tmp_path / "out")
 

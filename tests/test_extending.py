@@ -1,0 +1,213 @@
+"""A controller written outside the package, through every entry point: simulate, the
+sampled loop, float32, the command line (simulate with plugins, sweep with its own
+parameter as a grid axis, tune, report); and registrations that must be refused."""
+
+import json
+import textwrap
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import xarray as xr
+
+import arfbl_jax as aj
+from arfbl_jax._cli import main
+
+
+class PDGravity(aj.AbstractController):
+    """PD plus gravity compensation with the model's gravity torques: no state."""
+
+    model: aj.AbstractModel
+    gains: aj.Gains
+    scale: jax.Array = eqx.field(converter=jnp.asarray)
+
+    def init_state(self, n_joints):
+        return ()
+
+    def torque(self, state, s):
+        return self.model.g(s.q) + self.scale * (self.gains.kp * s.e + self.gains.kd * s.edot), ()
+
+
+class IntegralPD(aj.AbstractController):
+    """PID with the error's integral as the state: its rate is e."""
+
+    gains: aj.Gains
+    ki: jax.Array = eqx.field(converter=jnp.asarray)
+
+    def init_state(self, n_joints):
+        return jnp.zeros(n_joints)
+
+    def torque(self, integral, s):
+        return self.gains.kp * s.e + self.gains.kd * s.edot + self.ki * integral, s.e
+
+    def diagnostics(self, integral, s, tau, response):
+        return {"integral_norm": jnp.sqrt(jnp.sum(integral**2))}
+
+
+PLUGIN = '''
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import arfbl_jax as aj
+
+
+class PDGravity(aj.AbstractController):
+    model: aj.AbstractModel
+    gains: aj.Gains
+    scale: jax.Array = eqx.field(converter=jnp.asarray)
+
+    def init_state(self, n_joints):
+        return ()
+
+    def torque(self, state, s):
+        return self.model.g(s.q) + self.scale * (self.gains.kp * s.e + self.gains.kd * s.edot), ()
+
+
+aj.register_controller(
+    "pd_plugin",
+    lambda model, gains, p: PDGravity(model, gains, p["scale"]),
+    {"scale": aj.Param(1.0, 0.0, 10.0, "the PD term's scale", low_open=True)},
+    doc="PD plus gravity compensation",
+)
+'''
+
+
+@pytest.fixture(scope="module")
+def registered():
+    entry = aj.register_controller(
+        "pd_gravity_test",
+        lambda model, gains, p: PDGravity(model, gains, p["scale"]),
+        {"scale": aj.Param(1.0, 0.0, 10.0, "the PD term's scale", low_open=True)},
+    )
+    yield entry
+    aj.unregister_controller("pd_gravity_test")
+
+
+@pytest.fixture(scope="module")
+def run():
+    return eqx.filter_jit(lambda plant, ctrl, ref, loop=None: aj.simulate(plant, ctrl, ref, t1=0.5, loop=loop))
+
+
+def test_user_controller_runs_and_is_what_it_says(plant, model, gains, reference, run):
+    ctrl = PDGravity(model, gains, 1.0)
+    sol = run(plant, ctrl, reference)
+    assert int(sol.status) == 0 and float(sol.metrics.ss_rms) < 0.2
+    # The recorded torque is the law's at the recorded state (the reference's qdot^d
+    # minus edot is the state's velocity).
+    qdot = jax.vmap(reference)(sol.ts)[1] - sol.obs.edot
+    want = jax.vmap(lambda q, e, ed: model.g(q) + gains.kp * e + gains.kd * ed)(sol.obs.q, sol.obs.e, sol.obs.edot)
+    np.testing.assert_allclose(sol.obs.tau, want, rtol=1e-12, atol=1e-12)
+    assert np.all(np.isfinite(qdot))
+    # No rho, no ||z||: the metrics that read them are NaN, the others are not.
+    assert sol.obs.diagnostics == {} and np.isnan(float(sol.metrics.final_rho))
+    assert np.isnan(float(sol.metrics.max_z_ss)) and np.isfinite(float(sol.metrics.tv_per_s))
+    # A stronger PD term tracks better: the law acts.
+    assert float(run(plant, PDGravity(model, gains, 4.0), reference).metrics.ss_rms) < float(sol.metrics.ss_rms)
+
+
+def test_user_state_and_diagnostics_in_both_loops(plant, gains, reference, run):
+    ctrl = IntegralPD(gains, 50.0)
+    cont = run(plant, ctrl, reference)
+    integral = np.asarray(cont.obs.integral_norm)
+    # The state integrates e: its norm at the end against the trapezoid of the saved e.
+    e = np.asarray(cont.obs.e)
+    trapz = np.sqrt(np.sum(np.trapezoid(e, np.asarray(cont.ts), axis=0) ** 2))
+    assert integral[0] == 0.0 and integral[-1] == pytest.approx(trapz, rel=0.05)
+    sampled = run(plant, ctrl, reference, aj.Loop(control_dt=1e-3))
+    assert int(sampled.status) == 0
+    np.testing.assert_allclose(sampled.obs.integral_norm, integral, rtol=0.05, atol=1e-4)
+    f32 = aj.simulate(plant, ctrl, reference, t1=0.5, integrator=aj.Integrator(precision="float32"))
+    np.testing.assert_allclose(f32.obs.q, cont.obs.q, atol=1e-4)
+
+
+def test_registered_controller_builds_from_settings(registered, model):
+    exp = aj.Experiment.from_dict({"run": {"controller": "pd_gravity_test"}, "controller": {"scale": 2.5}})
+    ctrl = exp.make_controller(model)
+    assert isinstance(ctrl, PDGravity) and float(ctrl.scale) == 2.5
+    assert float(exp.make_params().scale) == 2.5
+    with pytest.raises(aj.ConfigError, match=r"controller.scale: must be in \(0, 10\]"):
+        aj.Experiment.from_dict({"run": {"controller": "pd_gravity_test"}, "controller": {"scale": 20.0}})
+    with pytest.raises(aj.ConfigError, match="unknown key controller.scal;"):
+        aj.Experiment.from_dict({"controller": {"scal": 2.0}})
+    with pytest.raises(aj.ConfigError, match="run.controller: unknown controller 'pd_gravity'"):
+        aj.Experiment.from_dict({"run": {"controller": "pd_gravity"}})
+
+
+def test_bad_registrations_are_refused(registered):
+    factory = lambda model, gains, p: PDGravity(model, gains, 1.0)
+    with pytest.raises(ValueError, match="'pd_gravity_test' is already registered"):
+        aj.register_controller("pd_gravity_test", factory)
+    with pytest.raises(ValueError, match="'nobox'.*parameter 'k' needs a default, low and high"):
+        aj.register_controller("nobox", factory, {"k": aj.Param(1.0, None, None)})
+    with pytest.raises(ValueError, match="'outside'.*default 20.0 is not in \\[0, 10\\]"):
+        aj.register_controller("outside", factory, {"k": aj.Param(20.0, 0.0, 10.0)})
+    with pytest.raises(ValueError, match="'clash'.*'kp' is not a free parameter name"):
+        aj.register_controller("clash", factory, {"kp": aj.Param(1.0, 0.0, 10.0)})
+    with pytest.raises(ValueError, match="'needy'.*unknown need 'plant'"):
+        aj.register_controller("needy", factory, needs=("plant",))
+    assert {"nobox", "outside", "clash", "needy"}.isdisjoint(aj.registered_controllers())
+    aj.register_controller("not_a_controller", lambda model, gains, p: "tau = 0")
+    try:
+        exp = aj.Experiment.from_dict({"run": {"controller": "not_a_controller"}})
+        with pytest.raises(ValueError, match="'not_a_controller': its factory returned str"):
+            exp.make_controller(aj.RRArm())
+    finally:
+        aj.unregister_controller("not_a_controller")
+
+
+@pytest.mark.slow
+def test_plugin_controller_through_the_command_line(tmp_path, capsys):
+    (tmp_path / "my_controllers.py").write_text(PLUGIN)
+    head = '[run]\nplugins = ["my_controllers"]\ncontroller = "pd_plugin"\nt1 = 0.3\n[controller]\nscale = 2.0\n'
+    (tmp_path / "run.toml").write_text(head)
+    assert main(["simulate", str(tmp_path / "run.toml"), "--out", str(tmp_path / "run.nc")]) == 0
+    assert xr.open_dataset(tmp_path / "run.nc").attrs["config_controller_scale"] == 2.0
+    assert main(["controllers", "--plugins", "my_controllers"]) == 0
+    assert "pd_plugin: PD plus gravity compensation" in capsys.readouterr().out
+
+    sweep = textwrap.dedent("""
+        [sweep]
+        trajectories = 16
+        batch = 8
+        controllers = ["pd_plugin", "fbl"]
+        perturbation_delta = 0.2
+        [grid]
+        scale = [0.5, 2.0]
+        [base.run]
+        plugins = ["my_controllers"]
+        t1 = 0.3
+    """)
+    (tmp_path / "sweep.toml").write_text(sweep)
+    assert main(["sweep", str(tmp_path / "sweep.toml"), "--out", str(tmp_path / "store")]) == 0
+    ds = aj.open_sweep(tmp_path / "store")
+    pd = ds["controller"].values.astype(str) == "pd_plugin"
+    assert pd.sum() == 8 and set(ds["scale"].values[pd]) == {0.5, 2.0}
+    # The stronger PD term tracks better on the same draws.
+    weak, strong = (ds["ss_rms"].values[pd & (ds["scale"].values == s)] for s in (0.5, 2.0))
+    assert np.all(strong < weak)
+    assert main(["report", str(tmp_path / "store"), "--out", str(tmp_path / "report")]) == 0
+    assert "pd_plugin" in (tmp_path / "report" / "summary.md").read_text()
+
+    tune = textwrap.dedent("""
+        [tune]
+        parameters = ["scale"]
+        linear = ["scale"]  # its box [0, 10] starts at 0: not a log-space box
+        method = ["gradient", "random"]
+        budget = 8
+        population = 4
+        train_trajectories = 2
+        check_trajectories = 2
+        test_trajectories = 4
+        steps = 3
+        [base.run]
+        plugins = ["my_controllers"]
+        controller = "pd_plugin"
+        t1 = 0.3
+    """)
+    (tmp_path / "tune.toml").write_text(tune)
+    assert main(["tune", str(tmp_path / "tune.toml"), "--out", str(tmp_path / "tuned")]) == 0
+    ev = json.loads((tmp_path / "tuned" / "evaluation.json").read_text())
+    assert set(ev["methods"]) == {"gradient", "random"}
+    assert "scale" in ev["parameters"]["gradient 0"]
