@@ -7,7 +7,8 @@ import sys
 
 def _simulate(args):
     from ._experiment import Experiment
-    from ._io import check_writable, solution_dataset, write_netcdf
+    from ._files import check_writable, write_netcdf
+    from ._io import solution_dataset
     from ._simulate import Status
 
     exp = Experiment.load(args.config)

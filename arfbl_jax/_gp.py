@@ -23,7 +23,7 @@ import optax
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from ._dynamics import AbstractModel
-from ._io import atomic_write
+from ._files import atomic_write
 from ._misc import pairwise_sum, solve, sum_terms
 from ._references import SinusoidReference
 

@@ -12,7 +12,8 @@ import numpy as np
 import xarray as xr
 
 from ._claims import CLAIMS
-from ._io import METRICS, PER_JOINT, check_writable, new_figure, save_figure, write_text
+from ._files import check_writable, new_figure, save_figure, write_text
+from ._io import METRICS, PER_JOINT
 from ._simulate import Metrics, Status
 from ._sweep import open_sweep, stored_spec
 

@@ -14,8 +14,9 @@ import numpy as np
 
 from ._claims import BY_NUMBER, EQ18_EPS1, decide_claim
 from ._experiment import Experiment
+from ._files import check_writable, new_figure, save_figure, write_text
 from ._gp import fit_diagnostics, model_quality
-from ._io import check_writable, metrics_dict, new_figure, save_figure, write_text
+from ._io import metrics_dict
 from ._schema import ConfigError
 from ._simulate import simulate
 

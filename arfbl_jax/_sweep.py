@@ -58,8 +58,9 @@ from ._experiment import (
     param_setting,
     perturb,
 )
+from ._files import atomic_write, to_netcdf
 from ._gp import MIN_SAMPLES, GPModel, fit_gp
-from ._io import METRICS, PER_JOINT, atomic_write, to_netcdf
+from ._io import METRICS, PER_JOINT
 from ._references import AbstractReference
 from ._registry import controller_entry, spec_folder
 from ._schema import (

@@ -27,7 +27,7 @@ import optax
 from tqdm import tqdm
 
 from ._experiment import Experiment, param_setting
-from ._io import check_writable, new_figure, save_figure, write_text
+from ._files import check_writable, new_figure, save_figure, write_text
 from ._registry import controller_entry, spec_folder
 from ._schema import (
     NONNEGATIVE,

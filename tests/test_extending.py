@@ -46,24 +46,11 @@ class IntegralPD(aj.AbstractController):
         return {"integral_norm": jnp.sqrt(jnp.sum(integral**2))}
 
 
+# A module of the user's, next to their spec: it registers the controller defined above
+# (tests/ is on sys.path).
 PLUGIN = '''
-import equinox as eqx
-import jax
-import jax.numpy as jnp
 import arfbl_jax as aj
-
-
-class PDGravity(aj.AbstractController):
-    model: aj.AbstractModel
-    gains: aj.Gains
-    scale: jax.Array = eqx.field(converter=jnp.asarray)
-
-    def init_state(self, n_joints):
-        return ()
-
-    def torque(self, state, s):
-        return self.model.g(s.q) + self.scale * (self.gains.kp * s.e + self.gains.kd * s.edot), ()
-
+from test_extending import PDGravity
 
 aj.register_controller(
     "pd_plugin",

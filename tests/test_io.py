@@ -9,7 +9,8 @@ import pytest
 import xarray as xr
 
 import arfbl_jax as aj
-from arfbl_jax._io import METRICS, atomic_write, check_writable, metrics_dict, write_netcdf, write_text
+from arfbl_jax._files import atomic_write, check_writable, write_netcdf, write_text
+from arfbl_jax._io import METRICS, metrics_dict
 
 
 def test_metrics_dict_follows_the_fields_of_metrics():

@@ -119,7 +119,7 @@ def test_chunk_size_does_not_change_results(tmp_path, reference_run):
 # unlike a kill from outside (chunks of this small sweep are written milliseconds apart).
 _KILLED = """
 import os, signal, sys
-from arfbl_jax import _cli, _io, _sweep
+from arfbl_jax import _cli, _files, _sweep
 
 kill_at, kill_chunk, chunks = os.environ["KILL_AT"], int(os.environ["KILL_CHUNK"]), []
 
@@ -131,7 +131,7 @@ def atomic_write(path, write, **kw):
         write(tmp)
         if due and kill_at == what + "-tmp":
             os.kill(os.getpid(), signal.SIGKILL)
-    out = _io.atomic_write(path, dying, **kw)
+    out = _files.atomic_write(path, dying, **kw)
     if due and kill_at == what + "-renamed":
         os.kill(os.getpid(), signal.SIGKILL)
     return out
