@@ -893,15 +893,16 @@ class Experiment(Section):
             raise ValueError(f"make_controller: {kind!r} needs its bounds (make_bounds)")
         values = {k: getattr(p, k) for k in entry.params}
         values.update({k: self.controller.value(kind, k) for k in entry.options})
+        # Each need made only for a controller that takes it.
         context = dict(
-            switching=self.make_switching(p),
-            sliding=self.switching.sliding,
-            relaxation=self.switching.relaxation or self.integrator.dt / 2,
-            rho0=self.run.rho0,
-            home=jnp.zeros(self.n_joints) if self.reference_home is None else self.reference_home,
-            bounds=bounds,
+            switching=lambda: self.make_switching(p),
+            sliding=lambda: self.switching.sliding,
+            relaxation=lambda: self.switching.relaxation or self.integrator.dt / 2,
+            rho0=lambda: self.run.rho0,
+            home=lambda: jnp.zeros(self.n_joints) if self.reference_home is None else self.reference_home,
+            bounds=lambda: bounds,
         )
-        ctrl = entry.build(model, self.make_gains(p), values, **context)
+        ctrl = entry.build(model, self.make_gains(p), values, **{k: context[k]() for k in entry.needs})
         if not isinstance(ctrl, AbstractController):
             raise ValueError(
                 f"controller {kind!r}: its factory returned {type(ctrl).__name__}, not an arfbl_jax.AbstractController"

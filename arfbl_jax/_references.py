@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray, PyTree
 
-from ._misc import materialised, sincos, sum_terms
+from ._misc import check_range, materialised, sincos, sum_terms
 
 # (sin(omega t), cos(omega t)), each of shape (K, joint): omega transposed.  Under vmap
 # the batch is the outer dimension, and XLA's CPU loops over an array whose inner
@@ -177,8 +177,6 @@ class MinJerkReference(AbstractReference):
             raise ValueError(
                 f"durations: one per segment ({self.via.shape[0] - 1}), got shape {self.durations.shape}"
             )
-        from ._misc import check_range
-
         check_range("durations", self.durations, lambda v: v > 0, "> 0")
 
     def __call__(self, t, phase=None):

@@ -122,8 +122,8 @@ class ControllerEntry:
     doc: str = ""
 
     def build(self, model, gains, params: Mapping, **context):
-        """The factory's controller; ``context`` holds at least the items of ``needs``."""
-        return self.factory(model, gains, params, **{k: context[k] for k in self.needs})
+        """The factory's controller; ``context`` holds the items of ``needs``."""
+        return self.factory(model, gains, params, **context)
 
 
 _REGISTRY: dict[str, ControllerEntry] = {}
