@@ -6,10 +6,10 @@ import sys
 
 
 def _simulate(args):
-    from ._experiment import Experiment
-    from ._files import check_writable, write_netcdf
-    from ._io import solution_dataset
-    from ._simulate import Status
+    from .core._files import check_writable, write_netcdf
+    from .experiments._experiment import Experiment
+    from .sim._io import solution_dataset
+    from .sim._simulate import Status
 
     exp = Experiment.load(args.config)
     if args.save_gp is not None and exp.model.kind != "gp":
@@ -45,7 +45,7 @@ def _simulate(args):
 
 
 def _reproduce(args):
-    from ._reproduce import reproduce
+    from .experiments._reproduce import reproduce
 
     reproduce(args.out)
     return 0
@@ -85,7 +85,7 @@ def _fused_loops() -> None:
 
 
 def _sweep(args):
-    from ._sweep import SweepSpec, run_sweep
+    from .experiments._sweep import SweepSpec, run_sweep
 
     if args.devices > 1 and args.jobs > 1:
         raise ValueError("--devices: each of --jobs' processes runs on one core; use one or the other")
@@ -112,7 +112,7 @@ def _shard(text: str) -> tuple[int, int]:
 
 
 def _report(args):
-    from ._report import report
+    from .experiments._report import report
 
     rows = report(args.store, args.out)
     print(f"wrote {args.out}/summary.md, summary.csv and plots ({len(rows)} rows)")
@@ -120,7 +120,7 @@ def _report(args):
 
 
 def _tune(args):
-    from ._tune import TuneSpec, run_tune
+    from .experiments._tune import TuneSpec, run_tune
 
     ev = run_tune(TuneSpec.load(args.spec), args.out)
     print(f"wrote {args.out}/: held-out {ev['objective']} cost, defaults {ev['default_cost']:.6g}")
@@ -139,7 +139,7 @@ def _tune(args):
 
 
 def _controllers(args):
-    from ._registry import load_plugins, registered_controllers
+    from .controllers._registry import load_plugins, registered_controllers
 
     load_plugins(tuple(args.plugins))
     for name, entry in registered_controllers().items():

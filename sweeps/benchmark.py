@@ -46,7 +46,7 @@ from scipy.integrate import solve_ivp
 
 import arfbl_jax as aj
 from arfbl_jax._cli import FUSED_LOOPS
-from arfbl_jax._misc import sincos
+from arfbl_jax.core._misc import sincos
 
 T1, DT = 1.0, 1e-3
 T_SCIPY = 0.01
@@ -180,7 +180,7 @@ def _peak_rss_mb():
 def grad_worker(mode, B=16, repeat=5):
     """Time (and peak memory) of one gradient of the tuning batch cost w.r.t.
     (k_rho, eps), relative to one forward evaluation of the same batch."""
-    from arfbl_jax._tune import BatchCost
+    from arfbl_jax.experiments._tune import BatchCost
 
     spec = aj.TuneSpec.from_dict(
         {

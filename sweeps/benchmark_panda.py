@@ -32,7 +32,7 @@ import numpy as np
 
 import arfbl_jax as aj
 from arfbl_jax import robots
-from arfbl_jax._dynamics import AbstractModel
+from arfbl_jax.plants._dynamics import AbstractModel
 
 DT, K_RHO, EPS = 1e-3, 1000.0, 0.5
 G = 9.81  # frax's gravity is fixed at 9.81 along -z

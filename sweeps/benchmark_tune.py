@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 import arfbl_jax as aj
-from arfbl_jax._tune import BatchCost, _costs, _costs_and_gradients
+from arfbl_jax.experiments._tune import BatchCost, _costs, _costs_and_gradients
 
 RR = {"run": {"t1": 2.0}}
 PANDA = {

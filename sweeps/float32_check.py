@@ -20,7 +20,7 @@ import numpy as np
 
 import arfbl_jax as aj
 from arfbl_jax import _reproduce as R
-from arfbl_jax._io import METRICS
+from arfbl_jax.sim._io import METRICS
 
 
 def _in(precision, exp):

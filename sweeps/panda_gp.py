@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from arfbl_jax import Experiment
-from arfbl_jax._reproduce import PANDA, claims_experiment2, experiment2
+from arfbl_jax.experiments._reproduce import PANDA, claims_experiment2, experiment2
 
 
 def main():

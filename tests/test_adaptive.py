@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import arfbl_jax as aj
-from arfbl_jax._adaptive import matched_gains
+from arfbl_jax.controllers._adaptive import matched_gains
 
 ARMS = {
     "rr": aj.RRArm(viscous=jnp.array([0.3, 0.2]), coulomb=jnp.array([0.5, 0.1])),

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import arfbl_jax as aj
-from arfbl_jax._bounds import _search, _spectral_norm
+from arfbl_jax.controllers._bounds import _search, _spectral_norm
 
 pytestmark = pytest.mark.usefixtures("strict_promotion")
 

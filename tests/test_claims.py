@@ -73,7 +73,7 @@ def test_unknown_claim_is_refused():
 def test_a_claim_on_a_failed_run_does_not_hold():
     """reproduce's claims: numbers that would decide a claim do not count when a run
     they come from failed (here ARFBL diverged while its ss_rms looks excellent)."""
-    from arfbl_jax._reproduce import claims_experiment2
+    from arfbl_jax.experiments._reproduce import claims_experiment2
 
     run = lambda m, status: aj.Solution(np.zeros(1), None, m, np.asarray(status))
     runs = {"ARFBL": run(metrics(ss_rms=0.1), aj.Status.DIVERGED), "FBL": run(metrics(ss_rms=1.0), aj.Status.SUCCESS)}

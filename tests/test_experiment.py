@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import arfbl_jax as aj
-from arfbl_jax._docs import config_markdown
+from arfbl_jax.experiments._docs import config_markdown
 
 ROOT = Path(__file__).parent.parent
 

@@ -10,7 +10,7 @@ from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
 import arfbl_jax as aj
-from arfbl_jax._misc import pairwise_sum
+from arfbl_jax.core._misc import pairwise_sum
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +107,7 @@ def test_nmll_is_gpjax_conjugate_mll(plant):
     """The fit's own NMLL is GPJax's for the same model (kernel, likelihood, jitter)."""
     import gpjax as gpx
 
-    from arfbl_jax._gp import _gp_model, _nmll
+    from arfbl_jax.plants._gp import _gp_model, _nmll
 
     data = aj.identification_data(jax.random.key(2), plant, n_samples=30)
     for log_h in jax.random.normal(jax.random.key(3), (4, 8)):
@@ -162,7 +162,7 @@ def test_posterior_std_is_gpjax_latent_std(gp, tmp_path):
     and training inputs, and far from the data; kept by a model file saved with its fit."""
     import gpjax as gpx
 
-    from arfbl_jax._gp import JITTER, _gp_model
+    from arfbl_jax.plants._gp import JITTER, _gp_model
 
     data, fit, model = gp
     x = jnp.concatenate([data.X[:5] + 0.05, data.X[5:8]])

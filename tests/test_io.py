@@ -9,8 +9,8 @@ import pytest
 import xarray as xr
 
 import arfbl_jax as aj
-from arfbl_jax._files import atomic_write, check_writable, write_netcdf, write_text
-from arfbl_jax._io import METRICS, metrics_dict
+from arfbl_jax.core._files import atomic_write, check_writable, write_netcdf, write_text
+from arfbl_jax.sim._io import METRICS, metrics_dict
 
 
 def test_metrics_dict_follows_the_fields_of_metrics():

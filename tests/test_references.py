@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import arfbl_jax as aj
-from arfbl_jax._misc import sincos
+from arfbl_jax.core._misc import sincos
 
 pytestmark = pytest.mark.usefixtures("strict_promotion")
 
@@ -51,7 +51,7 @@ def test_per_joint_amplitude_and_home():
 
 @pytest.mark.parametrize("dtype, limit", [(np.float64, 1e4), (np.float32, 200.0)])
 def test_sincos_within_two_ulps(dtype, limit):
-    """The closed loop's sines and cosines (:func:`arfbl_jax._misc.sincos`) against
+    """The closed loop's sines and cosines (:func:`arfbl_jax.core._misc.sincos`) against
     NumPy's in float64, over random angles and angles next to multiples of pi/2."""
     rng = np.random.default_rng(0)
     k = np.arange(-int(limit / 1.6), int(limit / 1.6))
@@ -190,7 +190,7 @@ def test_reference_kinds_from_settings(tmp_path):
     assert isinstance(ref, aj.MinJerkReference)
     np.testing.assert_allclose(ref(jnp.asarray(0.7))[0], [0.4, 0.2])
     spec = aj.SweepSpec(
-        sweep=aj._sweep.SweepSettings(trajectories=4), base=jerk.replace(reference={"via": None, "durations": None})
+        sweep=aj.experiments._sweep.SweepSettings(trajectories=4), base=jerk.replace(reference={"via": None, "durations": None})
     )
     sampler = spec.sampler()
     vias = [np.asarray(sampler.draw(i, "arfbl")[1].via) for i in range(2)]

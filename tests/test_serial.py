@@ -161,7 +161,7 @@ def test_perturbations_stay_physical_and_vmap():
     arms = jax.vmap(lambda k: arm.random_perturbation(k, delta=0.3))(keys)
     for b in range(len(keys)):
         for i in range(arm.n_joints):
-            aj._inertia.check_inertial("perturbed", float(arms.mass[b, i]), np.asarray(arms.inertia[b, i]))
+            aj.plants._inertia.check_inertial("perturbed", float(arms.mass[b, i]), np.asarray(arms.inertia[b, i]))
     q, qd, _, tau = (jnp.asarray(x) for x in random_states(arm, 64, seed=6))
     batched = jax.jit(jax.vmap(lambda a, q, qd, tau: a.forward_dynamics(q, qd, tau)))(arms, q, qd, tau)
     one = jax.tree.map(lambda x: x[7], arms)

@@ -461,7 +461,7 @@ def test_baselines_in_a_sweep_are_the_single_runs(tmp_path):
     single run."""
     import tomllib
 
-    from arfbl_jax._sweep import _fit_chunk
+    from arfbl_jax.experiments._sweep import _fit_chunk
 
     text = SPEC.replace('["arfbl", "fbl"]', '["slotine_li"]').replace("trajectories = 12", "trajectories = 2")
     spec = aj.SweepSpec.from_dict(tomllib.loads(text.replace("[grid]\nk_rho = [500.0, 2000.0]\n", "")))
@@ -554,7 +554,7 @@ def test_report_with_every_pair_failed(tmp_path, reference_run):
     decide them on, said so (an IndexError before)."""
     import json
 
-    from arfbl_jax._report import _claims_markdown
+    from arfbl_jax.experiments._report import _claims_markdown
 
     ds = reference_run.copy()
     spec = json.loads(ds.attrs["spec"])

@@ -68,7 +68,7 @@ def _check_black_box_runs(spec, ev, out):
     import jax.numpy as jnp
     import numpy as np
 
-    from arfbl_jax._tune import BatchCost, _costs, aggregate
+    from arfbl_jax.experiments._tune import BatchCost, _costs, aggregate
 
     t = spec.tune
     assert set(ev["methods"]) == {"gradient", "cmaes", "random", "bayes"}
@@ -153,7 +153,7 @@ def test_tuning_gradient_matches_central_differences(text, mode):
     import jax.numpy as jnp
     import numpy as np
 
-    from arfbl_jax._tune import BatchCost, _costs_and_gradients
+    from arfbl_jax.experiments._tune import BatchCost, _costs_and_gradients
 
     spec = aj.TuneSpec.from_dict(tomllib.loads(text))
     cost = BatchCost.make(spec, 0, spec.tune.train_trajectories, "smooth")
@@ -177,7 +177,7 @@ def test_paired_ratio_standard_error_matches_resampling():
     spread of the ratio over many independent sets of draws."""
     import numpy as np
 
-    from arfbl_jax._tune import paired_ratio
+    from arfbl_jax.experiments._tune import paired_ratio
 
     rng = np.random.default_rng(0)
 
@@ -202,7 +202,7 @@ def test_descent_takes_steps_with_many_screened_draws_only_if_the_loss_fell(clif
     import jax.numpy as jnp
     import numpy as np
 
-    from arfbl_jax._tune import Space, TuneSettings, _descend
+    from arfbl_jax.experiments._tune import Space, TuneSettings, _descend
 
     def grad_fn(x):
         u = float(x[0])
@@ -283,7 +283,7 @@ def test_cvar_and_its_gradient_weights():
     import jax.numpy as jnp
     import numpy as np
 
-    from arfbl_jax._tune import TuneSettings, _draw_weights, aggregate
+    from arfbl_jax.experiments._tune import TuneSettings, _draw_weights, aggregate
 
     costs = np.random.default_rng(1).lognormal(size=10)
     t = TuneSettings(objective="cvar", cvar_alpha=0.25)  # the worst ceil(2.5) = 3
@@ -343,7 +343,7 @@ def test_per_joint_cvar_gradient_with_penalties_matches_reverse_mode_and_differe
     import jax.numpy as jnp
     import numpy as np
 
-    from arfbl_jax._tune import BatchCost, _costs, _costs_and_gradients, _draw_weights, aggregate
+    from arfbl_jax.experiments._tune import BatchCost, _costs, _costs_and_gradients, _draw_weights, aggregate
 
     spec = aj.TuneSpec.from_dict(tomllib.loads(PER_JOINT))
     space, t = spec.space(), spec.tune

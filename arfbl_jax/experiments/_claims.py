@@ -12,7 +12,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._simulate import Metrics
+from ..sim._simulate import Metrics
 
 SS_RATIO_RFBL = 1.5  # claim 1: ss_rms(ARFBL) <= this x ss_rms(RFBL)
 RHO_GAP = 0.25  # claim 2: |rho_ARFBL(T) - RFBL's mean rho on [T/2, T]| <= this x that mean

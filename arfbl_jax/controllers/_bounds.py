@@ -8,9 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._dynamics import AbstractModel, RRArm
-from ._misc import concrete, safe_norm, solve
-from ._references import AbstractReference
+from ..core._misc import concrete, safe_norm, solve
+from ..core._references import AbstractReference
+from ..plants._dynamics import AbstractModel, RRArm
 
 
 class RobustBounds(eqx.Module):

@@ -4,8 +4,8 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ..core._misc import check_range
 from ._dynamics import AbstractModel
-from ._misc import check_range
 
 
 def _ramp(x):

@@ -22,10 +22,10 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
+from ..core._files import atomic_write
+from ..core._misc import pairwise_sum, solve, sum_terms
+from ..core._references import SinusoidReference
 from ._dynamics import AbstractModel
-from ._files import atomic_write
-from ._misc import pairwise_sum, solve, sum_terms
-from ._references import SinusoidReference
 
 MIN_SAMPLES = 5
 

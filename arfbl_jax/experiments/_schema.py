@@ -1,7 +1,7 @@
 """Typed settings: frozen dataclasses whose fields carry their default, allowed range
 and documentation.  TOML is read once into them (:func:`from_dict`); after that no
 code touches a dict.  The same fields generate ``docs/config.md``
-(``arfbl_jax._docs``).
+(``arfbl_jax.experiments._docs``).
 """
 
 import dataclasses
@@ -163,7 +163,9 @@ def to_toml(obj, where: str = "") -> str:
         value = getattr(obj, f.name)
         if hasattr(value, "to_table"):
             table = value.to_table()
-            tables.append("\n".join([f"[{_join(where, f.name)}]", *(f"{k} = {_toml_value(v)}" for k, v in table.items()), ""]))
+            tables.append(
+                "\n".join([f"[{_join(where, f.name)}]", *(f"{k} = {_toml_value(v)}" for k, v in table.items()), ""])
+            )
         elif dataclasses.is_dataclass(value):
             tables.append(to_toml(value, _join(where, f.name)))
         elif value is not None:

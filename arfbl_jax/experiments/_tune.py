@@ -26,9 +26,9 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
+from ..controllers._registry import controller_entry, spec_folder
+from ..core._files import check_writable, new_figure, save_figure, write_text
 from ._experiment import Experiment, param_setting
-from ._files import check_writable, new_figure, save_figure, write_text
-from ._registry import controller_entry, spec_folder
 from ._schema import (
     NONNEGATIVE,
     POSITIVE,

@@ -47,7 +47,13 @@ import numpy as np
 import xarray as xr
 from tqdm import tqdm
 
-from ._dynamics import AbstractModel
+from ..controllers._registry import controller_entry, spec_folder
+from ..core._files import atomic_write, to_netcdf
+from ..core._references import AbstractReference
+from ..plants._dynamics import AbstractModel
+from ..plants._gp import MIN_SAMPLES, GPModel, fit_gp
+from ..sim._io import METRICS, PER_JOINT
+from ..sim._simulate import GP_IN_FLOAT32
 from ._experiment import (
     Experiment,
     Params,
@@ -58,11 +64,6 @@ from ._experiment import (
     param_setting,
     perturb,
 )
-from ._files import atomic_write, to_netcdf
-from ._gp import MIN_SAMPLES, GPModel, fit_gp
-from ._io import METRICS, PER_JOINT
-from ._references import AbstractReference
-from ._registry import controller_entry, spec_folder
 from ._schema import (
     SEED,
     ConfigError,
@@ -74,7 +75,6 @@ from ._schema import (
     read_toml,
     setting,
 )
-from ._simulate import GP_IN_FLOAT32
 
 MAX_TRAJECTORIES = 10**9
 # Grid axes that change a program's structure, not a traced value: each value compiles
@@ -395,7 +395,9 @@ class Sampler(eqx.Module):
         for name in (*_CONCRETE_UNLESS_AXIS, *static):
             if name not in self.spec.axis_names:
                 section, key = param_setting(name)
-                value = exp.controller.value(kind, key) if section == "controller" else getattr(getattr(exp, section), key)
+                value = (
+                    exp.controller.value(kind, key) if section == "controller" else getattr(getattr(exp, section), key)
+                )
                 value = None if value is None else np.asarray(value, dtype=float)
                 params = eqx.tree_at(lambda p, name=name: getattr(p, name), params, value, is_leaf=lambda x: x is None)
         return params
@@ -409,9 +411,7 @@ class Sampler(eqx.Module):
         ctrl = exp.make_controller(model, params, kind=kind, bounds=bounds)
         sol = exp.simulate(exp.make_plant(params), ctrl, ref, params, key=key, throw=False)
         rec = {name: getattr(sol.metrics, name) for name in METRICS}
-        rec.update(
-            status=sol.status, **{a: getattr(params, a) for a in spec.axis_names if a not in STATIC_AXES}
-        )
+        rec.update(status=sol.status, **{a: getattr(params, a) for a in spec.axis_names if a not in STATIC_AXES})
         rec.update({name: value for name, (value, _) in ref.record().items()})
         if spec.store.time_series:
             d = spec.store.decimate

@@ -1,5 +1,5 @@
 """``arfbl-jax reproduce``: the paper's experiments on the embedded defaults, with
-figures like the paper's and the claims (:mod:`arfbl_jax._claims`) decided with
+figures like the paper's and the claims (:mod:`arfbl_jax.experiments._claims`) decided with
 numbers."""
 
 import json
@@ -12,13 +12,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..core._files import check_writable, new_figure, save_figure, write_text
+from ..plants._gp import fit_diagnostics, model_quality
+from ..sim._io import metrics_dict
+from ..sim._simulate import simulate
 from ._claims import BY_NUMBER, EQ18_EPS1, decide_claim
 from ._experiment import Experiment
-from ._files import check_writable, new_figure, save_figure, write_text
-from ._gp import fit_diagnostics, model_quality
-from ._io import metrics_dict
 from ._schema import ConfigError
-from ._simulate import simulate
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure

@@ -1,5 +1,5 @@
 """``docs/config.md``: the reference of every key of every file the command line reads,
-generated from the settings classes (``python -m arfbl_jax._docs > docs/config.md``)."""
+generated from the settings classes (``python -m arfbl_jax.experiments._docs > docs/config.md``)."""
 
 import dataclasses
 from typing import Any
@@ -28,7 +28,7 @@ def config_markdown() -> str:
     parts = [
         "# Configuration reference",
         "",
-        "Generated from the settings classes (`python -m arfbl_jax._docs > docs/config.md`;",
+        "Generated from the settings classes (`python -m arfbl_jax.experiments._docs > docs/config.md`;",
         "a test keeps it current). Every key is optional. An unknown key, a wrong type or a",
         "value out of range is refused with a message naming the key.",
         "",

@@ -24,9 +24,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ..core._misc import check_range
+from ..plants._dynamics import AbstractRigidBody
 from ._controllers import AbstractController, Gains, lyapunov_diagnostics
-from ._dynamics import AbstractRigidBody
-from ._misc import check_range
 from ._registry import Param, register_controller
 
 

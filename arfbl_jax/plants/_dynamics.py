@@ -3,7 +3,7 @@
 A *model* is anything that gives the inverse-dynamics components ``M(q)`` and
 ``n(q, qdot) = C(q, qdot) qdot + g(q)`` (paper eq. 1).  The simulated plant and the
 controller's belief are both models: the analytic :class:`RRArm` here, or the
-Gaussian-process model of :mod:`arfbl_jax._gp`.
+Gaussian-process model of :mod:`arfbl_jax.plants._gp`.
 """
 
 import abc
@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, PRNGKeyArray
 
-from ._misc import joint_friction, materialised, matvec, sincos
+from ..core._misc import joint_friction, materialised, matvec, sincos
 
 
 @jax.custom_jvp

@@ -11,12 +11,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int, PRNGKeyArray, PyTree
 
-from ._controllers import AbstractController, Response, Signals, Slopes
-from ._dynamics import AbstractModel
+from ..controllers._controllers import AbstractController, Response, Signals, Slopes
+from ..core._misc import dot, materialised, sum_terms
+from ..core._references import AbstractReference
+from ..plants._dynamics import AbstractModel
+from ..plants._payload import TimedPayload
 from ._loop import Loop
-from ._misc import dot, materialised, sum_terms
-from ._payload import TimedPayload
-from ._references import AbstractReference
 
 # The GP's torque is a sum of representer weights whose magnitudes add up to 1e6-1e7
 # times the torque itself (experiment 2's fit): float32's 6e-8 leaves errors of newton
@@ -618,7 +618,9 @@ def _sampled(y0, args, key, n_samples, per_save, marks, integ):
     q0, qdot0, state0 = y0
     q_m0 = loop.measure(jax.random.fold_in(key, 0), q0, qdot0)[0]
     n = q0.shape[-1]
-    memory = lambda diagnostics: _Memory(q_m0 - cdt * qdot0, qdot0, jnp.zeros((loop.delay, n)), jnp.zeros(n), diagnostics)
+    memory = lambda diagnostics: _Memory(
+        q_m0 - cdt * qdot0, qdot0, jnp.zeros((loop.delay, n)), jnp.zeros(n), diagnostics
+    )
     shapes = jax.eval_shape(lambda: measure(jnp.asarray(0), y0, memory(None))[-1])
     mem0 = memory(jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes))
     if loop.delay:

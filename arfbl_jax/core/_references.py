@@ -174,9 +174,7 @@ class MinJerkReference(AbstractReference):
         if self.via.ndim != 2 or self.via.shape[0] < 2:
             raise ValueError(f"via must have shape (points >= 2, joint), got {self.via.shape}")
         if self.durations.shape != (self.via.shape[0] - 1,):
-            raise ValueError(
-                f"durations: one per segment ({self.via.shape[0] - 1}), got shape {self.durations.shape}"
-            )
+            raise ValueError(f"durations: one per segment ({self.via.shape[0] - 1}), got shape {self.durations.shape}")
         check_range("durations", self.durations, lambda v: v > 0, "> 0")
 
     def __call__(self, t, phase=None):

@@ -12,9 +12,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, PyTree
 
+from ..core._misc import check_range, dot, known_zero, matvec, safe_norm, solve
+from ..plants._dynamics import AbstractModel
 from ._bounds import RobustBounds
-from ._dynamics import AbstractModel
-from ._misc import check_range, dot, known_zero, matvec, safe_norm, solve
 from ._registry import Option, Param, register_controller
 
 
@@ -618,9 +618,7 @@ register_controller(
     {"eps": _EPS},
     options={
         "margin": Option(1e-3, "RFBL: rho of eq. 11 times (1 + margin)", low=0.0),
-        "velocity_factor": Option(
-            1.5, "RFBL: Phi's box |qdot_i| <= this x max_t |qdot^d_i|", low=0.0, low_open=True
-        ),
+        "velocity_factor": Option(1.5, "RFBL: Phi's box |qdot_i| <= this x max_t |qdot^d_i|", low=0.0, low_open=True),
     },
     needs=(*_SWITCHED, "bounds"),
     doc="robust feedback linearisation from a-priori bounds (eqs. 11, 12, 14)",
@@ -639,8 +637,9 @@ register_controller(
     "gprfbl",
     lambda model, gains, p, switching: GPRFBL(model, gains, beta=p["beta"], eps=p["eps"], switching=switching),
     {
-        "beta": Param(2.0, 0.0, _INF, "the GP-variance term's multiplier: rho = beta ||M_hat^-1||_F ||sigma||",
-                      low_open=True),
+        "beta": Param(
+            2.0, 0.0, _INF, "the GP-variance term's multiplier: rho = beta ||M_hat^-1||_F ||sigma||", low_open=True
+        ),
         "eps": _EPS,
     },
     needs=_SWITCHED,
@@ -679,10 +678,14 @@ register_controller(
         "eps": _EPS,
         "eps1": Param(0.0, 0.0, _INF, "ARFBL: eq. 18's margin on V_dot (0 is eq. 15)", box=(1e-4, 10.0)),
         "sigma": Param(0.0, 0.0, _INF, "ARFBL, `leakage`: rho's leakage rate [1/s]", box=(1e-3, 1e3)),
-        "k_dec": Param(0.0, 0.0, _INF, "ARFBL, `layer`: rho's decay rate inside the inner layer [1/s]",
-                       box=(1e-3, 1e3)),
+        "k_dec": Param(
+            0.0, 0.0, _INF, "ARFBL, `layer`: rho's decay rate inside the inner layer [1/s]", box=(1e-3, 1e3)
+        ),
         "beta": Param(
-            0.0, 0.0, _INF, "ARFBL: the GP-variance term added to the adapted rho (0: none; a GP model)",
+            0.0,
+            0.0,
+            _INF,
+            "ARFBL: the GP-variance term added to the adapted rho (0: none; a GP model)",
             static_zero=True,
         ),
     },
@@ -693,8 +696,9 @@ register_controller(
             "always), `layer` (-k_dec (rho - rho_min) while ||z|| < gamma eps and V_dot < -eps1)",
             choices=("none", "leakage", "layer"),
         ),
-        "gamma": Option(0.5, "ARFBL, `layer`: the inner layer ||z|| < gamma eps (hysteresis)", low=0.0, high=1.0,
-                        low_open=True),
+        "gamma": Option(
+            0.5, "ARFBL, `layer`: the inner layer ||z|| < gamma eps (hysteresis)", low=0.0, high=1.0, low_open=True
+        ),
         "rho_min": Option(0.0, "ARFBL, `leakage` and `layer`: the value rho decays toward", low=0.0),
     },
     needs=(*_SWITCHED, "sliding", "relaxation", "rho0"),

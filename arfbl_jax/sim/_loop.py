@@ -10,8 +10,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, PRNGKeyArray
 
-from ._controllers import Switching
-from ._misc import check_range, known_zero, nonzero
+from ..controllers._controllers import Switching
+from ..core._misc import check_range, known_zero, nonzero
 
 
 def _level(x):

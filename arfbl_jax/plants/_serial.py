@@ -22,9 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
+from ..core._misc import joint_friction, materialised, sincos
 from ._dynamics import AbstractRigidBody
 from ._inertia import check_inertial, point_inertia
-from ._misc import joint_friction, materialised, sincos
 from ._urdf import chain_from_urdf
 
 # -- vectors of three scalars, with static coefficients --------------------------------

@@ -21,17 +21,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
-from . import robots
-from ._adaptive import SlotineLi  # noqa: F401  (registers slotine_li)
-from ._bounds import BoundsGrid, RobustBounds, joint_box, robust_bounds
-from ._controllers import AbstractController, Gains, Switching, rfbl_rho_limit
-from ._dynamics import FACTOR_NAMES, AbstractModel, RRArm, nominal_model, random_perturbation
-from ._gp import MIN_SAMPLES, GPData, GPFit, GPModel, fit_gp, identification_data
-from ._loop import Loop
-from ._misc import known_zero
-from ._payload import TimedPayload
-from ._references import AbstractReference, MinJerkReference, SampledReference, SinusoidReference
-from ._registry import (
+from ..controllers._adaptive import SlotineLi  # noqa: F401  (registers slotine_li)
+from ..controllers._bounds import BoundsGrid, RobustBounds, joint_box, robust_bounds
+from ..controllers._controllers import AbstractController, Gains, Switching, rfbl_rho_limit
+from ..controllers._registry import (
     EXPERIMENT_PARAMS,
     Option,
     Param,
@@ -40,6 +33,15 @@ from ._registry import (
     registered_controllers,
     spec_folder,
 )
+from ..core._misc import known_zero
+from ..core._references import AbstractReference, MinJerkReference, SampledReference, SinusoidReference
+from ..plants import robots
+from ..plants._dynamics import FACTOR_NAMES, AbstractModel, RRArm, nominal_model, random_perturbation
+from ..plants._gp import MIN_SAMPLES, GPData, GPFit, GPModel, fit_gp, identification_data
+from ..plants._payload import TimedPayload
+from ..plants._serial import SerialArm
+from ..sim._loop import Loop
+from ..sim._simulate import GP_IN_FLOAT32, RK4, Integrator, Solution, simulate
 from ._schema import (
     NONNEGATIVE,
     POSITIVE,
@@ -54,8 +56,6 @@ from ._schema import (
     setting,
     to_toml,
 )
-from ._serial import SerialArm
-from ._simulate import GP_IN_FLOAT32, RK4, Integrator, Solution, simulate
 
 SOLVERS = {"rk4": RK4, "tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "dopri8": diffrax.Dopri8, "heun": diffrax.Heun}
 
@@ -74,7 +74,9 @@ class RunSettings(Section):
         "modules that register controllers (arfbl_jax.register_controller), imported before the settings "
         "are checked: from the spec file's folder, else sys.path",
     )
-    controller: str = setting("arfbl", "controller of `arfbl-jax simulate`: a registered name (`arfbl-jax controllers`)")
+    controller: str = setting(
+        "arfbl", "controller of `arfbl-jax simulate`: a registered name (`arfbl-jax controllers`)"
+    )
     t1: float = setting(10.0, "horizon T [s]", **POSITIVE)
     e0: float | tuple[float, ...] = setting(0.0, "initial error q(0) - q^d(0) [rad]: a number, or one per joint")
     rho0: float = setting(0.0, "ARFBL's rho(0) [rad/s^2]", **NONNEGATIVE)
@@ -586,7 +588,9 @@ class Experiment(Section):
         if ref.kind != "min_jerk" and (ref.via, ref.durations) != (None, None):
             raise ConfigError("reference.via: via points and durations are read only with reference.kind = 'min_jerk'")
         if ref.via is not None and (len(ref.via) < 2 or any(len(v) != n for v in ref.via)):
-            raise ConfigError(f"reference.via: at least 2 points of {n} joint angles each, got {[list(v) for v in ref.via]}")
+            raise ConfigError(
+                f"reference.via: at least 2 points of {n} joint angles each, got {[list(v) for v in ref.via]}"
+            )
         if ref.durations is not None and len(ref.durations) != len(ref.via or (0, 0)) - 1:
             raise ConfigError(f"reference.durations: one per move between via points, got {list(ref.durations)}")
         if ref.kind == "samples":
@@ -595,7 +599,9 @@ class Experiment(Section):
             except ValueError as err:
                 raise ConfigError(f"reference.file: {err}") from None
             if samples.coefficients.shape[-1] != n:
-                raise ConfigError(f"reference.file: samples of {samples.coefficients.shape[-1]} joints for an arm of {n}")
+                raise ConfigError(
+                    f"reference.file: samples of {samples.coefficients.shape[-1]} joints for an arm of {n}"
+                )
         if ref.omega is not None and (len(ref.omega) != n or len({len(w) for w in ref.omega}) != 1 or not ref.omega[0]):
             raise ConfigError(
                 f"reference.omega: expected {n} lists of one length (one per joint), got {[list(w) for w in ref.omega]}"

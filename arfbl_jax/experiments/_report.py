@@ -11,10 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 import xarray as xr
 
+from ..core._files import check_writable, new_figure, save_figure, write_text
+from ..sim._io import METRICS, PER_JOINT
+from ..sim._simulate import Metrics, Status
 from ._claims import CLAIMS
-from ._files import check_writable, new_figure, save_figure, write_text
-from ._io import METRICS, PER_JOINT
-from ._simulate import Metrics, Status
 from ._sweep import open_sweep, stored_spec
 
 if TYPE_CHECKING:
