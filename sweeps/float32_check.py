@@ -19,7 +19,7 @@ import jax
 import numpy as np
 
 import arfbl_jax as aj
-from arfbl_jax import _reproduce as R
+from arfbl_jax.experiments import _reproduce as R
 from arfbl_jax.sim._io import METRICS
 
 
@@ -48,7 +48,7 @@ def _gp_error():
     """The largest |tau| error [N m] of experiment 2's GP in float32 over its own data,
     and the largest |tau|."""
     exp = aj.Experiment().replace(model={"kind": "gp"})
-    model, data, _ = exp.make_gp(exp.make_plant())
+    model, data, _ = exp.make_gp()
     n = model.n_joints
     x = np.asarray(model.X)
     tau = jax.vmap(model.inverse_dynamics)(x[:, :n], x[:, n : 2 * n], x[:, 2 * n :])

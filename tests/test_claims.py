@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import arfbl_jax as aj
-from arfbl_jax import _claims
+from arfbl_jax.experiments import _claims
 
 
 def metrics(**values):

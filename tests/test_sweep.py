@@ -119,7 +119,9 @@ def test_chunk_size_does_not_change_results(tmp_path, reference_run):
 # unlike a kill from outside (chunks of this small sweep are written milliseconds apart).
 _KILLED = """
 import os, signal, sys
-from arfbl_jax import _cli, _files, _sweep
+from arfbl_jax import _cli
+from arfbl_jax.core import _files
+from arfbl_jax.experiments import _sweep
 
 kill_at, kill_chunk, chunks = os.environ["KILL_AT"], int(os.environ["KILL_CHUNK"]), []
 

@@ -226,7 +226,7 @@ def test_descent_takes_steps_with_many_screened_draws_only_if_the_loss_fell(clif
 def test_an_interrupted_output_write_mixes_no_runs(tmp_path, monkeypatch):
     from matplotlib.figure import Figure
 
-    from arfbl_jax import _tune
+    from arfbl_jax.experiments import _tune
 
     outputs = {"tuned.toml": "new\n", "loss.csv": "new\n", "evaluation.json": "{}\n", "evaluation.md": "new\n"}
     for name in (*outputs, "loss.png"):
