@@ -3,7 +3,11 @@ sampled loop, float32, the command line (simulate with plugins, sweep with its o
 parameter as a grid axis, tune, report); and registrations that must be refused."""
 
 import json
+import os
+import subprocess
+import sys
 import textwrap
+from pathlib import Path
 
 import equinox as eqx
 import jax
@@ -48,7 +52,7 @@ class IntegralPD(aj.AbstractController):
 
 # A module of the user's, next to their spec: it registers the controller defined above
 # (tests/ is on sys.path).
-PLUGIN = '''
+PLUGIN = """
 import arfbl_jax as aj
 from test_extending import PDGravity
 
@@ -58,7 +62,7 @@ aj.register_controller(
     {"scale": aj.Param(1.0, 0.0, 10.0, "the PD term's scale", low_open=True)},
     doc="PD plus gravity compensation",
 )
-'''
+"""
 
 
 @pytest.fixture(scope="module")
@@ -176,6 +180,15 @@ def test_plugin_controller_through_the_command_line(tmp_path, capsys):
     assert np.all(strong < weak)
     assert main(["report", str(tmp_path / "store"), "--out", str(tmp_path / "report")]) == 0
     assert "pd_plugin" in (tmp_path / "report" / "summary.md").read_text()
+    # Another process, elsewhere: the report imports the plugin from where the sweep did
+    # (its own import of test_extending comes from PYTHONPATH).
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    cli = [sys.executable, "-m", "arfbl_jax._cli", "report", str(tmp_path / "store"), "--out", "report"]
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parent)}
+    done = subprocess.run(cli, cwd=elsewhere, env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert "pd_plugin" in (elsewhere / "report" / "summary.md").read_text()
 
     tune = textwrap.dedent("""
         [tune]

@@ -304,7 +304,7 @@ def panda_gp():
     home pose, as `model.kind = "gp"` fits it."""
     exp = aj.Experiment.from_dict({"plant": {"robot": "panda"}, "model": {"kind": "gp"}, "gp": {"n_restarts": 2}})
     plant = exp.make_plant()
-    model, data, fit = exp.make_gp(plant)
+    model, data, fit = exp.make_gp()
     return exp, plant, model, data, fit
 
 
@@ -340,13 +340,9 @@ def test_chain_gp_files_round_trip(tmp_path, panda_gp):
     np.savetxt(tmp_path / "d.csv", table, delimiter=",", header="28 columns")
     assert aj.GPData.load(tmp_path / "d.csv").y.shape == (50, 7)
     with pytest.raises(aj.ConfigError, match="gp.data_file: data of 7 joints for an arm of 2"):
-        aj.Experiment.from_dict({"model": {"kind": "gp"}, "gp": {"data_file": str(tmp_path / "d.csv")}}).make_gp(
-            aj.RRArm()
-        )
+        aj.Experiment.from_dict({"model": {"kind": "gp"}, "gp": {"data_file": str(tmp_path / "d.csv")}}).make_gp()
     with pytest.raises(aj.ConfigError, match="gp.model_file: a GP of 7 joints for an arm of 2"):
-        aj.Experiment.from_dict({"model": {"kind": "gp"}, "gp": {"model_file": str(tmp_path / "gp.npz")}}).make_gp(
-            aj.RRArm()
-        )
+        aj.Experiment.from_dict({"model": {"kind": "gp"}, "gp": {"model_file": str(tmp_path / "gp.npz")}}).make_gp()
     with pytest.raises(ValueError, match="X must have shape \\(50, 21\\)"):
         aj.GPData(data.X[:, :20], data.y)
 
@@ -358,4 +354,4 @@ def test_gp_data_come_from_the_arm_before_the_pick_up():
     exp = aj.Experiment.from_dict({**settings, "plant": {"payload_mass": 1.0, "payload_t_on": 0.1}})
     assert isinstance(exp.make_plant(), aj.TimedPayload)
     free = aj.Experiment.from_dict(settings)
-    np.testing.assert_array_equal(exp.make_gp(exp.make_plant())[1].y, free.make_gp(free.make_plant())[1].y)
+    np.testing.assert_array_equal(exp.make_gp()[1].y, free.make_gp()[1].y)

@@ -185,12 +185,15 @@ def test_a_users_reference_runs_through_simulate(plant, gains):
 
 
 def test_reference_kinds_from_settings(tmp_path):
-    jerk = aj.Experiment.from_dict({"reference": {"kind": "min_jerk", "via": [[0.0, 0.0], [0.4, 0.2]], "durations": [0.5]}})
+    jerk = aj.Experiment.from_dict(
+        {"reference": {"kind": "min_jerk", "via": [[0.0, 0.0], [0.4, 0.2]], "durations": [0.5]}}
+    )
     ref = jerk.make_reference()
     assert isinstance(ref, aj.MinJerkReference)
     np.testing.assert_allclose(ref(jnp.asarray(0.7))[0], [0.4, 0.2])
     spec = aj.SweepSpec(
-        sweep=aj.experiments._sweep.SweepSettings(trajectories=4), base=jerk.replace(reference={"via": None, "durations": None})
+        sweep=aj.experiments._sweep.SweepSettings(trajectories=4),
+        base=jerk.replace(reference={"via": None, "durations": None}),
     )
     sampler = spec.sampler()
     vias = [np.asarray(sampler.draw(i, "arfbl")[1].via) for i in range(2)]

@@ -400,8 +400,14 @@ def test_failures_are_flagged_not_averaged(tmp_path):
         ("[random]\nk_rho = {normal = [1.0, 2.0]}\n", "random.k_rho"),
         ("[sweep]\ncontrollers = ['pid']\n", "sweep.controllers"),
         ("[sweep]\ncontrollers = ['gprfbl']\n", "sweep.controllers = gprfbl: needs a GP model"),
-        ("[sweep]\ncontrollers = ['slotine_li']\nmodels = ['gp']\ngp_samples = [10]\n", "slotine_li: needs a model linear in its parameters"),
+        (
+            "[sweep]\ncontrollers = ['slotine_li']\nmodels = ['gp']\ngp_samples = [10]\n",
+            "slotine_li: needs a model linear in its parameters",
+        ),
         ("[sweep]\nmodels = ['gp']\n[base.integrator]\nprecision = 'float32'\n", "precision = float32: a GP model"),
+        # A parameter that needs a GP model (ARFBL's beta), set or as an axis, with the base model.
+        ("[base.controller]\nbeta = 1.0\n", "base.controller.beta: arfbl's beta above 0 needs a GP model"),
+        ("[grid]\nbeta = [0.0, 1.0]\n", "base.controller.beta: arfbl's beta above 0 needs a GP model"),
         ("[base.controller]\neps = -1.0\n", "controller.eps"),
         # Axis values pass the check of the setting they override.
         ("[grid]\nkd = [-20.0]\n", "grid.kd: must be > 0"),

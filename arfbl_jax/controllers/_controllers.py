@@ -687,6 +687,7 @@ register_controller(
             _INF,
             "ARFBL: the GP-variance term added to the adapted rho (0: none; a GP model)",
             static_zero=True,
+            needs_gp=True,
         ),
     },
     options={

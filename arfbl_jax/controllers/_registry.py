@@ -61,7 +61,8 @@ class Param:
     is the tuners' search box (default ``(low, high)``; it must be finite, and positive
     for a search in log space).  ``static_zero``: a value of 0 that the settings give
     (not a sweep axis) is known while tracing, so that the factory can leave the term
-    it sizes out of the program (ARFBL's ``beta``)."""
+    it sizes out of the program (ARFBL's ``beta``).  ``needs_gp``: a value above 0
+    needs a GP model with its posterior variance (ARFBL's ``beta`` again)."""
 
     default: float
     low: float
@@ -70,6 +71,7 @@ class Param:
     low_open: bool = False
     box: tuple[float, float] | None = None
     static_zero: bool = False
+    needs_gp: bool = False
 
     def allowed(self) -> str:
         lo = f"({self.low:g}" if self.low_open else f"[{self.low:g}"

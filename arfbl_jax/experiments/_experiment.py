@@ -36,10 +36,9 @@ from ..controllers._registry import (
 from ..core._misc import known_zero
 from ..core._references import AbstractReference, MinJerkReference, SampledReference, SinusoidReference
 from ..plants import robots
-from ..plants._dynamics import FACTOR_NAMES, AbstractModel, RRArm, nominal_model, random_perturbation
+from ..plants._dynamics import FACTOR_NAMES, AbstractModel, RRArm
 from ..plants._gp import MIN_SAMPLES, GPData, GPFit, GPModel, fit_gp, identification_data
 from ..plants._payload import TimedPayload
-from ..plants._serial import SerialArm
 from ..sim._loop import Loop
 from ..sim._simulate import GP_IN_FLOAT32, RK4, Integrator, Solution, simulate
 from ._schema import (
@@ -687,7 +686,7 @@ class Experiment(Section):
         p = self.plant
         if p.robot == "rr":
             return RRArm(**{k: getattr(p, k) for k in (*FACTOR_NAMES, "gravity")})
-        return _chain(p.robot, p.urdf, p.tip_link, p.gravity)
+        return robots.chain(p.robot, p.urdf, p.tip_link, p.gravity)
 
     def make_plant(self, params: Params | None = None) -> AbstractModel | TimedPayload:
         """The true arm: :meth:`make_arm` with the friction and the payload (of
@@ -699,53 +698,36 @@ class Experiment(Section):
             viscous, coulomb, mass, t_on, t_off = (getattr(p, param_setting(k)[1]) for k in names)
         else:
             viscous, coulomb, mass, t_on, t_off = (getattr(params, k) for k in names)
-        arm = self.make_arm()
-        if p.robot == "rr":
-            if not (known_zero(viscous) and known_zero(coulomb)):  # else the frictionless program
-                friction = [jnp.broadcast_to(jnp.asarray(x, dtype=float), (2,)) for x in (viscous, coulomb)]
-                arm = dataclasses.replace(arm, viscous=friction[0], coulomb=friction[1])
-            payload = {}
-        else:
-            arm = eqx.tree_at(  # added to the friction a URDF states (which the model knows)
-                lambda a: (a.viscous, a.coulomb),
-                arm,
-                (arm.viscous + jnp.asarray(viscous, dtype=float), arm.coulomb + jnp.asarray(coulomb, dtype=float)),
-            )
-            payload = {
-                "com": jnp.asarray(p.payload_com, dtype=float),
-                "inertia": jnp.diag(jnp.asarray(p.payload_inertia, dtype=float)),
-            }
+        arm = self.make_arm().with_friction(viscous, coulomb)
+        # The payload's geometry only where given (the RR arm's is a point mass at its tip).
+        defaults = PlantSettings.__dataclass_fields__
+        payload = {k: getattr(p, f"payload_{k}") for k in ("com", "inertia")}
+        payload = {k: jnp.asarray(v, dtype=float) for k, v in payload.items() if v != defaults[f"payload_{k}"].default}
+        if "inertia" in payload:
+            payload["inertia"] = jnp.diag(payload["inertia"])
         if t_on is not None:
             return TimedPayload(arm, mass, t_on, t_off, p.payload_ramp, **payload)
         if not known_zero(mass):
             arm = arm.with_payload(mass, **payload)
         return arm
 
+    def identified_plant(self) -> AbstractModel:
+        """The arm a GP's identification data come from: :meth:`make_plant` before it
+        picks a timed payload up (a robot identified before its task)."""
+        plant = self.make_plant()
+        return plant.plant if self.plant.payload_t_on is not None else plant
+
     def make_model(self, arm: AbstractModel) -> AbstractModel:
         """The controller's model of ``arm`` (``[model]``): pass :meth:`make_arm`, the
         arm as it is known.  ``gp`` fits one to data of the true arm,
         :meth:`make_plant` (as a robot's own measurements would be)."""
-        m = self.model
-        if m.kind == "exact":
-            return arm
-        if m.kind == "nominal":
-            if isinstance(arm, SerialArm):
-                return arm.scaled(mass=m.mass_factor, size=m.length_factor)
-            return nominal_model(arm, mass_factor=m.mass_factor, length_factor=m.length_factor)
-        if m.kind == "scaled":
-            return arm.scaled(**{k: getattr(m, f"{k}_factor") for k in FACTOR_NAMES})
-        if m.kind == "given":
-            return dataclasses.replace(arm, **{k: getattr(m, k) for k in FACTOR_NAMES if getattr(m, k) is not None})
-        if m.kind == "gp":
-            return self.make_gp(self.make_plant())[0]
-        return perturb(jax.random.key(m.seed), arm, m.delta)
+        return _MODELS[self.model.kind](self, arm)
 
-    def make_gp(self, plant: AbstractModel | TimedPayload) -> tuple[GPModel, GPData | None, GPFit | None]:
+    def make_gp(self) -> tuple[GPModel, GPData | None, GPFit | None]:
         """``[gp]``: the model of ``model_file`` (data and fit ``None``), or one fitted
         with restarts from ``fit_seed`` to the data of ``data_file`` or generated from
-        ``data_seed`` (:meth:`identification_data`) of ``plant``, before it picks a
-        payload up (:func:`before_payload`)."""
-        plant = before_payload(plant)
+        ``data_seed`` (:meth:`identification_data`) of :meth:`identified_plant`."""
+        plant = self.identified_plant()
         g, n = self.gp, self.n_joints
         if g.model_file is not None:
             try:
@@ -876,7 +858,7 @@ class Experiment(Section):
             velocity_factor=self.controller.value("rfbl", "velocity_factor"),
             grid=grid,
         )
-        if isinstance(plant, TimedPayload):
+        if self.plant.payload_t_on is not None:
             held = plant.at(plant.t_on + plant.ramp)
             return jax.tree.map(jnp.maximum, bounds(plant.plant), bounds(held))
         return bounds(plant)
@@ -927,18 +909,19 @@ class Experiment(Section):
     ) -> Solution:
         """:func:`arfbl_jax.simulate` with this experiment's ``e0`` (from ``params``),
         horizon, integrator, loop and divergence threshold; the loop's noise from
-        ``key`` (default: ``loop.seed``'s)."""
+        ``key`` (default: ``loop.seed``'s).  Compiled once per horizon and integrator:
+        runs that differ in a value (a gain, ``e0``, the noise) share the program."""
         p = self.make_params() if params is None else params
-        return simulate(
+        return _simulate(
             plant,
             controller,
             reference,
-            e0=p.e0,
+            jnp.asarray(p.e0, dtype=float),
+            jnp.asarray(self.run.divergence_threshold, dtype=float),
+            self.make_loop(p),
+            jax.random.key(self.loop.seed) if key is None else key,
             t1=self.run.t1,
             integrator=self.make_integrator(),
-            divergence_threshold=self.run.divergence_threshold,
-            loop=self.make_loop(p),
-            key=jax.random.key(self.loop.seed) if key is None else key,
             throw=throw,
         )
 
@@ -1026,6 +1009,22 @@ def _draw_min_jerk(exp: "Experiment", key, amplitude, base: MinJerkReference, ra
     return MinJerkReference(jnp.concatenate([base.via[:1], home + offsets]), base.durations)
 
 
+def _given_model(exp: "Experiment", arm: RRArm) -> RRArm:
+    m = exp.model
+    return dataclasses.replace(arm, **{k: getattr(m, k) for k in FACTOR_NAMES if getattr(m, k) is not None})
+
+
+# Each model kind: the controller's model of the arm as it is known.
+_MODELS = {
+    "exact": lambda exp, arm: arm,
+    "nominal": lambda exp, arm: arm.nominal(exp.model.mass_factor, exp.model.length_factor),
+    "scaled": lambda exp, arm: arm.scaled(**{k: getattr(exp.model, f"{k}_factor") for k in FACTOR_NAMES}),
+    "given": _given_model,
+    "random": lambda exp, arm: arm.random_perturbation(jax.random.key(exp.model.seed), exp.model.delta),
+    "gp": lambda exp, arm: exp.make_gp()[0],
+}
+
+
 def _samples(exp: "Experiment") -> SampledReference:
     return SampledReference.from_csv(exp.reference.file)
 
@@ -1038,14 +1037,20 @@ _REFERENCES = {
 }
 
 
-def check_model(key: str, kind: str, gp: bool) -> None:
+def check_model(key: str, kind: str, gp: bool, settings: "ControllerSettings | None" = None, where="", axes=()) -> None:
     """``ConfigError`` naming ``key`` if the controller ``kind`` cannot use the model
-    (``gp``: a GP model; else an analytic one)."""
-    need = controller_entry(kind).model
-    if need == "gp" and not gp:
+    (``gp``: a GP model; else an analytic one), or naming ``where.name`` if a parameter
+    that needs a GP model (:class:`Param` ``needs_gp``) is above 0 in ``settings`` or
+    is one of the sweep ``axes`` without one.  (A single run's base model may be a
+    sweep's base, whose draws bring GP models: its factory refuses such a parameter.)"""
+    entry = controller_entry(kind)
+    if entry.model == "gp" and not gp:
         raise ConfigError(f"{key} = {kind}: needs a GP model with its posterior variance (model.kind = gp)")
-    if need == "rigid_body" and gp:
+    if entry.model == "rigid_body" and gp:
         raise ConfigError(f"{key} = {kind}: needs a model linear in its parameters, not a GP model")
+    for name, p in entry.params.items():
+        if p.needs_gp and not gp and settings is not None and (name in axes or settings.value(kind, name) > 0):
+            raise ConfigError(f"{where}.{name}: {kind}'s {name} above 0 needs a GP model (model.kind = gp)")
 
 
 def _prefixed(message: str, where: str) -> str:
@@ -1058,27 +1063,20 @@ def _replaced(section, values: dict):
     return section.replaced(**values) if hasattr(section, "replaced") else dataclasses.replace(section, **values)
 
 
-def before_payload(plant: AbstractModel | TimedPayload) -> AbstractModel:
-    """The arm a GP's identification data come from: a :class:`TimedPayload`'s arm
-    before the pick-up (a robot identified before its task), else ``plant``."""
-    return plant.plant if isinstance(plant, TimedPayload) else plant
-
-
-def perturb(key, arm: AbstractModel, delta) -> AbstractModel:
-    """``arm`` with random parameter errors of relative size ``delta``: each RR parameter
-    (:func:`arfbl_jax.random_perturbation`), or each chain link's mass and size
-    (:meth:`arfbl_jax.SerialArm.random_perturbation`)."""
-    if isinstance(arm, SerialArm):
-        return arm.random_perturbation(key, delta)
-    return random_perturbation(key, arm, delta)
-
-
-@functools.lru_cache(maxsize=16)
-def _chain(robot: str, urdf: str | None, tip_link: str | None, gravity: float) -> SerialArm:
-    g = (0.0, 0.0, -gravity)
-    if robot == "urdf":
-        return SerialArm.from_urdf(urdf, tip_link=tip_link, gravity=g)
-    return robots.load(robot, gravity=g)
+@eqx.filter_jit
+def _simulate(plant, controller, reference, e0, threshold, loop, key, *, t1, integrator, throw):
+    return simulate(
+        plant,
+        controller,
+        reference,
+        e0=e0,
+        t1=t1,
+        integrator=integrator,
+        divergence_threshold=threshold,
+        loop=loop,
+        key=key,
+        throw=throw,
+    )
 
 
 @eqx.filter_jit

@@ -7,7 +7,6 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -15,7 +14,6 @@ import numpy as np
 from ..core._files import check_writable, new_figure, save_figure, write_text
 from ..plants._gp import fit_diagnostics, model_quality
 from ..sim._io import metrics_dict
-from ..sim._simulate import simulate
 from ._claims import BY_NUMBER, EQ18_EPS1, decide_claim
 from ._experiment import Experiment
 from ._schema import ConfigError
@@ -24,39 +22,10 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
 
-@eqx.filter_jit
-def _simulate(plant, controller, reference, e0, threshold, loop, key, *, t1, integrator):
-    return simulate(
-        plant,
-        controller,
-        reference,
-        e0=e0,
-        t1=t1,
-        integrator=integrator,
-        divergence_threshold=threshold,
-        loop=loop,
-        key=key,
-        throw=False,
-    )
-
-
 def _run(exp: Experiment, plant, controller, reference):
     # Saved on the sample grid: the figures show every sample the claims are decided on.
-    # Only the horizon and the integrator are static: runs that differ in a gain share
-    # one compiled program.
     exp = exp.replace(integrator={"save_dt": exp.integrator.sample_dt})
-    sol = _simulate(
-        plant,
-        controller,
-        reference,
-        jnp.asarray(exp.run.e0, dtype=float),
-        jnp.asarray(exp.run.divergence_threshold, dtype=float),
-        exp.make_loop(),
-        jax.random.key(exp.loop.seed),
-        t1=exp.run.t1,
-        integrator=exp.make_integrator(),
-    )
-    return jax.tree.map(np.asarray, sol)
+    return jax.tree.map(np.asarray, exp.simulate(plant, controller, reference, throw=False))
 
 
 def experiment1(exp: Experiment | None = None) -> dict:
@@ -84,7 +53,7 @@ def experiment2(exp: Experiment | None = None) -> dict:
     if base.gp.model_file is not None:
         raise ConfigError("gp.model_file: experiment 2 fits its own GP; leave model_file unset")
     plant = base.make_plant()
-    model, data, fit = base.make_gp(plant)
+    model, data, fit = base.make_gp()
     reference = base.make_reference()
     runs = {
         name: _run(base, plant, base.make_controller(model, kind=kind), reference)

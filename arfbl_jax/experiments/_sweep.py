@@ -47,7 +47,7 @@ import numpy as np
 import xarray as xr
 from tqdm import tqdm
 
-from ..controllers._registry import controller_entry, spec_folder
+from ..controllers._registry import controller_entry, load_plugins, spec_folder
 from ..core._files import atomic_write, to_netcdf
 from ..core._references import AbstractReference
 from ..plants._dynamics import AbstractModel
@@ -57,12 +57,10 @@ from ..sim._simulate import GP_IN_FLOAT32
 from ._experiment import (
     Experiment,
     Params,
-    before_payload,
     check_controller,
     check_model,
     param_names,
     param_setting,
-    perturb,
 )
 from ._schema import (
     SEED,
@@ -224,11 +222,8 @@ in the order of their names, axis n from `fold_in(key, 1000 + n)` of the draw's 
             )
         for c in sw.controllers:
             for m in sw.models:
-                check_model("sweep.controllers", c, m == "gp" or base.model.kind == "gp")
-        # ARFBL's GP-variance term (beta > 0) needs a GP's posterior variance too.
-        beta = "arfbl" in sw.controllers and (base.controller.value("arfbl", "beta") > 0 or "beta" in self.axis_names)
-        if beta and "base" in sw.models and base.model.kind != "gp":
-            raise ConfigError("base.controller.beta: ARFBL's GP-variance term needs GP models (sweep.models = ['gp'])")
+                gp = m == "gp" or base.model.kind == "gp"
+                check_model("sweep.controllers", c, gp, base.controller, "base.controller", self.axis_names)
         if "gp" in sw.models and base.integrator.precision == "float32":
             raise ConfigError(f"sweep.models = gp: base.integrator.precision = float32: {GP_IN_FLOAT32}")
         for key in ("data_file", "model_file"):
@@ -322,7 +317,7 @@ in the order of their names, axis n from `fold_in(key, 1000 + n)` of the draw's 
     def sampler(self) -> "Sampler":
         base = self.base
         arm = base.make_arm()
-        plant = before_payload(base.make_plant())  # the GP's data
+        plant = base.identified_plant()  # the GP's data
         return Sampler(self.definition(), plant, arm, base.make_model(arm), base.make_reference())
 
 
@@ -367,7 +362,7 @@ class Sampler(eqx.Module):
         k_ref, k_model = jax.random.split(jax.random.fold_in(key, 1))
         random = self.spec.sweep.random_reference
         ref = self.spec.base.draw_reference(k_ref, params.amplitude, self.base_reference, random)
-        model = perturb(k_model, self.arm, params.delta) if self.spec.perturbed else self.base_model
+        model = self.arm.random_perturbation(k_model, params.delta) if self.spec.perturbed else self.base_model
         return params, ref, model
 
     def noise_key(self, index) -> jax.Array:
@@ -524,9 +519,10 @@ _DIMS = {
 }
 
 
-def _chunk_dataset(rec: dict, spec: SweepSpec) -> xr.Dataset:
+def _chunk_dataset(rec: dict, sampler: Sampler) -> xr.Dataset:
     # What the reference records of each draw, with its dimensions (the sinusoid's omega).
-    reference = {k: ("trajectory", *dims) for k, (_, dims) in spec.base.make_reference().record().items()}
+    spec = sampler.spec
+    reference = {k: ("trajectory", *dims) for k, (_, dims) in sampler.base_reference.record().items()}
     dims = {**_DIMS, **reference}
     data = {k: (dims.get(k, ("trajectory",)), v) for k, v in rec.items() if k != "index"}
     index = rec["index"].astype(np.int64)
@@ -590,7 +586,7 @@ def _read_meta(path: Path) -> dict:
 def _open_store(store: Path, spec: SweepSpec) -> None:
     """Create the store, or check that it is this spec's.  ``spec.json`` is written
     before ``chunks/``: a store killed in between is a store with no chunks."""
-    meta = {"hash": spec.hash(), "spec": dataclasses.asdict(spec)}
+    meta = {"hash": spec.hash(), "spec": dataclasses.asdict(spec), "plugins": _plugin_folders(spec)}
     path = store / "spec.json"
     if jax.process_index() > 0:  # process 0 creates the store
         deadline = time.time() + 600
@@ -618,6 +614,13 @@ def _open_store(store: Path, spec: SweepSpec) -> None:
     if old["spec"]["sweep"]["trajectories"] < spec.sweep.trajectories:  # extended: complete means all of them
         atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(meta, indent=1)))
     (store / "chunks").mkdir(exist_ok=True)
+
+
+def _plugin_folders(spec: SweepSpec) -> dict[str, str]:
+    """Where each of the spec's plugin modules was imported from (a module file's
+    folder), so that a report in another process, elsewhere, imports it again."""
+    files = {m: getattr(sys.modules.get(m), "__file__", None) for m in spec.base.run.plugins}
+    return {m: str(Path(f).parent) for m, f in files.items() if f is not None and Path(f).name != "__init__.py"}
 
 
 def _missing(a: int, b: int, done: list[tuple[int, int]]) -> np.ndarray:
@@ -649,7 +652,7 @@ def run_sweep(
     takes the chunks with ``c % n == k``; all write to the same store (a shared file
     system), each its own files, and together they make the store one process makes,
     bit for bit.  ``jobs = n`` runs the ``n`` shards here, in processes pinned to a
-    core each (on 2 cores, 1.14x one process: docs/usage.md).
+    core each (docs/benchmarks.md, Cores and devices).
     """
     if jobs < 1:
         raise ConfigError(f"--jobs: need at least 1, got {jobs}")
@@ -693,7 +696,7 @@ def run_sweep(
             idx = _missing(c, min(c + chunk, n), done)
             # A chunk is a contiguous index range: split at gaps so names stay ranges.
             for part in np.split(idx, np.nonzero(np.diff(idx) != 1)[0] + 1) if idx.size else ():
-                ds = _chunk_dataset(_run(sampler, part), spec)
+                ds = _chunk_dataset(_run(sampler, part), sampler)
                 name = store / "chunks" / f"{part[0]:09d}-{part[-1] + 1:09d}.nc"
                 named = lambda tmp, name=name: name.with_suffix(f".{_checksum(tmp)}.nc")
                 atomic_write(name, lambda tmp, ds=ds, name=name: to_netcdf(ds, tmp, name), name=named)
@@ -764,13 +767,18 @@ def open_sweep(store) -> xr.Dataset:
     ds.attrs.update(
         spec=json.dumps(meta["spec"]),
         spec_hash=meta["hash"],
+        plugins=json.dumps(meta.get("plugins", {})),
         complete=int(ds.sizes["trajectory"] == meta["spec"]["sweep"]["trajectories"]),
     )
     return ds
 
 
 def stored_spec(ds: xr.Dataset) -> SweepSpec:
-    """The spec of an opened store (:func:`open_sweep`)."""
+    """The spec of an opened store (:func:`open_sweep`); its plugins are imported from
+    where the sweep imported them, else from ``sys.path``."""
+    for module, folder in json.loads(ds.attrs.get("plugins", "{}")).items():
+        with spec_folder(folder):
+            load_plugins((module,))
     raw = json.loads(ds.attrs["spec"])
     base = Experiment(**{f.name: f.type(**raw["base"][f.name]) for f in dataclasses.fields(Experiment)})
     return SweepSpec(

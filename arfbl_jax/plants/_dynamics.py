@@ -7,6 +7,7 @@ Gaussian-process model of :mod:`arfbl_jax.plants._gp`.
 """
 
 import abc
+import dataclasses
 from typing import ClassVar
 
 import equinox as eqx
@@ -14,7 +15,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, PRNGKeyArray
 
-from ..core._misc import joint_friction, materialised, matvec, sincos
+from ..core._misc import joint_friction, known_zero, materialised, matvec, sincos
 
 
 @jax.custom_jvp
@@ -22,7 +23,7 @@ def _trig(q: Float[Array, " 2"]) -> Float[Array, " 4"]:
     """``(cos q1, cos q2, sin q2, cos(q1 + q2))``: the trigonometry of the RR arm."""
     # Materialised, each angle's sincos apart: XLA's CPU fusion otherwise splits a
     # sincos into several loops over the batch whose pieces every reader of the
-    # trigonometry combines again (the float64 loop runs 1.3x slower; float32 1.07x).
+    # trigonometry combines again.
     s2, c2 = sincos(q[1])
     c1, c12 = sincos(q[0])[1], sincos(q[0] + q[1])[1]
     return jnp.stack(materialised(c1, c2, s2, c12))
@@ -30,8 +31,8 @@ def _trig(q: Float[Array, " 2"]) -> Float[Array, " 4"]:
 
 @_trig.defjvp
 def _trig_jvp(primals, tangents):
-    # The plain derivative, its sines and cosines materialised: the forward-mode
-    # gradient of the tuning batch is 1.3x faster (docs/tuning.md), equal to rounding.
+    # The plain derivative, its sines and cosines materialised, for the forward-mode
+    # tuning gradient (equal to rounding; docs/benchmarks.md).
     (q,), (dq,) = primals, tangents
     angles = jnp.stack([q[0], q[1], q[0] + q[1]])
     cos, sin = materialised(*sincos(angles)[::-1])
@@ -148,6 +149,27 @@ class RRArm(AbstractRigidBody):
         lc = (self.m2 * self.lc2 + mass * self.l2) / m
         inertia_2 = self.I2 + self.m2 * (lc - self.lc2) ** 2 + mass * (self.l2 - lc) ** 2
         return eqx.tree_at(lambda a: (a.m2, a.lc2, a.I2), self, (m, lc, inertia_2))
+
+    def with_friction(self, viscous, coulomb) -> "RRArm":
+        """This arm with joint friction ``viscous`` and ``coulomb`` (one or one per joint)
+        added; a friction known to be zero while tracing adds no terms to the program."""
+        if known_zero(viscous) and known_zero(coulomb):
+            return self
+
+        def add(old, x):
+            x = jnp.broadcast_to(jnp.asarray(x, dtype=float), (2,))
+            return x if old is None else old + x
+
+        return dataclasses.replace(self, viscous=add(self.viscous, viscous), coulomb=add(self.coulomb, coulomb))
+
+    def nominal(self, mass_factor=1.1, length_factor=0.95) -> "RRArm":
+        """:func:`nominal_model`: masses and inertias times ``mass_factor``, lengths and
+        centre-of-mass distances times ``length_factor``."""
+        return nominal_model(self, mass_factor=mass_factor, length_factor=length_factor)
+
+    def random_perturbation(self, key: PRNGKeyArray, delta=0.2) -> "RRArm":
+        """:func:`random_perturbation` of this arm."""
+        return random_perturbation(key, self, delta)
 
     def _terms(self, q, qdot):
         # Scalar closed forms (M11, M12, M22, n1, n2): the hot path builds no 2x2

@@ -163,8 +163,8 @@ def _sigma(X, lengthscale, variance, noise_std):
 def _nmll(log_hyper, X, y):
     """The negative log marginal likelihood of the model of :func:`_gp_model` (equal to
     GPJax's ``conjugate_mll``, tests/test_gp.py) as a function of ``log(lengthscale_1..D,
-    variance, noise_std)`` (D inputs), written out: GPJax's takes about 9 ms per value and
-    gradient at 50 samples, this a small fraction of that."""
+    variance, noise_std)`` (D inputs), written out: GPJax's objective is the same value
+    at many times the cost per evaluation of value and gradient."""
     h, d = jnp.exp(log_hyper), X.shape[1]
     L = jnp.linalg.cholesky(_sigma(X, h[:d], h[d], h[d + 1]))
     a = jax.scipy.linalg.solve_triangular(L, y, lower=True)
@@ -393,8 +393,8 @@ class GPModel(AbstractModel):
         return solve(self.M(q), tau - self.n(q, qdot))
 
 
-# Jitted: GPJax's conditioning and the model's factors, run eagerly, take 4 s for the
-# Panda's GP (hundreds of small programs); as one program, 1.3 s with its compile.
+# Jitted: GPJax's conditioning and the model's factors, run eagerly, are hundreds of
+# small programs; as one program they take a fraction of that, compile included.
 @eqx.filter_jit
 def _posterior_mean(cls, data: GPData, fit: GPFit) -> "GPModel":
     from gpjax import Dataset

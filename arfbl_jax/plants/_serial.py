@@ -304,8 +304,7 @@ class SerialArm(AbstractRigidBody):
         ]
 
     def _trig(self, q, joints):
-        # Materialised (see _dynamics._trig): the Panda's loop runs 1.15x faster, its
-        # 1 kHz loop 1.4x.
+        # Materialised, as the RR arm's trigonometry is (_dynamics._trig).
         sin, cos = materialised(*sincos(q))
         return [None if j.prismatic else (cos[i], sin[i]) for i, j in enumerate(joints)]
 
@@ -515,6 +514,20 @@ class SerialArm(AbstractRigidBody):
             (self.mass.at[-1].add(m), self.first_moment.at[-1].add(m * c), self.rotational_inertia.at[-1].add(I)),
         )
 
+    def with_friction(self, viscous, coulomb) -> "SerialArm":
+        """This arm with joint friction ``viscous`` and ``coulomb`` (one or one per joint)
+        added to the friction it has (its URDF's)."""
+        return eqx.tree_at(
+            lambda a: (a.viscous, a.coulomb),
+            self,
+            (self.viscous + jnp.asarray(viscous, dtype=float), self.coulomb + jnp.asarray(coulomb, dtype=float)),
+        )
+
+    def nominal(self, mass_factor=1.1, length_factor=0.95) -> "SerialArm":
+        """The nominal model of experiment 1 for a chain: :meth:`scaled` with ``mass =
+        mass_factor`` and ``size = length_factor``."""
+        return self.scaled(mass=mass_factor, size=length_factor)
+
     def scaled(self, mass=1.0, size=1.0) -> "SerialArm":
         """Each link's density times ``mass`` and its size about its frame origin times
         ``size`` (per link or one for all): ``m' = a m``, ``c' = s c``, ``I' = a s^2 I``.
@@ -565,7 +578,7 @@ def _cholesky_solve(A, b):
         s = _add(b[i], *(_neg(_mul(L[i][k], y[k])) for k in range(i)))
         y[i] = _mul(s, inv_diag[i])
     # Each row of the back substitution reads every y: without the barrier XLA would
-    # redo the forward substitution in each fusion that computes one (1.1x on the Panda).
+    # redo the forward substitution in each fusion that computes one.
     y = _barrier(y)[0]
     x = [None] * n
     for i in reversed(range(n)):

@@ -4,6 +4,7 @@ Each comes from a URDF file in this folder, whose header names the source of its
 parameters; :func:`urdf_path` gives the file, to read or to copy as a template.
 """
 
+import functools
 import math
 from importlib.resources import files
 from pathlib import Path
@@ -49,3 +50,14 @@ def load(name: str, **kwargs) -> SerialArm:
     if name not in ROBOTS:
         raise ValueError(f"unknown robot {name!r}; shipped: {list(ROBOTS)}")
     return {"rr": rr, "panda": panda, "iiwa14": iiwa14}[name](**kwargs)
+
+
+@functools.lru_cache(maxsize=16)
+def chain(robot: str, urdf: str | None = None, tip_link: str | None = None, gravity: float = 9.81) -> SerialArm:
+    """The shipped robot ``robot``, or for ``robot = "urdf"`` the chain of the file
+    ``urdf`` up to ``tip_link``; gravity ``gravity`` [m/s^2] along the base's -z.
+    Cached: a configuration names the same arm many times."""
+    g = (0.0, 0.0, -gravity)
+    if robot == "urdf":
+        return SerialArm.from_urdf(urdf, tip_link=tip_link, gravity=g)
+    return load(robot, gravity=g)
