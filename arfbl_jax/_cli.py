@@ -18,7 +18,7 @@ def _simulate(args):
         check_writable(path)
     plant = exp.make_plant()
     if exp.model.kind == "gp":
-        model, data, fit = exp.make_gp(plant)
+        model, data, fit = exp.make_gp()
         if args.save_gp is not None:
             model.save(args.save_gp, data, fit)
             print(f"wrote {args.save_gp}: the GP model (gp.model_file accepts it)")
@@ -53,8 +53,8 @@ def _reproduce(args):
 
 # XLA's CPU backend compiles a while loop it deems small (by the bytes its body
 # accesses) as one function on one thread, with no runtime dispatch between the
-# loop's operations; a threshold no loop reaches makes every loop so (docs/usage.md,
-# Speed).
+# loop's operations; a threshold no loop reaches makes every loop so
+# (docs/benchmarks.md, Dispatch).
 FUSED_LOOPS = f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={2**62}"
 
 

@@ -204,8 +204,7 @@ def grad_worker(mode, B=16, repeat=5):
         "reverse": jax.jit(jax.value_and_grad(loss)),
     }
     # Interleaved repeats, best of each: on two cores this small batch's times swing by
-    # tens of % from run to run, so two runs of each, one method after the other, gave
-    # ratios of 1.7-3.6x between processes (docs/tuning.md).
+    # tens of % from run to run, and one method timed after the other gives unstable ratios.
     _wall(fns["value"], x)  # compiles
     _wall(fns[mode], x)
     t_val, t = _best_interleaved([(fns["value"], (x,)), (fns[mode], (x,))], repeat)

@@ -71,9 +71,9 @@ def _horner(z, coefficients):
 def sincos(x: Float[Array, "*shape"]) -> tuple[Array, Array]:
     """``(sin x, cos x)`` within two ulps, from elementwise arithmetic alone.
 
-    XLA's CPU ``sin`` and ``cos`` do not vectorise: each costs 10-15 ns per element,
-    as much as the rest of an RR arm's closed-loop evaluation; this costs 2 ns for
-    both (float64).  A quadrant reduction by :data:`_PIO2_PARTS` (exact for angles up
+    XLA's CPU ``sin`` and ``cos`` do not vectorise: each costs as much as the rest of
+    an RR arm's closed-loop evaluation, and this a fraction of one (docs/benchmarks.md).
+    A quadrant reduction by :data:`_PIO2_PARTS` (exact for angles up
     to 1.6e6 rad in float64, 3,200 rad in float32), the polynomials of fdlibm's
     kernels, and the quadrant's signs.
     """
@@ -120,8 +120,7 @@ def materialised(*arrays: Float[Array, "..."]) -> list[Array]:
     because barriers on separate arrays do not have that effect: the arrays as rows,
     each raveled and padded to the longest, which under vmap fuse into a loop over
     whole rows.  (A concatenation of the raveled arrays along the batch's inner axis
-    picks its source element by element: the RR loop runs 1.2x slower in float32,
-    1.05x in float64.)
+    picks its source element by element, which is slower.)
     """
     m = max(a.size for a in arrays)
     rows = jax.lax.optimization_barrier(jnp.stack([jnp.pad(jnp.ravel(a), (0, m - a.size)) for a in arrays]))

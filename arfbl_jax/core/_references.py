@@ -15,7 +15,7 @@ from ._misc import check_range, materialised, sincos, sum_terms
 
 # (sin(omega t), cos(omega t)), each of shape (K, joint): omega transposed.  Under vmap
 # the batch is the outer dimension, and XLA's CPU loops over an array whose inner
-# dimension is 3 (K) run 2-3x slower per element than over one of 2 (the joints).
+# dimension is 3 (K) run slower per element than over one of 2 (the joints).
 Phasor = tuple[Array, Array]
 
 
@@ -121,8 +121,7 @@ class SinusoidReference(AbstractReference):
         """``(sin(omega^T t), cos(omega^T t))``, each of shape ``(*t, K, joint)``."""
         # Evaluated over omega's entries raveled and padded to a power of two, then
         # transposed: under vmap (the batch the outer dimension) XLA's CPU loop over
-        # omega transposed, or over its inner dimension of 3, runs 4x slower in float64
-        # and 8x in float32.
+        # omega transposed, or over its inner dimension of 3, is a strided read.
         x = self.omega * jnp.asarray(t)[..., None, None]
         n = self.omega.size
         flat = x.reshape(*x.shape[:-2], n)

@@ -52,9 +52,8 @@ if TYPE_CHECKING:
 GAINS_BOX = {"kp": (1.0, 1e4), "kd": (0.1, 1e3), "p": (1e-1, 1e6)}
 PER_JOINT = ("kp", "kd")  # tuned one value per joint
 Method = Literal["gradient", "cmaes", "random", "bayes"]
-# Forward mode costs about 1 + 0.6 d evaluations for d coordinates, reverse mode 6-10
-# whatever d, and compiles 2.5x longer (docs/tuning.md): forward was the faster one at
-# every count measured (up to 16 on the Panda); "auto" takes reverse mode above that.
+# Forward mode's cost grows with the number of coordinates, reverse mode's does not:
+# forward was the faster one at every count measured, up to 16 (docs/benchmarks.md).
 REVERSE_ABOVE = 16
 
 

@@ -159,8 +159,8 @@ def closed_loop(
     one = jnp.ones_like(t)
     # The flow direction linearised once; the state direction by its own JVP, which sees
     # symbolic zeros for t, q and qdot, so it costs a linear solve, not a second pass
-    # through the dynamics' tangents (its primal is XLA's to share). One linearisation
-    # in all four arguments, applied twice, would run 2.5x slower on the RR arm.
+    # through the dynamics' tangents (its primal is XLA's to share); one linearisation
+    # in all four arguments, applied twice, is slower (docs/benchmarks.md).
     field = lambda t, q, qdot, x: _evaluate(t, q, qdot, x, *args)[:3]
     (qdd, obs, diagnostics), flow = jax.linearize(lambda *x: field(*x, state), t, q, qdot)
     _, _, f_diagnostics = flow(one, qdot, qdd)
@@ -419,7 +419,7 @@ def _stage_state(tree):
     # The state a later RK stage evaluates the closed loop at, y + dt sum_j a_ij k_j,
     # materialised: XLA's CPU fusion would otherwise recompute it (its coefficient
     # picked by the stage index) inside every fusion that reads it, about 30 per
-    # evaluation on the Panda (1.4x slower there).
+    # evaluation on the Panda.
     leaves, treedef = jax.tree.flatten(tree)
     return jax.tree.unflatten(treedef, materialised(*leaves)) if leaves else tree
 
@@ -462,9 +462,8 @@ def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
     reference = args[2]
     field = lambda t, y, p: closed_loop(t, y, *args, phase=p)[0]
     # The closed loop is traced about 3 times, not 10 (RK stages in a loop, fixed steps
-    # in a loop, one sample per block body): against unrolled stages the RR loop
-    # compiles 1.8x faster and runs 1.35x faster (pointwise law, B = 4096; the GP
-    # model's pointwise loop 0.9x, its sliding treatment 1.3x).
+    # in a loop, one sample per block body), which compiles and runs faster than
+    # unrolled stages (docs/benchmarks.md).
     # A reference's phase (the sinusoid's sines and cosines, most of an evaluation's
     # cost) is computed once per save block and shifted from there (a rotation, a
     # complex product per stage, within 1e-15 of the sines over a block).
@@ -474,9 +473,8 @@ def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
 
     def step(t, y, p, f0):
         # Each stage rotates the step's phasor by its own offset, inside its own
-        # evaluation: all stages' phasors formed at once (two fusions over (B, stage,
-        # K, joint) per step, then picked by the loop's stage counter) run 1.1-1.2x
-        # slower on two threads at B = 4096 (the same on one core).
+        # evaluation: all stages' phasors formed at once would be two more fusions
+        # over (B, stage, K, joint) per step, and slower.
         stage_field = lambda t, y, r=None: field(t, y, reference.shift(p, r))  # r: None without a phase
         y = _erk_step(tableau, stage_field, t, y, f0, integ.dt, stage_rotations)
         # Materialised together: two fusions, one for each of the sines and cosines,
@@ -486,7 +484,7 @@ def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
     def sample(carry):
         # The observation at (t, y) is the first stage of the step from (t, y): one
         # evaluation serves both (a diffrax solver.step would evaluate it again, and
-        # its stage loop materialises a stage buffer that costs 1.4x at B = 4096).
+        # its stage loop materialises a stage buffer, which is slower).
         k, y, p, acc = carry
         t = k.astype(float) * integ.sample_dt
         f0, obs = closed_loop(t, y, *args, phase=p)
