@@ -699,12 +699,12 @@ class Experiment(Section):
         else:
             viscous, coulomb, mass, t_on, t_off = (getattr(params, k) for k in names)
         arm = self.make_arm().with_friction(viscous, coulomb)
-        # The payload's geometry only where given (the RR arm's is a point mass at its tip).
-        defaults = PlantSettings.__dataclass_fields__
-        payload = {k: getattr(p, f"payload_{k}") for k in ("com", "inertia")}
-        payload = {k: jnp.asarray(v, dtype=float) for k, v in payload.items() if v != defaults[f"payload_{k}"].default}
-        if "inertia" in payload:
-            payload["inertia"] = jnp.diag(payload["inertia"])
+        payload = {}  # the RR arm's payload is a point mass at its tip; a chain's has a shape
+        if p.robot != "rr":
+            payload = {
+                "com": jnp.asarray(p.payload_com, dtype=float),
+                "inertia": jnp.diag(jnp.asarray(p.payload_inertia, dtype=float)),
+            }
         if t_on is not None:
             return TimedPayload(arm, mass, t_on, t_off, p.payload_ramp, **payload)
         if not known_zero(mass):
