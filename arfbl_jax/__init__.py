@@ -34,6 +34,7 @@ from .controllers._registry import Param as Param
 from .controllers._registry import register_controller as register_controller
 from .controllers._registry import registered_controllers as registered_controllers
 from .controllers._registry import unregister_controller as unregister_controller
+from .core._cache import enable_compilation_cache as enable_compilation_cache
 from .core._references import AbstractReference as AbstractReference
 from .core._references import MinJerkReference as MinJerkReference
 from .core._references import SampledReference as SampledReference
@@ -82,5 +83,6 @@ from .sim._simulate import Solution as Solution
 from .sim._simulate import Status as Status
 from .sim._simulate import closed_loop as closed_loop
 from .sim._simulate import simulate as simulate
+from .sim._simulate import simulate_batch as simulate_batch
 
 __version__ = "0.1.0"

@@ -85,15 +85,35 @@ def _fused_loops() -> None:
 
 
 def _sweep(args):
-    from .experiments._sweep import SweepSpec, run_sweep
+    from jax._src import xla_bridge
 
-    if args.devices > 1 and args.jobs > 1:
+    from .experiments._sweep import LapackError, SweepSpec, run_sweep
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    # No flags at the command line: the fastest safe setting for this machine
+    # (docs/benchmarks.md, Cores and devices).  Not for main() called from Python, whose
+    # process goes on with the devices it has.
+    auto = (args.devices, args.jobs, args.fused_loops, args.shard) == (None, None, False, None)
+    auto = auto and args.command_line and cores > 1 and not xla_bridge.backends_are_initialized()
+    or_one = lambda n: 1 if n is None else n
+    devices, jobs = (cores, 1) if auto else (or_one(args.devices), or_one(args.jobs))
+    if devices > 1 and jobs > 1:
         raise ValueError("--devices: each of --jobs' processes runs on one core; use one or the other")
-    _cpu_devices(args.devices)
-    if args.fused_loops:
+    _cpu_devices(devices)
+    if args.fused_loops or auto:
         _fused_loops()
+    if auto:
+        print(f"sweep: {cores} CPU devices, one per core, fused loops (--devices 1: one device)", file=sys.stderr)
     spec = SweepSpec.load(args.spec)
-    counts = run_sweep(spec, args.out, trajectories=args.trajectories, shard=args.shard, jobs=args.jobs)
+    run = lambda jobs: run_sweep(spec, args.out, trajectories=args.trajectories, shard=args.shard, jobs=jobs)
+    try:
+        counts = run(jobs)
+    except LapackError:
+        if not auto:
+            raise
+        # Refused before its first chunk ran: the store is as it was.
+        print(f"sweep: the program calls LAPACK; {cores} processes instead, one per core (--jobs)", file=sys.stderr)
+        counts = run(cores)
     print(
         f"{args.out}: {counts['trajectories']} trajectories ({counts['already_done']} were done, "
         f"{counts['simulated']} simulated now)"
@@ -153,6 +173,8 @@ def _controllers(args):
 
 
 def main(argv=None) -> int:
+    """The command line; ``argv`` (default: the process's arguments) as a list when
+    called from Python, where ``sweep`` keeps the process's devices unless told."""
     parser = argparse.ArgumentParser(prog="arfbl-jax", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("simulate", help="simulate one run described by a TOML file")
@@ -175,14 +197,19 @@ def main(argv=None) -> int:
         help="run shard K of N (0 <= K < N; e.g. a SLURM array task) into a shared store",
     )
     p.add_argument(
-        "--jobs", type=int, default=1, help="run the sweep as this many shards in processes pinned to a core each"
+        "--jobs",
+        type=int,
+        default=None,
+        help="run the sweep as this many shards in processes pinned to a core each",
     )
     p.add_argument(
         "--devices",
         type=int,
-        default=1,
+        default=None,
         help="run on this many CPU devices, the batch split over them (e.g. one per core; "
-        "sweeps whose programs call LAPACK, RFBL on arms of more than 2 joints and GP models, are refused)",
+        "sweeps whose programs call LAPACK, RFBL on arms of more than 2 joints and GP models, are refused). "
+        "With none of --devices, --jobs, --fused-loops and --shard: one device per core with fused loops, "
+        "or one process per core where the program calls LAPACK",
     )
     p.add_argument(
         "--fused-loops",
@@ -203,9 +230,12 @@ def main(argv=None) -> int:
     p.add_argument("--plugins", nargs="*", default=[], metavar="MODULE", help="modules that register more")
     p.set_defaults(func=_controllers)
     args = parser.parse_args(argv)
+    args.command_line = argv is None
 
-    import arfbl_jax  # noqa: F401  (float64)
+    import arfbl_jax  # float64
 
+    # Each command's programs stored for the next process (ARFBL_JAX_CACHE_DIR=off: none).
+    arfbl_jax.enable_compilation_cache()
     try:
         return args.func(args)
     except (ValueError, OSError, ImportError) as err:  # ConfigError, SweepError, TuneError are ValueErrors

@@ -22,6 +22,50 @@ def test_fbl_with_exact_model_tracks(plant, reference, gains):
     assert np.ptp(np.asarray(sol.obs.q_des)) > 0.5  # a real trajectory was tracked
 
 
+class Traces:
+    n = 0  # hashed by identity: one static value for every controller that shares it
+
+
+class CountedFBL(aj.AbstractController):
+    """FBL that counts how often it is traced (a Python side effect runs only then)."""
+
+    model: aj.AbstractModel
+    gains: aj.Gains
+    traces: Traces = eqx.field(static=True)
+
+    def init_state(self, n_joints):
+        return ()
+
+    def torque(self, state, s):
+        self.traces.n += 1
+        u = s.qdd_des + self.gains.kp * s.e + self.gains.kd * s.edot
+        return self.model.inverse_dynamics(s.q, s.qdot, u), ()
+
+
+def test_simulate_batch_compiles_once_and_equals_simulate(plant, model, gains):
+    traces = Traces()
+    refs = jax.vmap(aj.SinusoidReference.random)(jax.random.split(jax.random.key(3), 3))
+    run = lambda ctrl, refs, **kw: aj.simulate_batch(plant, ctrl, refs, t1=0.2, **kw)
+    sol = run(CountedFBL(model, gains, traces), refs)
+    n = traces.n
+    assert n > 0 and sol.obs.q.shape[0] == 3 and np.all(np.asarray(sol.status) == 0)
+    # New gains, new references, the same structure: nothing traced again.
+    other = aj.Gains.default(kp=400.0)
+    refs2 = jax.vmap(aj.SinusoidReference.random)(jax.random.split(jax.random.key(4), 3))
+    sol2 = run(CountedFBL(model, other, traces), refs2)
+    assert traces.n == n
+    one = aj.simulate(plant, CountedFBL(model, other, Traces()), jax.tree.map(lambda x: x[1], refs2), t1=0.2)
+    assert_tree_allclose(jax.tree.map(lambda x: x[1], sol2), one, rtol=1e-12, atol=1e-12)
+    # A batch of controllers and of initial errors, the reference shared.
+    ctrls = jax.vmap(lambda kp: CountedFBL(model, aj.Gains.default(kp=kp), traces))(jnp.array([50.0, 200.0]))
+    e0 = jnp.array([[0.01, 0.0], [0.0, -0.02]])
+    ref = jax.tree.map(lambda x: x[0], refs)
+    both = run(ctrls, ref, batched=("controller", "e0"), e0=e0)
+    np.testing.assert_allclose(both.obs.e[:, 0], -e0, atol=1e-12)  # e = q^d - q
+    with pytest.raises(ValueError, match="batched: names among"):
+        run(ctrls, ref, batched=("gains",))
+
+
 def test_metrics_match_definitions(plant, model, reference, gains):
     """The streamed metrics against the definitions of docs/conventions.md applied to the
     full 1 ms record."""

@@ -916,12 +916,12 @@ class Experiment(Section):
             plant,
             controller,
             reference,
-            jnp.asarray(p.e0, dtype=float),
-            jnp.asarray(self.run.divergence_threshold, dtype=float),
-            self.make_loop(p),
-            jax.random.key(self.loop.seed) if key is None else key,
+            e0=jnp.asarray(p.e0, dtype=float),
             t1=self.run.t1,
             integrator=self.make_integrator(),
+            divergence_threshold=jnp.asarray(self.run.divergence_threshold, dtype=float),
+            loop=self.make_loop(p),
+            key=jax.random.key(self.loop.seed) if key is None else key,
             throw=throw,
         )
 
@@ -1063,20 +1063,8 @@ def _replaced(section, values: dict):
     return section.replaced(**values) if hasattr(section, "replaced") else dataclasses.replace(section, **values)
 
 
-@eqx.filter_jit
-def _simulate(plant, controller, reference, e0, threshold, loop, key, *, t1, integrator, throw):
-    return simulate(
-        plant,
-        controller,
-        reference,
-        e0=e0,
-        t1=t1,
-        integrator=integrator,
-        divergence_threshold=threshold,
-        loop=loop,
-        key=key,
-        throw=throw,
-    )
+# Compiled once per horizon and integrator: e0, the threshold and the loop's noise are traced.
+_simulate = eqx.filter_jit(simulate)
 
 
 @eqx.filter_jit

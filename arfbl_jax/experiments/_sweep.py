@@ -88,6 +88,10 @@ class SweepError(ValueError):
     """A sweep store cannot be used (another spec's, or not a store)."""
 
 
+class LapackError(SweepError):
+    """The sweep's program calls LAPACK and this process has several CPU devices."""
+
+
 @dataclass(frozen=True)
 class SweepSettings(Section):
     name = "sweep"
@@ -422,7 +426,7 @@ def _refuse_lapack(lowered) -> None:
     chunk program that calls one is refused before it runs."""
     calls = sorted(set(re.findall(r"lapack_\w+", lowered.as_text())))
     if calls:
-        raise SweepError(
+        raise LapackError(
             f"this sweep's program calls LAPACK ({', '.join(calls)}: RFBL's bounds on arms of more than "
             "2 joints, GP fits or GP variances), which deadlocks with several CPU devices in one process; "
             "run it with one CPU device (no --devices, JAX_NUM_CPU_DEVICES unset) and --jobs N for more cores"
@@ -623,6 +627,13 @@ def _plugin_folders(spec: SweepSpec) -> dict[str, str]:
     return {m: str(Path(f).parent) for m, f in files.items() if f is not None and Path(f).name != "__init__.py"}
 
 
+def _import_plugins(folders: dict[str, str]) -> None:
+    """Import each plugin module of :func:`_plugin_folders` from its folder (else ``sys.path``)."""
+    for module, folder in folders.items():
+        with spec_folder(folder):
+            load_plugins((module,))
+
+
 def _missing(a: int, b: int, done: list[tuple[int, int]]) -> np.ndarray:
     """The indices in ``[a, b)`` outside the sorted, disjoint ranges ``done``."""
     todo = np.ones(b - a, bool)
@@ -705,9 +716,10 @@ def run_sweep(
     return {"trajectories": n, "already_done": int(n_done), "simulated": int(finished)}
 
 
-def _shard_worker(spec, store, chunk, shard, cpu):
+def _shard_worker(spec, store, chunk, shard, cpu, plugins):
     if cpu is not None:  # before the first computation starts XLA's thread pool
         os.sched_setaffinity(0, {cpu})
+    _import_plugins(plugins)  # a spawned process has the built-in controllers only
     run_sweep(spec, store, chunk_size=chunk, shard=shard, progress=False)
 
 
@@ -719,7 +731,9 @@ def _run_jobs(spec, store, chunk, jobs, progress) -> dict:
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [None]
     context = multiprocessing.get_context("spawn")  # no fork of a process that runs XLA
     procs = [
-        context.Process(target=_shard_worker, args=(spec, store, chunk, (k, jobs), cpus[k % len(cpus)]))
+        context.Process(
+            target=_shard_worker, args=(spec, store, chunk, (k, jobs), cpus[k % len(cpus)], _plugin_folders(spec))
+        )
         for k in range(jobs)
     ]
     bar = tqdm(total=n, initial=n_done, unit="traj", disable=not progress, file=sys.stderr, smoothing=0.1)
@@ -776,9 +790,7 @@ def open_sweep(store) -> xr.Dataset:
 def stored_spec(ds: xr.Dataset) -> SweepSpec:
     """The spec of an opened store (:func:`open_sweep`); its plugins are imported from
     where the sweep imported them, else from ``sys.path``."""
-    for module, folder in json.loads(ds.attrs.get("plugins", "{}")).items():
-        with spec_folder(folder):
-            load_plugins((module,))
+    _import_plugins(json.loads(ds.attrs.get("plugins", "{}")))
     raw = json.loads(ds.attrs["spec"])
     base = Experiment(**{f.name: f.type(**raw["base"][f.name]) for f in dataclasses.fields(Experiment)})
     return SweepSpec(

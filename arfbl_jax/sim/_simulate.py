@@ -374,6 +374,50 @@ def simulate(
     return jax.tree.map(lambda x: x.astype(float if jnp.issubdtype(x.dtype, jnp.floating) else int), sol)
 
 
+BATCHABLE = ("plant", "controller", "reference", "e0", "key")
+
+
+def simulate_batch(
+    plant: AbstractModel | TimedPayload,
+    controller: AbstractController,
+    reference: AbstractReference,
+    *,
+    batched: tuple[str, ...] = ("reference",),
+    throw: bool = False,
+    **options,
+) -> Solution:
+    """:func:`simulate` over a batch, as one compiled program that is kept: a later
+    call with arguments of the same structure (the same classes, static fields and
+    array shapes; new gains, references, perturbations, ``e0``) runs it again without
+    tracing or compiling anything.
+
+    ``batched`` names the arguments that carry a leading batch axis, any of
+    ``"plant"``, ``"controller"``, ``"reference"``, ``"e0"`` and ``"key"`` (a batch
+    of each made with ``jax.vmap``, for example ``jax.vmap(lambda k:
+    aj.SinusoidReference.random(k, n_joints=2))(keys)``); the others are shared.
+    ``options`` are :func:`simulate`'s keywords (``e0``, ``t1``, ``integrator``,
+    ``loop``, ``key``, ...).
+
+    **Returns** a :class:`Solution` with the batch axis first; a trajectory's
+    ``status`` says whether it succeeded.  With ``throw`` (not the default: a batch
+    goes on past a failed trajectory) it raises if any failed.
+    """
+    unknown = sorted(set(batched) - set(BATCHABLE))
+    if unknown or not batched:
+        raise ValueError(f"batched: names among {list(BATCHABLE)}, at least one; got {list(batched)}")
+    values = (plant, controller, reference, jnp.asarray(options.pop("e0", 0.0), dtype=float), options.pop("key", None))
+    axes = tuple(0 if name in batched else None for name in BATCHABLE)
+    return _batch(values, options, axes=axes, throw=throw)
+
+
+@eqx.filter_jit
+def _batch(values, options, *, axes, throw):
+    one = lambda plant, controller, reference, e0, key: simulate(
+        plant, controller, reference, e0=e0, key=key, throw=throw, **options
+    )
+    return jax.vmap(one, in_axes=axes)(*values)
+
+
 def _simulate(plant, controller, reference, e0, state0, divergence_threshold, loop, key, t1, integrator, throw):
     n_samples = _ratio("t1", t1, "sample_dt", integrator.sample_dt)
     per_save = _ratio("save_dt", integrator.save_dt, "sample_dt", integrator.sample_dt)
