@@ -170,6 +170,37 @@ def sweep_worker(store, trajectories, t1, chunk):
     print(json.dumps(out))
 
 
+def _cli_sweep_rate(B, flags):
+    """sim-s/s of ``arfbl-jax sweep`` (RR ARFBL, pointwise law, T = 1 s, chunks of B)
+    with ``flags``, each run its own process with the compilation cache warm: the rate
+    of the trajectories a long run adds to a short one, so that start-up, tracing and
+    the cache's loading cancel.  ``None`` if a run fails."""
+    import subprocess
+    import sys
+    import tempfile
+
+    text = (
+        f'[sweep]\ntrajectories = {4 * B}\nchunk_size = {B}\nbatch = {B}\ncontrollers = ["arfbl"]\n'
+        f'[base.run]\nt1 = {T1}\n[base.switching]\nsliding = "pointwise"\n'
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        spec = f"{tmp}/spec.toml"
+        with open(spec, "w") as f:
+            f.write(text)
+
+        def wall(n, store):
+            cmd = [sys.executable, "-m", "arfbl_jax._cli", "sweep", spec, "--out", f"{tmp}/{store}"]
+            t0 = time.perf_counter()
+            done = subprocess.run([*cmd, "--trajectories", str(n), *flags], capture_output=True, text=True)
+            if done.returncode != 0:
+                print(done.stderr[-2000:])
+                return None
+            return time.perf_counter() - t0
+
+        walls = [wall(B, "warm"), wall(B, "short"), wall(4 * B, "long")]
+        return None if None in walls else 3 * B * T1 / (walls[2] - walls[1])
+
+
 def _peak_rss_mb():
     # VmHWM, not getrusage's ru_maxrss: on Linux ru_maxrss survives exec, so a worker
     # started by a big parent would report the parent's peak.
@@ -321,7 +352,7 @@ def main():
     n_steps = round(T1 / DT)
     print(f"device: {jax.devices()[0].device_kind}, {jax.device_count()} device(s); T = {T1} s, dt = {DT} s, float64")
     print(f"{'B':>6} {'method':>14} {'compile [s]':>12} {'run [s]':>9} {'sim-s/s':>10}")
-    results, f32_gap = {}, {}
+    results, compiles, f32_gap = {}, {}, {}
 
     sim = jax.jit(jax.vmap(lambda r: aj.simulate(plant, ctrl, r, t1=T1)))
     sim_sliding = jax.jit(jax.vmap(lambda r: aj.simulate(plant, sliding, r, t1=T1).metrics))
@@ -412,6 +443,7 @@ def main():
             rate_sincos_32 = B * T1 / t_sincos_32
         for name, (c, t) in row.items():
             results[(B, name)] = B * T1 / t
+            compiles[(B, name)] = c
             print(f"{B:>6} {name:>14} {c:>12.2f} {t:>9.2f} {B * T1 / t:>10.1f}")
 
     # SciPy: one trajectory, adaptive RK45 on the same field, over the first T_SCIPY s.
@@ -471,6 +503,10 @@ def main():
         "numpy_batched": results.get((B, "numpy_batched")),
         "scipy_loop": results[(1, "scipy_loop")],
     }
+    summary["arfbl_jax_sliding"] = results[(B, "arfbl_jax_sliding")]
+    # The first call's whole cost (tracing, lowering and XLA's compile) less one run.
+    summary["compile_s_arfbl_jax"] = compiles[(B, "arfbl_jax")]
+    summary["compile_s_arfbl_jax_sliding"] = compiles[(B, "arfbl_jax_sliding")]
     summary["arfbl_jax_zoh"] = results[(B, "arfbl_jax_zoh")]
     summary["zoh_vs_continuous"] = summary["arfbl_jax_zoh"] / summary["arfbl_jax"]
     summary["arfbl_jax_f32"] = results[(B, "arfbl_jax_f32")]
@@ -552,6 +588,18 @@ def _measure_processes(B, rate_2core):
         )
         out.update(
             sweep_engine=w1["sim_s_per_s"], sweep_engine_vs_simulate=w1["sim_s_per_s"] / w1["simulate_sim_s_per_s"]
+        )
+    # `arfbl-jax sweep` as a user runs it: no flags (the machine's best setting) against
+    # one device with XLA's threads, the default before it.
+    rates = {name: _cli_sweep_rate(B, flags) for name, flags in (("default", []), ("one_device", ["--devices", "1"]))}
+    if all(rates.values()):
+        ratio = rates["default"] / rates["one_device"]
+        print(
+            f"arfbl-jax sweep, chunks of {B}: no flags {rates['default']:.1f} sim-s/s, --devices 1 "
+            f"{rates['one_device']:.1f} ({ratio:.2f}x)"
+        )
+        out.update(
+            sweep_default=rates["default"], sweep_one_device=rates["one_device"], sweep_default_vs_one_device=ratio
         )
     # Peak memory of a 100,000-trajectory metrics-only sweep (T = 0.2 s to keep the
     # benchmark short: metrics-only memory does not grow with T).

@@ -283,8 +283,8 @@ def main():
     summary["vs_pinocchio_loop"] = summary["panda_arfbl_jax"] / summary["panda_pinocchio_loop"]
     summary["vs_frax"] = summary["panda_arfbl_jax"] / summary["panda_frax"]
     summary["vs_naive"] = summary["panda_arfbl_jax"] / summary["panda_naive"]
-    summary["compile_s_arfbl_jax"] = compile_s["panda_arfbl_jax"]
-    summary["compile_s_arfbl_jax_sliding"] = compile_s["panda_arfbl_jax_sliding"]
+    summary["compile_s_panda_arfbl_jax"] = compile_s["panda_arfbl_jax"]
+    summary["compile_s_panda_arfbl_jax_sliding"] = compile_s["panda_arfbl_jax_sliding"]
     print(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in summary.items()}))
 
 

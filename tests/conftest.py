@@ -4,14 +4,14 @@ import sys
 import tempfile
 from pathlib import Path
 
-# XLA's CPU fusion emitters take 1.5-2.4x longer to compile than its elemental
-# emitters (measured on a simulate gradient, the Panda's dynamics and single eager
-# ops), and this suite compiles about 3,700 programs that run for milliseconds; run
-# time is the same within noise.  Set before JAX starts its backend, so the xdist
-# workers, notebook kernels and command-line subprocesses inherit it.
-_FAST_COMPILE = "--xla_cpu_use_fusion_emitters=false"
-if _FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FAST_COMPILE}".strip()
+# This suite compiles thousands of programs that run for milliseconds: XLA's elemental
+# emitters and LLVM without its optimisation passes compile them faster.  The tests
+# compare results made under the same flags bit for bit, and others to tolerances far
+# above rounding.  Set before JAX starts its backend, so the xdist workers, notebook
+# kernels and command-line subprocesses inherit them.
+for _flag in ("--xla_cpu_use_fusion_emitters=false", "--xla_backend_optimization_level=0"):
+    if _flag not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_flag}".strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
@@ -67,3 +67,20 @@ def pytest_unconfigure(config):
     cache = getattr(config, "_arfbl_cache", None)
     if cache is not None:
         shutil.rmtree(cache, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def reference_store(tmp_path_factory):
+    """The store of helpers.SPEC, made by the command line in this process."""
+    from helpers import _spec
+
+    from arfbl_jax._cli import main
+
+    tmp = tmp_path_factory.mktemp("ref")
+    assert main(["sweep", str(_spec(tmp)), "--out", str(tmp / "store")]) == 0
+    return tmp / "store"
+
+
+@pytest.fixture(scope="module")
+def reference_run(reference_store):
+    return aj.open_sweep(reference_store)
