@@ -95,6 +95,65 @@ class RunSettings(Section):
         check_controller("run.controller", self.controller)
 
 
+def _sinusoid(exp: "Experiment") -> SinusoidReference:
+    r, home = exp.reference, exp.reference_home
+    if r.omega is not None:
+        return SinusoidReference(jnp.asarray(r.omega, dtype=float), jnp.asarray(exp.amplitude, dtype=float), home)
+    return SinusoidReference.random(jax.random.key(r.seed), n_joints=exp.n_joints, **exp.reference_distribution)
+
+
+def _draw_sinusoid(exp: "Experiment", key, amplitude, base: SinusoidReference, random: bool) -> SinusoidReference:
+    omega = base.omega
+    if random:
+        omega = SinusoidReference.random(key, n_joints=exp.n_joints, **exp.reference_distribution).omega
+    return SinusoidReference(omega, amplitude, base.home)
+
+
+def _min_jerk(exp: "Experiment") -> MinJerkReference:
+    r, home = exp.reference, jnp.asarray(exp.home, dtype=float)
+    via = jnp.stack([home, home + jnp.asarray(exp.amplitude, dtype=float)]) if r.via is None else r.via
+    durations = jnp.ones(len(via) - 1) if r.durations is None else r.durations
+    return MinJerkReference(jnp.asarray(via, dtype=float), jnp.asarray(durations, dtype=float))
+
+
+def _draw_min_jerk(exp: "Experiment", key, amplitude, base: MinJerkReference, random: bool) -> MinJerkReference:
+    # The first via point stays (the arm starts at rest there); the others are drawn around home.
+    if not random:
+        return base
+    n_points, n = base.via.shape
+    home = jnp.asarray(exp.home, dtype=float)
+    offsets = jax.random.uniform(key, (n_points - 1, n), minval=-1.0, maxval=1.0) * amplitude
+    return MinJerkReference(jnp.concatenate([base.via[:1], home + offsets]), base.durations)
+
+
+def _given_model(exp: "Experiment", arm: RRArm) -> RRArm:
+    m = exp.model
+    return dataclasses.replace(arm, **{k: getattr(m, k) for k in FACTOR_NAMES if getattr(m, k) is not None})
+
+
+# Each model kind: the controller's model of the arm as it is known.
+_MODELS = {
+    "exact": lambda exp, arm: arm,
+    "nominal": lambda exp, arm: arm.nominal(exp.model.mass_factor, exp.model.length_factor),
+    "scaled": lambda exp, arm: arm.scaled(**{k: getattr(exp.model, f"{k}_factor") for k in FACTOR_NAMES}),
+    "given": _given_model,
+    "random": lambda exp, arm: arm.random_perturbation(jax.random.key(exp.model.seed), exp.model.delta),
+    "gp": lambda exp, arm: exp.make_gp()[0],
+}
+
+
+def _samples(exp: "Experiment") -> SampledReference:
+    return SampledReference.from_csv(exp.reference.file)
+
+
+# Each reference kind: (its reference, a sweep draw's); the samples are every draw's.
+_REFERENCES = {
+    "sinusoid": (_sinusoid, _draw_sinusoid),
+    "min_jerk": (_min_jerk, _draw_min_jerk),
+    "samples": (_samples, lambda exp, key, amplitude, base, random: base),
+}
+
+
 def _arm_field(name, doc):
     return setting(getattr(RRArm, name), doc, **POSITIVE)
 
@@ -195,7 +254,7 @@ def _given_field(name, unit):
 @dataclass(frozen=True)
 class ModelSettings(Section):
     name = "model"
-    kind: Literal["exact", "nominal", "scaled", "given", "random", "gp"] = setting(
+    kind: Literal[tuple(_MODELS)] = setting(
         "nominal",
         "the controller's model: the plant itself; `nominal` (masses and inertias x mass_factor, "
         "lengths x length_factor); `scaled` (each parameter x its factor); `given` (the parameters "
@@ -268,7 +327,7 @@ class ReferenceSettings(Section):
     interpolant of samples in a CSV file (`samples`)."""
 
     name = "reference"
-    kind: Literal["sinusoid", "min_jerk", "samples"] = setting(
+    kind: Literal[tuple(_REFERENCES)] = setting(
         "sinusoid",
         "`sinusoid` (eq. 19; a sweep draws omega per draw), `min_jerk` (via, durations; a sweep draws the via "
         "points after the first as home + U[-amplitude, amplitude]), `samples` (file; the same for every draw)",
@@ -976,65 +1035,6 @@ class Experiment(Section):
         plant = self.make_plant()
         reference = self.make_reference()
         return plant, self.build_controller(plant, self.make_model(self.make_arm()), reference), reference
-
-
-def _sinusoid(exp: "Experiment") -> SinusoidReference:
-    r, home = exp.reference, exp.reference_home
-    if r.omega is not None:
-        return SinusoidReference(jnp.asarray(r.omega, dtype=float), jnp.asarray(exp.amplitude, dtype=float), home)
-    return SinusoidReference.random(jax.random.key(r.seed), n_joints=exp.n_joints, **exp.reference_distribution)
-
-
-def _draw_sinusoid(exp: "Experiment", key, amplitude, base: SinusoidReference, random: bool) -> SinusoidReference:
-    omega = base.omega
-    if random:
-        omega = SinusoidReference.random(key, n_joints=exp.n_joints, **exp.reference_distribution).omega
-    return SinusoidReference(omega, amplitude, base.home)
-
-
-def _min_jerk(exp: "Experiment") -> MinJerkReference:
-    r, home = exp.reference, jnp.asarray(exp.home, dtype=float)
-    via = jnp.stack([home, home + jnp.asarray(exp.amplitude, dtype=float)]) if r.via is None else r.via
-    durations = jnp.ones(len(via) - 1) if r.durations is None else r.durations
-    return MinJerkReference(jnp.asarray(via, dtype=float), jnp.asarray(durations, dtype=float))
-
-
-def _draw_min_jerk(exp: "Experiment", key, amplitude, base: MinJerkReference, random: bool) -> MinJerkReference:
-    # The first via point stays (the arm starts at rest there); the others are drawn around home.
-    if not random:
-        return base
-    n_points, n = base.via.shape
-    home = jnp.asarray(exp.home, dtype=float)
-    offsets = jax.random.uniform(key, (n_points - 1, n), minval=-1.0, maxval=1.0) * amplitude
-    return MinJerkReference(jnp.concatenate([base.via[:1], home + offsets]), base.durations)
-
-
-def _given_model(exp: "Experiment", arm: RRArm) -> RRArm:
-    m = exp.model
-    return dataclasses.replace(arm, **{k: getattr(m, k) for k in FACTOR_NAMES if getattr(m, k) is not None})
-
-
-# Each model kind: the controller's model of the arm as it is known.
-_MODELS = {
-    "exact": lambda exp, arm: arm,
-    "nominal": lambda exp, arm: arm.nominal(exp.model.mass_factor, exp.model.length_factor),
-    "scaled": lambda exp, arm: arm.scaled(**{k: getattr(exp.model, f"{k}_factor") for k in FACTOR_NAMES}),
-    "given": _given_model,
-    "random": lambda exp, arm: arm.random_perturbation(jax.random.key(exp.model.seed), exp.model.delta),
-    "gp": lambda exp, arm: exp.make_gp()[0],
-}
-
-
-def _samples(exp: "Experiment") -> SampledReference:
-    return SampledReference.from_csv(exp.reference.file)
-
-
-# Each reference kind: (its reference, a sweep draw's); the samples are every draw's.
-_REFERENCES = {
-    "sinusoid": (_sinusoid, _draw_sinusoid),
-    "min_jerk": (_min_jerk, _draw_min_jerk),
-    "samples": (_samples, lambda exp, key, amplitude, base, random: base),
-}
 
 
 def check_model(key: str, kind: str, gp: bool, settings: "ControllerSettings | None" = None, where="", axes=()) -> None:
