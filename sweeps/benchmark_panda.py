@@ -11,7 +11,10 @@ process:
 - ``panda_pinocchio_loop``: Pinocchio's C++ RNEA (controller) and ABA (plant) called
   per trajectory and stage from a Python RK4 loop.
 
-``panda_arfbl_jax_sliding`` is the package's default treatment of the hard law.  A
+``panda_arfbl_jax_sliding`` is the package's default treatment of the hard law, and
+``panda_arfbl_jax_sliding_plain_jvp`` the same with the arm's forward dynamics
+differentiated by JAX through the CRBA and the Cholesky factorisation instead of the
+package's rule.  A
 short horizon (``T`` below) keeps the run within minutes; the figures are simulated
 seconds per wall-clock second (rate does not depend on ``T``) and closed-loop
 evaluations (4 per RK4 step) per second.  Compile time is reported separately.  The
@@ -33,6 +36,7 @@ import numpy as np
 import arfbl_jax as aj
 from arfbl_jax import robots
 from arfbl_jax.plants._dynamics import AbstractModel
+from arfbl_jax.plants._serial import _cholesky
 
 DT, K_RHO, EPS = 1e-3, 1000.0, 0.5
 G = 9.81  # frax's gravity is fixed at 9.81 along -z
@@ -61,6 +65,33 @@ class FraxModel(AbstractModel):
 
     def forward_dynamics(self, q, qdot, tau):
         return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(self.M(q)), tau - self.n(q, qdot))
+
+
+class PlainJVPArm(AbstractModel):
+    """The arm with its forward dynamics differentiated through the CRBA and the
+    Cholesky factorisation, as JAX does without the package's rule (one RNEA tangent
+    and a solve with the factor already made)."""
+
+    arm: aj.SerialArm
+
+    @property
+    def n_joints(self):
+        return self.arm.n_joints
+
+    def M(self, q):
+        return self.arm.M(q)
+
+    def n(self, q, qdot):
+        return self.arm.n(q, qdot)
+
+    def g(self, q):
+        return self.arm.g(q)
+
+    def inverse_dynamics(self, q, qdot, qdd):
+        return self.arm.inverse_dynamics(q, qdot, qdd)
+
+    def forward_dynamics(self, q, qdot, tau):
+        return self.arm._solve(_cholesky(self.arm._crba(q)), tau - self.arm.n(q, qdot))
 
 
 def _motion_transform(R, p):
@@ -244,6 +275,7 @@ def main():
     variants = {
         "panda_arfbl_jax": (arm, known, "pointwise"),
         "panda_arfbl_jax_sliding": (arm, known, "equivalent"),
+        "panda_arfbl_jax_sliding_plain_jvp": (PlainJVPArm(arm), PlainJVPArm(known), "equivalent"),
         "panda_naive": (NaiveArm(arm), NaiveArm(known), "pointwise"),
         "panda_frax": (frax_plant, None, "pointwise"),
     }
@@ -285,6 +317,9 @@ def main():
     summary["vs_naive"] = summary["panda_arfbl_jax"] / summary["panda_naive"]
     summary["compile_s_panda_arfbl_jax"] = compile_s["panda_arfbl_jax"]
     summary["compile_s_panda_arfbl_jax_sliding"] = compile_s["panda_arfbl_jax_sliding"]
+    summary["compile_s_panda_arfbl_jax_sliding_plain_jvp"] = compile_s["panda_arfbl_jax_sliding_plain_jvp"]
+    summary["sliding_vs_pointwise"] = summary["panda_arfbl_jax_sliding"] / summary["panda_arfbl_jax"]
+    summary["sliding_vs_plain_jvp"] = summary["panda_arfbl_jax_sliding"] / summary["panda_arfbl_jax_sliding_plain_jvp"]
     print(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in summary.items()}))
 
 

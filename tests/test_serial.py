@@ -1,6 +1,7 @@
 """SerialArm: the RR closed form, Pinocchio on the shipped URDFs, energy, perturbations,
 payloads and URDF errors."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -177,6 +178,34 @@ def test_gradient_wrt_inertials_matches_finite_differences():
     h = 1e-6
     fd = np.array([(f(s0.at[i].add(h)) - f(s0.at[i].add(-h))) / (2 * h) for i in range(arm.n_joints)])
     np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-8 * np.abs(fd).max())
+
+
+def test_forward_dynamics_derivatives_are_those_of_the_solve():
+    """The forward dynamics' own JVP rule (an RNEA tangent solved with the factor) gives
+    the derivatives of ``M(q)^{-1} (tau - n(q, qdot))`` differentiated as written, in
+    every argument at once and in each alone (reverse mode, its transpose, is checked
+    against finite differences by the inertial-gradient test)."""
+    arm = PANDA4.with_friction(viscous=0.3, coulomb=0.2)
+    q, qd, _, tau = (jnp.asarray(x[0]) for x in random_states(arm, 1, seed=8))
+    plain = lambda a, q, qd, tau: jnp.linalg.solve(a.M(q), tau - a.n(q, qd))
+    rule = lambda a, q, qd, tau: a.forward_dynamics(q, qd, tau)
+    primals = (arm, q, qd, tau)
+    rng = np.random.default_rng(9)
+    # Directions: all arguments at once, then each alone (stacked, one program each).
+    full = jax.tree.map(lambda x: rng.normal(size=jnp.shape(x)), primals)
+    masks = np.vstack([np.ones(4), np.eye(4)])  # (direction, argument)
+    tangents = tuple(
+        jax.tree.map(lambda x, m=m: jnp.asarray(m.reshape(-1, *[1] * np.ndim(x)) * x), t) for m, t in zip(masks.T, full)
+    )
+    # An inertia tensor moves symmetrically (the RNEA and the CRBA read different entries).
+    sym = lambda t: eqx.tree_at(
+        lambda t: t[0].rotational_inertia, t, t[0].rotational_inertia + t[0].rotational_inertia.mT
+    )
+    tangents = sym(tangents)
+    jvps = lambda f: jax.jit(jax.vmap(lambda t: jax.jvp(f, primals, t)))(tangents)
+    (y, dy), (y_ref, dy_ref) = jvps(rule), jvps(plain)
+    np.testing.assert_allclose(y, y_ref, rtol=1e-12)
+    np.testing.assert_allclose(dy, dy_ref, rtol=1e-9, atol=1e-12 * float(jnp.abs(dy_ref).max()))
 
 
 def test_payload_matches_pinocchio():

@@ -436,8 +436,10 @@ class SerialArm(AbstractRigidBody):
         return self._stack(self._rnea(q, qdot, qdd), q[0]) + self._friction(qdot)
 
     def forward_dynamics(self, q, qdot, tau):
-        b = tau - self.n(q, qdot)
-        return self._stack(_cholesky_solve(self._crba(q), [b[i] for i in range(self.n_joints)]), q[0])
+        return _forward_dynamics(self, q, qdot, tau)
+
+    def _solve(self, factor, b):
+        return self._stack(_substitute(*factor, [b[i] for i in range(self.n_joints)]), b[0])
 
     # -- kinematics and energy -----------------------------------------------------
 
@@ -556,10 +558,35 @@ class SerialArm(AbstractRigidBody):
         return cls(**{**chain_from_urdf(path, tip_link), "gravity": gravity, **kwargs})
 
 
-def _cholesky_solve(A, b):
-    """``A^{-1} b`` for a symmetric positive-definite ``A`` (rows of scalars), by an
-    unrolled Cholesky factorisation ``A = L L^T``."""
-    n = len(b)
+@eqx.filter_custom_jvp
+def _forward_dynamics(arm: SerialArm, q, qdot, tau):
+    return arm._solve(_cholesky(arm._crba(q)), tau - arm.n(q, qdot))
+
+
+@_forward_dynamics.def_jvp
+def _forward_dynamics_jvp(primals, tangents):
+    # M(q) qdd + n(q, qdot) = tau, differentiated: M dqdd = dtau - d[M(q) a + n(q, qdot)]
+    # at a = qdd held fixed, the tangent of the inverse dynamics (one RNEA's) solved with
+    # the factor already made.  Differentiating the CRBA and the factorisation instead
+    # is several times the program (the hard law's sliding treatment differentiates the
+    # plant at every stage).
+    arm, q, qdot, tau = primals
+    d_arm, dq, dqdot, dtau = tangents
+    factor = _cholesky(arm._crba(q))
+    qdd = arm._solve(factor, tau - arm.n(q, qdot))
+    rhs = jnp.zeros_like(qdd) if dtau is None else dtau
+    if jax.tree.leaves((d_arm, dq, dqdot)):
+        _, d_id = eqx.filter_jvp(
+            lambda arm, q, qdot: arm.inverse_dynamics(q, qdot, qdd), (arm, q, qdot), (d_arm, dq, dqdot)
+        )
+        rhs = rhs if d_id is None else rhs - d_id
+    return qdd, arm._solve(factor, rhs)
+
+
+def _cholesky(A):
+    """The factor ``L`` of ``A = L L^T`` for a symmetric positive-definite ``A`` (rows of
+    scalars), unrolled, with the reciprocals of its diagonal."""
+    n = len(A)
     L = [[0.0] * n for _ in range(n)]
     inv_diag = [None] * n
     for j in range(n):
@@ -573,6 +600,12 @@ def _cholesky_solve(A, b):
         for i in range(j, n):
             L[i][j] = column[i - j]
         inv_diag[j] = column[-1]
+    return L, inv_diag
+
+
+def _substitute(L, inv_diag, b):
+    """``(L L^T)^{-1} b`` by forward and back substitution."""
+    n = len(b)
     y = [None] * n
     for i in range(n):
         s = _add(b[i], *(_neg(_mul(L[i][k], y[k])) for k in range(i)))

@@ -468,12 +468,15 @@ def _stage_state(tree):
     return jax.tree.unflatten(treedef, materialised(*leaves)) if leaves else tree
 
 
-def _erk_step(tableau, field, t, y, f0, dt, extras=None):
-    """One step of the explicit Runge--Kutta method of a diffrax ``ButcherTableau``
-    given the first stage ``f0 = field(t, y)``.  Where each stage uses only the one
-    before (classical RK4, Heun, Euler) the stages are a loop, so that ``field`` is
-    traced once; other tableaus are unrolled.  ``extras``, if given, holds one more
-    argument of ``field`` for each later stage (stacked on a leading axis)."""
+def _erk_step(tableau, field, t, y, dt, extras=None, f0=None):
+    """One step of the explicit Runge--Kutta method of a diffrax ``ButcherTableau``.
+    ``field(t, y, *extra)`` gives the rate and what is observed there, ``(k, aux)``;
+    the step returns the new state and the ``aux`` of its first stage, at ``(t, y)``.
+    Where each stage uses only the one before (classical RK4, Heun, Euler) the stages
+    are a loop, so that ``field`` is traced once; other tableaus are unrolled.  Given
+    ``f0 = field(t, y)`` the loop starts at the second stage, else at the first.
+    ``extras``, if given, holds one more argument of ``field`` for each stage the loop
+    evaluates (stacked on a leading axis)."""
     extra = lambda i: () if extras is None else (jax.tree.map(lambda x: x[i], extras),)
 
     def combine(weights, ks):
@@ -483,67 +486,80 @@ def _erk_step(tableau, field, t, y, f0, dt, extras=None):
     if None not in a:
         # In the state's precision (float32 mode runs no float64 operation).
         dtype = jnp.result_type(*jax.tree.leaves(y))
-        c, b, a = (jnp.asarray(x, dtype) for x in (tableau.c, tableau.b_sol[1:], a))
+        first = f0 is None  # the first stage is the loop's too; it reads k = 0: y + 0 dt 0 is y
+        c, a = (jnp.asarray(np.append(0.0, x) if first else x, dtype) for x in (tableau.c, a))
+        b = jnp.asarray(tableau.b_sol if first else tableau.b_sol[1:], dtype)
 
-        def stage(i, carry):
+        def stage(carry, i):
             k, total = carry
             y_i = _stage_state(jax.tree.map(lambda y0, kk: y0 + a[i] * dt * kk, y, k))
-            k = field(t + c[i] * dt, y_i, *extra(i))
-            return k, jax.tree.map(lambda s, kk: s + b[i] * kk, total, k)
+            k, out = field(t + c[i] * dt, y_i, *extra(i))
+            return (k, jax.tree.map(lambda s, kk: s + b[i] * kk, total, k)), out
 
-        total = jax.tree.map(lambda k: tableau.b_sol[0] * k, f0)
-        _, total = jax.lax.fori_loop(0, len(a), stage, (f0, total))
-        return jax.tree.map(lambda y0, s: y0 + dt * s, y, total)
-    ks = [f0]
-    for i, (c, a_row) in enumerate(zip(tableau.c, tableau.a_lower)):
-        ks.append(field(t + c * dt, _stage_state(combine(a_row, ks)), *extra(i)))
-    return combine(tableau.b_sol, ks)
+        if first:
+            zeros = jax.tree.map(jnp.zeros_like, y)
+            (_, total), out = jax.lax.scan(stage, (zeros, zeros), jnp.arange(len(b)))
+            aux = jax.tree.map(lambda x: x[0], out)
+        else:
+            total = jax.tree.map(lambda k: tableau.b_sol[0] * k, f0[0])
+            _, total = jax.lax.fori_loop(0, len(b), lambda i, carry: stage(carry, i)[0], (f0[0], total))
+            aux = f0[1]
+        return jax.tree.map(lambda y0, s: y0 + dt * s, y, total), aux
+    ks, aux = ([], None) if f0 is None else ([f0[0]], f0[1])
+    rows = ((0.0, *tableau.c), ((), *tableau.a_lower)) if f0 is None else (tableau.c, tableau.a_lower)
+    for i, (c, a_row) in enumerate(zip(*rows)):
+        k, out = field(t + c * dt, _stage_state(combine(a_row, ks)) if ks else y, *extra(i))
+        ks.append(k)
+        aux = out if aux is None else aux
+    return combine(tableau.b_sol, ks), aux
+
+
+def _zeros(shapes):
+    return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
 
 
 def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
     tableau = (integ.solver or RK4()).tableau
     substeps = _ratio("sample_dt", integ.sample_dt, "dt", integ.dt)
     reference = args[2]
-    field = lambda t, y, p: closed_loop(t, y, *args, phase=p)[0]
-    # The closed loop is traced about 3 times, not 10 (RK stages in a loop, fixed steps
-    # in a loop, one sample per block body), which compiles and runs faster than
-    # unrolled stages (docs/benchmarks.md).
+    # The closed loop is compiled twice (once in the loop, once for the last sample),
+    # not 10 times (RK stages, the first too, in a loop, fixed steps in a loop, one
+    # sample per block body): it compiles and runs faster than unrolled stages
+    # (docs/benchmarks.md).
     # A reference's phase (the sinusoid's sines and cosines, most of an evaluation's
     # cost) is computed once per save block and shifted from there (a rotation, a
     # complex product per stage, within 1e-15 of the sines over a block).
-    offsets = jnp.asarray(np.append(tableau.c, 1.0) * integ.dt, jnp.result_type(float))
+    offsets = jnp.asarray(np.append(np.append(0.0, tableau.c), 1.0) * integ.dt, jnp.result_type(float))
     rotations = reference.phase(offsets)
     stage_rotations, step_rotation = jax.tree.map(lambda x: x[:-1], rotations), jax.tree.map(lambda x: x[-1], rotations)
+    # What is observed, as zeros: the loops' carries need its structure (traced, not run).
+    no_obs = _zeros(jax.eval_shape(observe, 0.0, y0))
 
-    def step(t, y, p, f0):
+    def step(t, y, p):
         # Each stage rotates the step's phasor by its own offset, inside its own
         # evaluation: all stages' phasors formed at once would be two more fusions
-        # over (B, stage, K, joint) per step, and slower.
-        stage_field = lambda t, y, r=None: field(t, y, reference.shift(p, r))  # r: None without a phase
-        y = _erk_step(tableau, stage_field, t, y, f0, integ.dt, stage_rotations)
+        # over (B, stage, K, joint) per step, and slower.  The observation at (t, y)
+        # is the first stage's: one evaluation serves both.
+        stage_field = lambda t, y, r=None: closed_loop(t, y, *args, phase=reference.shift(p, r))
+        y, obs = _erk_step(tableau, stage_field, t, y, integ.dt, stage_rotations)
         # Materialised together: two fusions, one for each of the sines and cosines,
         # would each read the step's phasor and rotation again.
-        return y, _stage_state(reference.shift(p, step_rotation))
+        return y, _stage_state(reference.shift(p, step_rotation)), obs
 
     def sample(carry):
-        # The observation at (t, y) is the first stage of the step from (t, y): one
-        # evaluation serves both (a diffrax solver.step would evaluate it again, and
-        # its stage loop materialises a stage buffer, which is slower).
         k, y, p, acc = carry
         t = k.astype(float) * integ.sample_dt
-        f0, obs = closed_loop(t, y, *args, phase=p)
-        yp = step(t, y, p, f0)
+        if substeps == 1:
+            y, p, obs = step(t, y, p)
+        else:
+            # A loop: compile time and memory do not grow with sample_dt / dt.
+            def substep(j, c):
+                y, p, first = c
+                y, p, obs = step(t + j.astype(float) * integ.dt, y, p)
+                return y, p, jax.tree.map(lambda o, f: jnp.where(j == 0, o, f), obs, first)
 
-        def substep(j, yp):
-            tj = t + j.astype(float) * integ.dt
-            return step(tj, *yp, field(tj, *yp))
-
-        # A loop: compile time and memory do not grow with sample_dt / dt.  Not even an
-        # empty one where a sample is one step: its body would be traced, linearised
-        # and compiled all the same.
-        if substeps > 1:
-            yp = jax.lax.fori_loop(1, substeps, substep, yp)
-        return (k + 1, *yp, acc.update(obs, k, marks)), obs
+            y, p, obs = jax.lax.fori_loop(0, substeps, substep, (y, p, no_obs))
+        return (k + 1, y, p, acc.update(obs, k, marks)), obs
 
     # Checkpointed: reverse-mode AD keeps one carry per save block and recomputes the
     # block (memory O(n_save), not O(n_steps)); no effect on the forward pass.
@@ -557,13 +573,12 @@ def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
             carry, obs = sample(carry)
             return (carry, jax.tree.map(lambda f, o: jnp.where(j == 0, o, f), first, obs)), None
 
-        first = jax.tree.map(jnp.zeros_like, obs0)
-        (carry, obs), _ = jax.lax.scan(body, (carry, first), jnp.arange(per_save))
+        (carry, obs), _ = jax.lax.scan(body, (carry, no_obs), jnp.arange(per_save))
         k, y, _, acc = carry
         return (k, y, acc), obs
 
-    obs0 = observe(0.0, y0)
-    acc0 = _Accumulator.start(obs0.tau)
+    # The first sample's total variation reads no previous torque: zeros serve.
+    acc0 = _Accumulator.start(no_obs.tau)
     (k, y1, acc), saved = jax.lax.scan(block, (jnp.asarray(0), y0, acc0), length=n_samples // per_save)
     last = observe(k.astype(float) * integ.sample_dt, y1)
     acc = acc.update(last, k, marks)
@@ -629,12 +644,14 @@ def _sampled(y0, args, key, n_samples, per_save, marks, integ):
 
     def advance(k, y, mem):
         obs, tau, state_next, mem = control(k, y, mem)
-        field = lambda t, x: (x[1], plant.at(t).forward_dynamics(x[0], x[1], tau))
+        field = lambda t, x: ((x[1], plant.at(t).forward_dynamics(x[0], x[1], tau)), None)
         t0 = k.astype(float) * tick
 
         def step(j, x):
+            # The first stage outside the loop: the plant's few operations would not pay
+            # for one more iteration.
             tj = t0 + j * integ.dt
-            return _erk_step(tableau, field, tj, x, field(tj, x), integ.dt)
+            return _erk_step(tableau, field, tj, x, integ.dt, f0=field(tj, x))[0]
 
         # A loop even for a few steps: unrolled, the RR plant's 4 steps run slower.
         x = step(0.0, (y[0], y[1]))
