@@ -1,5 +1,7 @@
 import json
+import os
 import re
+import stat
 import subprocess
 import sys
 from pathlib import Path
@@ -65,6 +67,14 @@ def test_bad_config_is_one_line_and_writes_nothing(tmp_path, capsys):
     assert not out.exists() and list(tmp_path.iterdir()) == [tmp_path / "run.toml"]
 
 
+def test_a_run_that_fails_leaves_no_folder_behind(tmp_path, capsys):
+    (tmp_path / "gp.npz").write_bytes(b"not a zip file")
+    config = _write(tmp_path, f"[model]\nkind = 'gp'\n[gp]\nmodel_file = '{tmp_path / 'gp.npz'}'\n")
+    assert main(["simulate", str(config), "--out", str(tmp_path / "new" / "run.nc")]) == 2
+    assert "gp.npz: not a readable .npz file" in capsys.readouterr().err
+    assert not (tmp_path / "new").exists()
+
+
 def test_failed_run_is_written_with_its_status(tmp_path, capsys):
     out = tmp_path / "run.nc"
     text = (
@@ -88,6 +98,15 @@ def test_output_paths_are_checked_before_the_run(tmp_path, capsys):
     assert "--save-gp" in capsys.readouterr().err and not (tmp_path / "run.nc").exists()
     assert main(["reproduce", "--out", str(tmp_path / "file")]) == 2
     assert "cannot write there" in capsys.readouterr().err
+    # A link, a pipe or a device at the output path is not replaced by a file.
+    os.symlink(tmp_path / "file", tmp_path / "link.nc")
+    os.mkfifo(tmp_path / "fifo.nc")
+    for special in ("link.nc", "fifo.nc", "/dev/null"):
+        path = tmp_path / special
+        assert main(["simulate", config, "--out", str(path)]) == 2
+        assert f"{path}: exists and is not a regular file" in capsys.readouterr().err
+    assert (tmp_path / "link.nc").is_symlink() and (tmp_path / "file").read_text() == ""
+    assert stat.S_ISFIFO(os.stat(tmp_path / "fifo.nc").st_mode) and stat.S_ISCHR(os.stat("/dev/null").st_mode)
 
 
 def test_non_utf8_config_is_named(tmp_path, capsys):

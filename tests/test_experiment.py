@@ -116,6 +116,17 @@ def test_sample_step_from_toml():
         ({"plant": {"robot": "panda"}, "gains": {"kp": [1.0, 2.0]}}, "gains.kp: expected a number or 7 values"),
         ({"plant": {"robot": "iiwa14"}, "model": {"kind": "scaled"}}, "model.kind: 'scaled' needs plant.robot = 'rr'"),
         ({"plant": {"robot": "panda", "payload_com": [0.0, 0.1]}}, "plant.payload_com: expected 3 values"),
+        (
+            {"gains": {"kp": 10**400}},
+            r"gains.kp: expected number or list of \(number\), got 100000000000... \(401 char",
+        ),
+        ({"run": {"t1": -(10**400)}}, r"run.t1: -10000000000... \(402 characters\) is beyond a float"),
+        ({"run": {"t1": 1e300}}, r"run.t1 / integrator.dt = 1e\+303 steps; at most 2\^31 - 1"),
+        ({"integrator": {"dt": 1e-300, "sample_dt": 1e-3}}, "run.t1 / integrator.dt = 1e\\+301 steps"),
+        (
+            {"run": {"t1": 2e6}, "integrator": {"save_dt": 1e-3}},
+            r"run.t1 = 2000000.0: the saved series of one run take",
+        ),
     ],
 )
 def test_chain_settings_are_checked(raw, match):

@@ -285,6 +285,9 @@ def test_model_file_round_trip_and_weights_used_as_given(tmp_path, gp):
         (dict(alpha=np.ones((9, 2))), "alpha must have shape \\(10, 2\\)"),
         (dict(variance=np.array([1.0, -1.0])), "variance must be > 0"),
         (dict(X=np.full((10, 6), np.inf)), "X must be finite"),
+        (dict(X=np.zeros((10, 0))), "X is empty \\(shape \\(10, 0\\)\\)"),
+        (dict(alpha=np.ones((10, 2), complex)), "alpha must hold real numbers, got complex128"),
+        (dict(X=np.zeros((10, 6), "U3")), "X must hold real numbers"),
     ],
 )
 def test_bad_model_files_rejected(tmp_path, change, match):
@@ -296,6 +299,35 @@ def test_bad_model_files_rejected(tmp_path, change, match):
     (tmp_path / "junk.npz").write_bytes(b"not a zip file")
     with pytest.raises(ValueError, match="not a readable .npz"):
         aj.GPModel.load(tmp_path / "junk.npz")
+
+
+def test_a_model_file_too_large_to_hold_is_refused_from_its_header(tmp_path):
+    """A small file whose array would not fit in memory (zeros compress to nothing) is
+    refused before anything is allocated."""
+    import zipfile
+
+    arrays = dict(X=np.zeros((10, 6)), lengthscale=np.ones((2, 6)), variance=np.ones(2), alpha=np.ones((10, 2)))
+    huge = tmp_path / "bomb.npz"
+    with zipfile.ZipFile(huge, "w", zipfile.ZIP_DEFLATED) as z:
+        for k, v in arrays.items():
+            if k != "X":
+                z.writestr(f"{k}.npy", _npy_bytes(v))
+        with z.open("X.npy", "w", force_zip64=True) as f:
+            np.lib.format.write_array_header_1_0(f, {"descr": "<f8", "fortran_order": False, "shape": (10**5, 10**4)})
+            block = bytes(1 << 20)
+            for _ in range(100):  # 100 MB of the declared 8 GB: enough to make the point
+                f.write(block)
+    assert huge.stat().st_size < 1 << 20
+    with pytest.raises(ValueError, match=r"X has shape \(100000, 10000\), more than 1e\+08 values"):
+        aj.GPModel.load(huge)
+
+
+def _npy_bytes(a):
+    import io
+
+    buf = io.BytesIO()
+    np.save(buf, a)
+    return buf.getvalue()
 
 
 @pytest.fixture(scope="module")

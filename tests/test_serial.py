@@ -287,6 +287,45 @@ def write_urdf(tmp_path, *parts):
         (
             (
                 URDF_LINK.format("a", 1),
+                URDF_JOINT.format("j1", "revolute", "base", "a").replace("<axis", '<origin xyz="nan 0 0"/><axis'),
+            ),
+            None,
+            "joint 'j1': <origin> must be finite numbers, got xyz [nan, 0.0, 0.0]",
+        ),
+        (
+            (
+                URDF_LINK.format("a", 1),
+                URDF_JOINT.format("j1", "revolute", "base", "a").replace("<axis", '<origin rpy="0 inf 0"/><axis'),
+            ),
+            None,
+            "joint 'j1': <origin> must be finite numbers, got xyz [0.0, 0.0, 0.0], rpy [0.0, inf, 0.0]",
+        ),
+        (
+            (
+                URDF_LINK.format("a", 1).replace("<mass", '<origin xyz="0 0 nan"/><mass'),
+                URDF_JOINT.format("j1", "revolute", "base", "a"),
+            ),
+            None,
+            "link 'a' <inertial>: <origin> must be finite numbers",
+        ),
+        (
+            (URDF_LINK.format("a", "nan"), URDF_JOINT.format("j1", "revolute", "base", "a")),
+            None,
+            "link 'a': <mass> and <inertia> must be finite numbers",
+        ),
+        (
+            (
+                URDF_LINK.format("a", 1),
+                URDF_JOINT.format("j1", "revolute", "base", "a").replace(
+                    "<axis", '<limit lower="nan" upper="1" effort="1" velocity="1"/><axis'
+                ),
+            ),
+            None,
+            "joint 'j1': <limit lower> must be a number, got nan",
+        ),
+        (
+            (
+                URDF_LINK.format("a", 1),
                 URDF_LINK.format("b", 1),
                 URDF_JOINT.format("j1", "revolute", "base", "a"),
                 URDF_JOINT.format("j2", "revolute", "base", "b"),

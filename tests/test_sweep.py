@@ -1,4 +1,6 @@
+import dataclasses
 import math
+import os
 import shutil
 from pathlib import Path
 
@@ -76,13 +78,67 @@ def test_strays_and_overlapping_chunks_are_refused(tmp_path, reference_store):
         aj.open_sweep(store)
 
 
+def test_chunks_from_elsewhere_are_refused_and_simulated_again(tmp_path, reference_store, reference_run, capsys):
+    """A chunk copied over another's name, or one from a store of another seed under the
+    right name, passes its checksum: open and report refuse it, naming the file, and a
+    resume simulates it again."""
+    store = tmp_path / "store"
+    shutil.copytree(reference_store, store)
+    first, second, _ = sorted((store / "chunks").glob("*.nc"))
+    copy = second.with_name(second.name.split(".")[0] + "." + first.name.split(".", 1)[1])
+    second.unlink()
+    shutil.copy(first, copy)
+    with pytest.raises(aj.SweepError, match=f"{copy.name} holds trajectories 0-5, not those of its name"):
+        aj.open_sweep(store)
+    assert main(["report", str(store), "--out", str(tmp_path / "report")]) == 2
+    assert f"{copy.name} holds trajectories 0-5" in capsys.readouterr().err
+    other = tmp_path / "other"  # another seed: the same trajectories of other draws
+    spec = aj.SweepSpec.load(_spec(tmp_path))
+    aj.run_sweep(
+        dataclasses.replace(spec, sweep=dataclasses.replace(spec.sweep, seed=1)), other, trajectories=5, progress=False
+    )
+    (theirs,) = (other / "chunks").glob("*.nc")
+    copy.unlink()
+    first.unlink()
+    shutil.copy(theirs, store / "chunks" / theirs.name)
+    with pytest.raises(aj.SweepError, match=f"{theirs.name} made by another spec"):
+        aj.open_sweep(store)
+    assert main(["sweep", str(_spec(tmp_path)), "--out", str(store)]) == 0
+    assert "made by another spec (hash" in capsys.readouterr().err
+    for k, v in _records(reference_run).items():
+        np.testing.assert_array_equal(_records(aj.open_sweep(store))[k], v, err_msg=k)
+
+
+def test_a_second_writer_is_refused_at_once(tmp_path, reference_store):
+    """While a writer holds a store, a second writer of its shard, or one of another
+    layout (chunk size, shard count), is refused naming the first; shards of one
+    layout share the store; a writer that ended holds nothing."""
+    from arfbl_jax.experiments._sweep import _writing
+
+    store = tmp_path / "store"
+    shutil.copytree(reference_store, store)
+    spec = aj.SweepSpec.load(_spec(tmp_path))
+    with _writing(store, [0], 1, 5):
+        with pytest.raises(aj.SweepError, match=f"shard 0/1 is being written by pid {os.getpid()} on "):
+            aj.run_sweep(spec, store, progress=False)
+        with pytest.raises(aj.SweepError, match="in 1 shard.s. of 5 trajectories a chunk: this run's chunks would"):
+            aj.run_sweep(spec, store, chunk_size=7, progress=False)
+    with _writing(store, [1], 2, 5):
+        assert aj.run_sweep(spec, store, shard=(0, 2), progress=False)["simulated"] == 0
+    assert aj.run_sweep(spec, store, chunk_size=7, progress=False)["simulated"] == 0
+
+
 def test_broken_stores_name_the_problem(tmp_path):
     spec = aj.SweepSpec.load(_spec(tmp_path))
     (tmp_path / "s").mkdir()
-    (tmp_path / "s" / "spec.json").write_text("{ not json")
-    for call in (lambda: aj.open_sweep(tmp_path / "s"), lambda: aj.run_sweep(spec, tmp_path / "s")):
-        with pytest.raises(aj.SweepError, match="spec.json: not a sweep store's spec"):
-            call()
+    for text, fault in (
+        ("{ not json", "Expecting"),
+        ('{"hash": "0", "spec": {"sweep": {}}}', "its spec lacks grid, random"),
+    ):
+        (tmp_path / "s" / "spec.json").write_text(text)
+        for call in (lambda: aj.open_sweep(tmp_path / "s"), lambda: aj.run_sweep(spec, tmp_path / "s")):
+            with pytest.raises(aj.SweepError, match=f"spec.json: not a sweep store's spec \\({fault}"):
+                call()
     with pytest.raises(aj.ConfigError, match="--trajectories: must be in"):
         aj.run_sweep(spec, tmp_path / "t", trajectories=10**12)
     assert not (tmp_path / "t").exists()

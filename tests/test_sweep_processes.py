@@ -2,12 +2,14 @@
 devices, with fused loops, as jobs, and the command line's default setting (a file of
 its own so that the test run can give it a worker of its own)."""
 
+import contextlib
 import os
 import shutil
 import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -84,7 +86,7 @@ def test_kills_and_damage_leave_a_store_that_resumes_to_the_uninterrupted_one(tm
     data = bytearray(second.read_bytes())
     data[len(data) // 2 : len(data) // 2 + 8] = b"\x00\xff" * 4
     second.write_bytes(bytes(data))
-    with pytest.raises(aj.SweepError, match=f"damaged chunks.*{first.name}, {second.name}"):
+    with pytest.raises(aj.SweepError, match=f"{first.name} damaged.*{second.name} damaged"):
         aj.open_sweep(store)
     assert main(["sweep", str(spec), "--out", str(store)]) == 0
     assert capsys.readouterr().err.count("damaged (checksum does not match)") == 2
@@ -257,12 +259,38 @@ def test_fused_loops_compile_a_loop_as_one_function(tmp_path, reference_run, cap
     assert not (tmp_path / "not-run").exists()
 
 
+def _workers(pid: int) -> list[int]:
+    """The multiprocessing workers that process ``pid`` spawned (not its resource tracker)."""
+    out = []
+    for proc in Path("/proc").glob("[0-9]*"):
+        with contextlib.suppress(OSError, IndexError, ValueError):
+            ppid = int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            cmdline = (proc / "cmdline").read_bytes()
+            if ppid == pid and b"spawn_main" in cmdline and b"resource_tracker" not in cmdline:
+                out.append(int(proc.name))
+    return out
+
+
 def test_jobs_make_the_one_process_store(tmp_path, reference_run, capsys):
     """``--jobs 2``: the shards in two child processes, pinned to a core each, make the
-    store of one process, bit for bit; bad counts are refused."""
+    store of one process, bit for bit; its workers die with it (``kill -9`` of the
+    parent), and the store resumes; bad counts are refused."""
     spec, store = _spec(tmp_path), tmp_path / "jobs"
+    parent = subprocess.Popen(
+        [sys.executable, "-m", "arfbl_jax._cli", "sweep", str(spec), "--out", str(store), "--jobs", "2"]
+    )
+    deadline = time.time() + 120
+    while len(workers := _workers(parent.pid)) < 2 and time.time() < deadline and parent.poll() is None:
+        time.sleep(0.05)
+    assert len(workers) == 2, "the two workers did not start"
+    parent.kill()
+    parent.wait()
+    deadline = time.time() + 20
+    while any(Path(f"/proc/{w}").exists() for w in workers) and time.time() < deadline:
+        time.sleep(0.05)
+    assert not any(Path(f"/proc/{w}").exists() for w in workers), "a worker outlived its parent"
     assert main(["sweep", str(spec), "--out", str(store), "--jobs", "2"]) == 0
-    assert "12 trajectories (0 were done, 12 simulated now)" in capsys.readouterr().out
+    assert "12 trajectories (" in capsys.readouterr().out
     for k, v in _records(reference_run).items():
         np.testing.assert_array_equal(aj.open_sweep(store)[k].values, v)
     assert main(["sweep", str(spec), "--out", str(store), "--jobs", "0"]) == 2

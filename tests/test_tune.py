@@ -306,6 +306,7 @@ def test_cvar_and_its_gradient_weights():
         ("[tune]\nlinear = ['kp']\n", "tune.linear"),
         ("[tune]\nmethod = ['cmaes']\nbudget = 10\n", "tune.budget: at least population x train_trajectories = 128"),
         ("[tune]\nmethod = 'annealing'\n", "tune.method"),
+        ("[tune]\nmethod = []\n", "tune.method: name at least one tuner"),
         ("[tune]\ntorque_weight = 1.0\n", "tune.torque_limit: needed"),
         ("[tune]\ntorque_weight = 1.0\ntorque_limit = [1.0, 2.0, 3.0]\n", "tune.torque_limit: a number or 2"),
         ("[tune]\ncvar_alpha = 0.0\n", "tune.cvar_alpha"),

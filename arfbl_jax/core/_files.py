@@ -12,22 +12,37 @@ from pathlib import Path
 import xarray as xr
 
 
+def _replaceable(path: Path) -> Path:
+    # Writing is a rename onto the path: it would replace a device, a pipe or a link
+    # itself with a regular file.
+    if path.is_symlink() or (path.exists() and not path.is_file()):
+        raise OSError(f"{path}: exists and is not a regular file; not replaced")
+    return path
+
+
 def check_writable(path: str | Path, *, folder: bool = False) -> Path:
-    """Before any work: create the folder ``path`` (or the file ``path``'s folder) and
-    check that a file can be written in it; remove what a killed earlier write of the
-    file ``path`` left behind.  Raises ``OSError`` naming the path."""
+    """Before any work: create the folder ``path`` (a file ``path``'s folder is made
+    when the file is written, so a failed run leaves no empty folder) and check that a
+    file can be written there; remove what a killed earlier write of the file ``path``
+    left behind.  Raises ``OSError`` naming the path."""
     path = Path(path)
     if not folder and path.is_dir():
         raise IsADirectoryError(f"{path}: is a folder; expected the path of a file to write")
+    if not folder:
+        _replaceable(path)
     where = path if folder else path.parent
+    probe = where
+    while not folder and not probe.exists() and probe != probe.parent:
+        probe = probe.parent  # the folder that the file's folders will be made in
     try:
-        where.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=where, prefix=".write-check.", suffix=".tmp")
+        if folder:
+            where.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=probe, prefix=".write-check.", suffix=".tmp")
     except OSError as err:
         raise OSError(f"{where}: cannot write there ({err.strerror or err})") from None
     os.close(fd)
     os.unlink(tmp)
-    if not folder:
+    if not folder and where.is_dir():
         for stale in where.glob(f".{glob.escape(path.name)}.*.tmp"):
             stale.unlink(missing_ok=True)
     return path
@@ -63,7 +78,7 @@ def atomic_write(path: str | Path, write, *, name=None) -> Path:
     """Call ``write(tmp_path)`` and move the result to ``path`` only if it succeeded
     (to ``name(tmp_path)`` instead, if given: a name made from the content), with the
     mode the umask gives.  Ctrl-C waits for the end of the write.  Returns the path."""
-    path = Path(path)
+    path = _replaceable(Path(path))
     path.parent.mkdir(parents=True, exist_ok=True)
     with _interrupts_deferred():
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")

@@ -10,6 +10,7 @@ the same :meth:`Experiment.make_controller` and run them with the same
 import dataclasses
 import functools
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar, Literal
@@ -613,6 +614,14 @@ def param_setting(name: str) -> tuple[str, str]:
     return _EXPERIMENT_SETTINGS.get(name, ("controller", name))
 
 
+def _memory() -> float:
+    """This machine's memory [bytes] (64 GiB where the system does not say)."""
+    try:
+        return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return 64.0 * 2**30
+
+
 @dataclass(frozen=True)
 class Experiment(Section):
     """One run: plant, model, reference, gains, controller, switching law, integrator
@@ -702,6 +711,19 @@ class Experiment(Section):
                     f"loop.control_dt = {cdt} must be a whole multiple of integrator.dt = {integ.dt}, and divide "
                     f"or be a whole multiple of integrator.sample_dt = {integ.sample_dt}"
                 )
+        # Loop counters are 32-bit, and a run's saved series are allocated at once.
+        steps = run.t1 / integ.dt
+        if not steps < 2**31:
+            raise ConfigError(
+                f"run.t1 / integrator.dt = {steps:.3g} steps; at most 2^31 - 1 (a shorter t1 or a larger dt)"
+            )
+        n = self.make_arm().n_joints
+        saved = (run.t1 / integ.save_dt + 1) * (5 * n + 8) * 8
+        if saved > _memory() / 2:
+            raise ConfigError(
+                f"run.t1 = {run.t1}: the saved series of one run take {saved / 2**30:.3g} GiB, more than half of "
+                f"this machine's {_memory() / 2**30:.3g} GiB; a larger integrator.save_dt or a shorter t1"
+            )
         r = run.t1 / integ.save_dt
         if abs(r - round(r)) > 1e-9 * r:
             raise ConfigError(f"run.t1 = {run.t1} must be a whole multiple of integrator.save_dt = {integ.save_dt}")

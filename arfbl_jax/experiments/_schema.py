@@ -58,10 +58,10 @@ class Section:
                 continue
             for v in _leaves(value):
                 if isinstance(v, float) and not math.isfinite(v) and not (f.metadata["infinite"] and v == math.inf):
-                    raise ConfigError(f"{key}: must be finite, got {value!r}")
+                    raise ConfigError(f"{key}: must be finite, got {_shown(value)}")
             check = f.metadata["check"]
             if check is not None and not all(check(v) for v in _leaves(value)):
-                raise ConfigError(f"{key}: must be {f.metadata['allowed']}, got {value!r}")
+                raise ConfigError(f"{key}: must be {f.metadata['allowed']}, got {_shown(value)}")
 
 
 def _leaves(value):
@@ -84,20 +84,29 @@ def convert(key: str, value, tp):
                     return convert(key, value, a)
                 except ConfigError:
                     pass
-        raise ConfigError(f"{key}: expected {describe(tp)}, got {value!r}")
+        raise ConfigError(f"{key}: expected {describe(tp)}, got {_shown(value)}")
     if origin is Literal:
         if value not in args:
-            raise ConfigError(f"{key}: must be one of {', '.join(map(str, args))}, got {value!r}")
+            raise ConfigError(f"{key}: must be one of {', '.join(map(str, args))}, got {_shown(value)}")
         return value
     if origin is tuple:
         if not isinstance(value, list | tuple):
-            raise ConfigError(f"{key}: expected {describe(tp)}, got {value!r}")
+            raise ConfigError(f"{key}: expected {describe(tp)}, got {_shown(value)}")
         return tuple(convert(f"{key}[{i}]", v, args[0]) for i, v in enumerate(value))
     if tp is float and isinstance(value, int | float) and not isinstance(value, bool):
-        return float(value)
+        try:
+            return float(value)
+        except OverflowError:
+            raise ConfigError(f"{key}: {_shown(value)} is beyond a float") from None
     if tp in (int, str, bool) and isinstance(value, tp) and (tp is bool or not isinstance(value, bool)):
         return value
-    raise ConfigError(f"{key}: expected {describe(tp)}, got {value!r}")
+    raise ConfigError(f"{key}: expected {describe(tp)}, got {_shown(value)}")
+
+
+def _shown(value) -> str:
+    """``repr(value)``, cut short: a message stays one readable line."""
+    text = repr(value)
+    return text if len(text) <= 40 else f"{text[:12]}... ({len(text)} characters)"
 
 
 def describe(tp) -> str:

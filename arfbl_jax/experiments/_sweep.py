@@ -27,13 +27,17 @@ as coordinates: ``variant``, ``grid_point`` and ``draw`` of each trajectory.
 
 import bisect
 import contextlib
+import ctypes
 import dataclasses
+import fcntl
 import hashlib
 import json
 import math
 import multiprocessing
 import os
 import re
+import signal
+import socket
 import sys
 import time
 from dataclasses import dataclass, field
@@ -532,7 +536,9 @@ def _chunk_dataset(rec: dict, sampler: Sampler) -> xr.Dataset:
     index = rec["index"].astype(np.int64)
     variant, grid_point, draw = spec.split(index)
     coords = {"trajectory": index, "variant": ("trajectory", variant), "grid_point": ("trajectory", grid_point)}
-    ds = xr.Dataset(data, coords={**coords, "draw": ("trajectory", draw)})
+    # The spec's hash: a chunk copied from another store (another seed, another grid) is
+    # recognised as foreign, whatever its name.
+    ds = xr.Dataset(data, coords={**coords, "draw": ("trajectory", draw)}, attrs={"spec_hash": spec.hash()})
     if spec.store.time_series:
         save_dt = spec.base.integrator.save_dt * spec.store.decimate
         ds = ds.assign_coords(time=np.arange(ds.sizes["time"]) * save_dt)
@@ -572,9 +578,27 @@ def _chunks(store: Path) -> list[tuple[int, int, Path]]:
     return out
 
 
-def _damaged(chunks) -> list[Path]:
-    """The chunks whose content is not what was written (checksum)."""
-    return [p for _, _, p in chunks if _checksum(p) != _CHUNK.fullmatch(p.name)[3]]
+def _faults(chunks, spec_hash: str) -> dict[Path, str]:
+    """What is wrong with each chunk that is not this store's as written: its content
+    (checksum), the trajectories it holds against those of its name, or the spec that
+    made it (a chunk copied in from elsewhere)."""
+    faults = {}
+    for a, b, p in chunks:
+        if _checksum(p) != _CHUNK.fullmatch(p.name)[3]:
+            faults[p] = "damaged (checksum does not match)"
+            continue
+        try:
+            with xr.open_dataset(p, engine="netcdf4") as f:
+                held, made_by = f["trajectory"].values, f.attrs.get("spec_hash")
+        except (OSError, ValueError, KeyError) as err:
+            faults[p] = f"unreadable ({err})"
+            continue
+        if not np.array_equal(held, np.arange(a, b)):
+            lo, hi = (int(held.min()), int(held.max()) + 1) if held.size else (0, 0)
+            faults[p] = f"holds trajectories {lo}-{hi}, not those of its name"
+        elif made_by != spec_hash:
+            faults[p] = f"made by another spec (hash {made_by}, this store's {spec_hash})"
+    return faults
 
 
 def _read_meta(path: Path) -> dict:
@@ -582,6 +606,11 @@ def _read_meta(path: Path) -> dict:
         meta = json.loads(path.read_text())
         if not (isinstance(meta, dict) and isinstance(meta.get("hash"), str) and isinstance(meta.get("spec"), dict)):
             raise ValueError("expected an object with 'hash' and 'spec'")
+        missing = [k for k in ("sweep", "grid", "random", "base", "store") if k not in meta["spec"]]
+        if missing:
+            raise ValueError(f"its spec lacks {', '.join(missing)}")
+        if not isinstance(meta["spec"]["sweep"].get("trajectories"), int):
+            raise ValueError("its spec gives no sweep.trajectories")
         return meta
     except (ValueError, UnicodeDecodeError) as err:
         raise SweepError(f"{path}: not a sweep store's spec ({err})") from None
@@ -644,6 +673,57 @@ def _missing(a: int, b: int, done: list[tuple[int, int]]) -> np.ndarray:
     return np.arange(a, b)[todo]
 
 
+@contextlib.contextmanager
+def _writing(store: Path, shards, n_shards: int, chunk: int):
+    """Hold the store for these shards of ``n_shards`` with chunks of ``chunk``, or raise
+    ``SweepError`` naming the process that holds it.  Shards of one layout write
+    disjoint chunks and may run at once; a second writer of a shard, or a writer of
+    another layout (its chunks would overlap), is refused at once.  The locks are
+    ``flock``s, released by the system when their process ends, however it ends."""
+    me = f"pid {os.getpid()} on {socket.gethostname()}"
+    held = []
+
+    def lock(path: Path, mode) -> bool:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, mode)
+        except BlockingIOError:
+            os.close(fd)
+            return False
+        held.append(fd)
+        return True
+
+    def owner(path: Path) -> str:
+        with contextlib.suppress(OSError):
+            return path.read_text().strip() or "another process"
+        return "another process"
+
+    try:
+        layout = store / f".layout-{n_shards}-{chunk}.lock"
+        lock(layout, fcntl.LOCK_SH)  # shared, waiting out another writer's look below
+        for other in store.glob(".layout-*.lock"):
+            if other == layout:
+                continue
+            if not lock(other, fcntl.LOCK_EX | fcntl.LOCK_NB):
+                n, c = other.stem.split("-")[1:]
+                raise SweepError(
+                    f"{store} is being written by {owner(other.with_suffix('.owner'))} in {n} shard(s) of "
+                    f"{c} trajectories a chunk: this run's chunks would overlap its; wait for it to end"
+                )
+            os.close(held.pop())
+        for k in shards:
+            path = store / f".shard-{k}-of-{n_shards}.lock"
+            if not lock(path, fcntl.LOCK_EX | fcntl.LOCK_NB):
+                raise SweepError(f"{store}: shard {k}/{n_shards} is being written by {owner(path)}; wait for it to end")
+            os.pwrite(held[-1], f"{me}\n".encode(), 0)
+            os.ftruncate(held[-1], len(me) + 1)
+        layout.with_suffix(".owner").write_text(me + "\n")
+        yield
+    finally:
+        for fd in held:
+            os.close(fd)
+
+
 def run_sweep(
     spec: SweepSpec,
     store,
@@ -653,9 +733,13 @@ def run_sweep(
     shard: tuple[int, int] | None = None,
     jobs: int = 1,
     progress=True,
+    _locked: bool = False,
 ) -> dict:
-    """Run (or resume) the sweep into ``store``; returns counts.  Chunks whose checksum
-    does not match (damaged) are simulated again.
+    """Run (or resume) the sweep into ``store``; returns counts.  Chunks that are not as
+    this store wrote them (damaged: their checksum; copied in: the trajectories they
+    hold or the spec that made them) are simulated again.  A second writer of the same
+    shard, or one with another chunk size or shard count, is refused while the first
+    runs (``SweepError`` naming its process).
 
     Chunks are the ranges ``[c * chunk_size, (c + 1) * chunk_size)`` less what is done.
     Shard ``k`` of ``n`` (``shard = (k, n)``: independent processes, e.g. a SLURM
@@ -684,21 +768,29 @@ def run_sweep(
         spec = dataclasses.replace(spec, sweep=sw)
     chunk = chunk_size or spec.sweep.chunk_size
     _open_store(store, spec)
+    k, n_proc = shard or (jax.process_index(), jax.process_count())
+    with contextlib.ExitStack() as stack:
+        if not _locked:  # --jobs: the parent holds its shards' locks
+            stack.enter_context(_writing(store, range(jobs) if jobs > 1 else [k], max(jobs, n_proc), chunk))
+        return _resume(spec, store, chunk, (k, n_proc), jobs, progress)
+
+
+def _resume(spec: SweepSpec, store: Path, chunk: int, shard: tuple[int, int], jobs: int, progress) -> dict:
     n = spec.sweep.trajectories
     for stale in (store / "chunks").glob(".*.tmp"):  # a write is renamed within seconds: older ones were killed
         with contextlib.suppress(FileNotFoundError):  # renamed meanwhile by another writer
             if time.time() - stale.stat().st_mtime > 60:
                 stale.unlink()
     chunks = _chunks(store)
-    damaged = _damaged(chunks)
-    for p in damaged:
-        print(f"{p}: damaged (checksum does not match); simulating it again", file=sys.stderr)
+    damaged = _faults(chunks, spec.hash())
+    for p, fault in damaged.items():
+        print(f"{p}: {fault}; simulating it again", file=sys.stderr)
         p.unlink()
     if jobs > 1:  # the shards find the store clean
         return _run_jobs(spec, store, chunk, jobs, progress)
     done = [(a, b) for a, b, p in chunks if p not in damaged]
     n_done = sum(max(min(b, n) - a, 0) for a, b in done)
-    k, n_proc = shard or (jax.process_index(), jax.process_count())
+    k, n_proc = shard
     sampler = spec.sampler()
     finished = 0
     bar = tqdm(total=n, initial=n_done, unit="traj", disable=not progress, file=sys.stderr, smoothing=0.1)
@@ -719,8 +811,19 @@ def run_sweep(
 def _shard_worker(spec, store, chunk, shard, cpu, plugins):
     if cpu is not None:  # before the first computation starts XLA's thread pool
         os.sched_setaffinity(0, {cpu})
+    _die_with_parent()
     _import_plugins(plugins)  # a spawned process has the built-in controllers only
-    run_sweep(spec, store, chunk_size=chunk, shard=shard, progress=False)
+    run_sweep(spec, store, chunk_size=chunk, shard=shard, progress=False, _locked=True)
+
+
+def _die_with_parent() -> None:
+    """Have the kernel kill this process when its parent dies (Linux): a shard left
+    running would write into a store its parent's locks no longer hold."""
+    with contextlib.suppress(OSError, AttributeError):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    if os.getppid() == 1:  # the parent died before the call
+        os._exit(1)
 
 
 def _run_jobs(spec, store, chunk, jobs, progress) -> dict:
@@ -767,10 +870,11 @@ def open_sweep(store) -> xr.Dataset:
     chunks = _chunks(store) if (store / "chunks").is_dir() else []
     if not chunks:
         raise SweepError(f"{store} holds no finished trajectories yet")
-    damaged = _damaged(chunks)
+    damaged = _faults(chunks, meta["hash"])
     if damaged:
         raise SweepError(
-            f"{store}: damaged chunks (checksum does not match): {', '.join(p.name for p in damaged)}; "
+            f"{store}: chunks not as this store wrote them: "
+            f"{'; '.join(f'{p.name} {fault}' for p, fault in damaged.items())}; "
             "`arfbl-jax sweep` with the store's spec simulates them again"
         )
     parts = []

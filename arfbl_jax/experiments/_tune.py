@@ -260,6 +260,8 @@ parameters only."""
             )
         if set(t.linear) - set(names):
             raise ConfigError(f"tune.linear: names among tune.parameters {list(names)}, got {list(t.linear)}")
+        if not t.methods:
+            raise ConfigError("tune.method: name at least one tuner")
         if len(set(t.methods)) < len(t.methods):
             raise ConfigError(f"tune.method: distinct tuners, got {list(t.methods)}")
         if t.check_trajectories is None:

@@ -30,16 +30,40 @@ from ._dynamics import AbstractModel
 MIN_SAMPLES = 5
 
 
+MAX_ELEMENTS = 10**8  # per array of a GP file: 800 MB of float64, far beyond a GP's
+
+
 def _load_npz(path: Path, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
-    """The float arrays ``keys`` of the ``.npz`` file ``path``; ``ValueError`` naming
-    the file and what is wrong."""
+    """The real arrays ``keys`` of the ``.npz`` file ``path``, as floats; ``ValueError``
+    naming the file and what is wrong.  Each array's header (shape, type) is read and
+    checked before its data: a small file may hold an array that does not fit in
+    memory."""
     if not zipfile.is_zipfile(path):
         raise ValueError(f"{path}: not a readable .npz file (not a zip archive)")
     try:
-        with np.load(path, allow_pickle=False) as f:
-            missing = [k for k in keys if k not in f]
+        with zipfile.ZipFile(path) as archive:
+            names = {n.removesuffix(".npy") for n in archive.namelist()}
+            missing = [k for k in keys if k not in names]
             if missing:
-                raise ValueError(f"{path}: missing arrays {missing} (found {list(f.keys())})")
+                raise ValueError(f"{path}: missing arrays {missing} (found {sorted(names)})")
+            for k in keys:
+                with archive.open(f"{k}.npy") as member:
+                    version = np.lib.format.read_magic(member)
+                    if version not in ((1, 0), (2, 0)):
+                        raise ValueError(f"{path}: {k} is in .npy format {version}, not 1.0 or 2.0")
+                    read = (
+                        np.lib.format.read_array_header_1_0
+                        if version == (1, 0)
+                        else np.lib.format.read_array_header_2_0
+                    )
+                    shape, _, dtype = read(member)
+                if dtype.kind not in "iuf":
+                    raise ValueError(f"{path}: {k} must hold real numbers, got {dtype} values")
+                if math.prod(shape) > MAX_ELEMENTS:
+                    raise ValueError(f"{path}: {k} has shape {shape}, more than {MAX_ELEMENTS:.0e} values")
+                if 0 in shape:
+                    raise ValueError(f"{path}: {k} is empty (shape {shape})")
+        with np.load(path, allow_pickle=False) as f:
             return {k: np.asarray(f[k], dtype=float) for k in keys}
     except (OSError, EOFError, TypeError, zipfile.BadZipFile) as err:
         raise ValueError(f"{path}: not a readable .npz file ({err})") from None

@@ -26,12 +26,14 @@ def _quiet_parser():
         core.on_error = saved
 
 
-def _transform(origin) -> tuple[np.ndarray, np.ndarray]:
+def _transform(origin, where: str) -> tuple[np.ndarray, np.ndarray]:
     if origin is None:
         return np.eye(3), np.zeros(3)
-    xyz = origin.xyz if origin.xyz is not None else [0.0, 0.0, 0.0]
-    rpy = origin.rpy if origin.rpy is not None else [0.0, 0.0, 0.0]
-    return rpy_matrix(rpy), np.asarray(xyz, dtype=float)
+    xyz = np.asarray(origin.xyz if origin.xyz is not None else [0.0, 0.0, 0.0], dtype=float)
+    rpy = np.asarray(origin.rpy if origin.rpy is not None else [0.0, 0.0, 0.0], dtype=float)
+    if not (np.isfinite(xyz).all() and np.isfinite(rpy).all()):
+        raise ValueError(f"{where}: <origin> must be finite numbers, got xyz {xyz.tolist()}, rpy {rpy.tolist()}")
+    return rpy_matrix(rpy), xyz
 
 
 def _compose(a, b):
@@ -39,14 +41,17 @@ def _compose(a, b):
     return Ra @ Rb, pa + Ra @ pb
 
 
-def _link_inertial(link):
+def _link_inertial(link, where: str):
     """``(mass, com, inertia about the com)`` of a link, in its frame (zeros if none)."""
     inertial = link.inertial
     if inertial is None:
         return 0.0, np.zeros(3), np.zeros((3, 3))
-    R, c = _transform(inertial.origin)
+    R, c = _transform(inertial.origin, f"{where} <inertial>")
     I = np.zeros((3, 3)) if inertial.inertia is None else np.asarray(inertial.inertia.to_matrix(), dtype=float)
-    return float(inertial.mass or 0.0), c, R @ I @ R.T
+    m = float(inertial.mass or 0.0)
+    if not (math.isfinite(m) and np.isfinite(I).all()):
+        raise ValueError(f"{where}: <mass> and <inertia> must be finite numbers")
+    return m, c, R @ I @ R.T
 
 
 def _parse(path: Path):
@@ -128,7 +133,7 @@ def chain_from_urdf(path, tip_link: str | None = None) -> dict:
     while stack:
         name = stack.pop()
         for joint in children[name]:
-            pose = _compose(frames[name], _transform(joint.origin))
+            pose = _compose(frames[name], _transform(joint.origin, f"{path}: joint {joint.name!r}"))
             if id(joint) in chain_ids and joint.type in MOVABLE:
                 joint_origins.append(pose)
                 owner[joint.child], frames[joint.child] = len(joint_origins) - 1, (np.eye(3), np.zeros(3))
@@ -141,7 +146,7 @@ def chain_from_urdf(path, tip_link: str | None = None) -> dict:
     n = len(moving)
     bary = [[0.0, np.zeros(3), np.zeros((3, 3))] for _ in range(n)]
     for name, link in links.items():
-        m, c, I = _link_inertial(link)
+        m, c, I = _link_inertial(link, f"{path}: link {name!r}")
         if m != 0:
             check_inertial(f"{path}: link {name!r}", m, I)
         k = owner[name]
@@ -161,15 +166,20 @@ def chain_from_urdf(path, tip_link: str | None = None) -> dict:
         check_inertial(f"{path}: link {joint.child!r} (moved by joint {joint.name!r}, with its fixed links)", m, I)
         body.append((m, c, I))
 
+    def number(joint, tag, key, value):
+        if math.isnan(float(value)):
+            raise ValueError(f"{path}: joint {joint.name!r}: <{tag} {key}> must be a number, got {value}")
+        return float(value)
+
     def limit(joint, key, default):
         value = None if joint.limit is None else getattr(joint.limit, key)
         if joint.type == "continuous" and key in ("lower", "upper"):
             return default
-        return default if value is None else float(value)
+        return default if value is None else number(joint, "limit", key, value)
 
     def dynamics(joint, key):
         value = None if joint.dynamics is None else getattr(joint.dynamics, key)
-        return 0.0 if value is None else float(value)
+        return 0.0 if value is None else number(joint, "dynamics", key, value)
 
     return dict(
         name=robot.name or path.stem,
