@@ -700,7 +700,7 @@ def _writing(store: Path, shards, n_shards: int, chunk: int):
 
     try:
         layout = store / f".layout-{n_shards}-{chunk}.lock"
-        lock(layout, fcntl.LOCK_SH)  # shared, waiting out another writer's look below
+        lock(layout, fcntl.LOCK_SH)  # shared; waits while another writer checks it (below)
         for other in store.glob(".layout-*.lock"):
             if other == layout:
                 continue
