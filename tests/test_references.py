@@ -74,7 +74,8 @@ def test_loop_with_rotated_phasors_equals_loop_with_sines(plant, model, gains):
     stage gives the same run.  ARFBL's default law, whose sliding surfaces use the
     reference's time derivative too."""
     ref = aj.SinusoidReference.random(jax.random.key(5))
-    ctrl, dt = aj.ARFBL(model, gains, k_rho=2000.0), 1e-3
+    dt = 1e-3
+    ctrl = aj.ARFBL(model, gains, k_rho=2000.0).for_step(dt)
     sol = jax.jit(lambda: aj.simulate(plant, ctrl, ref, e0=0.05, t1=1.0, integrator=aj.Integrator(save_dt=dt)))()
 
     def field(t, y):

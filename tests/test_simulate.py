@@ -94,7 +94,8 @@ def test_metrics_match_definitions(plant, model, reference, gains):
     # The streamed (e, tau) come from the solver's first stage: check them against a
     # direct evaluation of the closed loop on the saved states.
     qdot = jax.vmap(reference)(sol.ts)[1] - sol.obs.edot
-    direct = jax.vmap(lambda t, q, v, r: aj.closed_loop(t, (q, v, r), plant, ctrl, reference)[1])(
+    stepped = ctrl.for_step(integ.dt)
+    direct = jax.vmap(lambda t, q, v, r: aj.closed_loop(t, (q, v, r), plant, stepped, reference)[1])(
         sol.ts, sol.obs.q, qdot, sol.obs.rho
     )
     np.testing.assert_allclose(direct.tau, sol.obs.tau, rtol=1e-9, atol=1e-9)
@@ -234,7 +235,7 @@ def test_sliding_surfaces_match_finite_differences(monkeypatch, plant, model, re
     """The terms that locate the hard law's sliding surfaces (the rho direction by its
     own JVP, the flow direction by a linearisation) against central differences of the
     closed loop's observation, at a state off the boundary layer (||z|| > eps)."""
-    ctrl = aj.ARFBL(model, gains)
+    ctrl = aj.ARFBL(model, gains).for_step(1e-3)
     seen = []
     rho_dot = aj.ARFBL.rho_dot
     monkeypatch.setattr(aj.ARFBL, "rho_dot", lambda self, *a: seen.append(a[-1]) or rho_dot(self, *a))

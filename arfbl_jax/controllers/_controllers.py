@@ -181,6 +181,11 @@ class AbstractController(eqx.Module):
     ARFBL's adaptation does) and :meth:`feasible`.
     """
 
+    def for_step(self, dt: float) -> "AbstractController":
+        """This controller for an integrator step ``dt`` [s] (:func:`arfbl_jax.simulate`
+        calls it): what it leaves to the step filled in.  The default is itself."""
+        return self
+
     @abc.abstractmethod
     def init_state(self, n_joints: int) -> PyTree:
         """The controller's state at ``t = 0``."""
@@ -478,8 +483,10 @@ class ARFBL(AbstractRobustFBL):
       1 ms loop is stiff.)  Below a face this is
       ``k_rho``, above it 0, and on it the sliding rate, so rho follows the Filippov
       solution without the stage quanta of the pointwise law.  A face whose slope is
-      not negative falls back to its indicator.  ``relaxation`` is best at half the
-      step (:class:`arfbl_jax.Experiment`'s default).  It costs one linearisation of
+      not negative falls back to its indicator.  ``relaxation`` [s] (default
+      ``None``: half the integrator's step, set by :func:`arfbl_jax.simulate`) is best
+      at half the step: the treatment then converges to the sliding solution as the
+      step shrinks.  It costs one linearisation of
       the closed loop per evaluation, about twice the pointwise law's time.
     - ``"pointwise"``: the indicators evaluated at every stage, as a naive
       implementation (and a sampled-data controller) does; at a 1 ms step rho then grows
@@ -513,7 +520,9 @@ class ARFBL(AbstractRobustFBL):
     eps1: Float[Array, ""] = eqx.field(default=0.0, converter=jnp.asarray)
     switching: Switching = eqx.field(default_factory=Switching)
     sliding: Literal["equivalent", "pointwise"] = eqx.field(default="equivalent", static=True)
-    relaxation: Float[Array, ""] = eqx.field(default=5e-4, converter=jnp.asarray)
+    relaxation: Float[Array, ""] | None = eqx.field(
+        default=None, converter=lambda x: x if x is None else jnp.asarray(x)
+    )
     decrease: bool = eqx.field(default=False, static=True)
     sigma: Float[Array, ""] = eqx.field(default=0.0, converter=jnp.asarray)
     k_dec: Float[Array, ""] = eqx.field(default=0.0, converter=jnp.asarray)
@@ -529,7 +538,8 @@ class ARFBL(AbstractRobustFBL):
         check_range("k_rho", self.k_rho, lambda v: v > 0, "> 0")
         check_range("eps", self.eps, lambda v: v > 0, "> 0")
         check_range("eps1", self.eps1, lambda v: v >= 0, ">= 0")
-        check_range("relaxation", self.relaxation, lambda v: v > 0, "> 0")
+        if self.relaxation is not None:
+            check_range("relaxation", self.relaxation, lambda v: v > 0, "> 0")
         if self.sliding not in ("equivalent", "pointwise"):
             raise ValueError(f"sliding must be 'equivalent' or 'pointwise', got {self.sliding!r}")
         if not isinstance(self.decrease, bool):
@@ -542,6 +552,11 @@ class ARFBL(AbstractRobustFBL):
 
     def init_state(self, n_joints):
         return self.rho0
+
+    def for_step(self, dt):
+        if self.relaxation is not None:
+            return self
+        return eqx.tree_at(lambda c: c.relaxation, self, jnp.asarray(dt / 2), is_leaf=lambda x: x is None)
 
     def rho(self, state, s):
         if self.beta is None:
@@ -586,6 +601,8 @@ class ARFBL(AbstractRobustFBL):
         if surfaces is None:  # the pointwise law (and a sampled-data controller's)
             return self.k_rho * below * outside
         tau = self.relaxation
+        if tau is None:
+            raise ValueError("ARFBL.relaxation: not set; simulate sets it to half the integrator's step, or give it")
 
         def rate_to(residual, rate, slope, fallback):
             descends = slope < 0

@@ -146,7 +146,9 @@ def closed_loop(
     gets it from :meth:`~arfbl_jax.AbstractController.response_rate`, with the
     :class:`~arfbl_jax.Slopes` of its diagnostics if it
     :attr:`~arfbl_jax.AbstractController.uses_slopes` (one forward-mode pass through the
-    few quantities that depend on the state).
+    few quantities that depend on the state).  A controller that leaves something to
+    the integrator's step (ARFBL's ``relaxation``) is given as
+    ``controller.for_step(dt)``, as :func:`simulate` does.
     """
     q, qdot, state = y
     t = jnp.asarray(t, dtype=float)
@@ -360,6 +362,7 @@ def simulate(
     # backend when the package is imported, before the command line can configure it.
     integrator = Integrator() if integrator is None else integrator
     loop = Loop() if loop is None else loop
+    controller = controller.for_step(integrator.dt)
     args = (plant, controller, reference, e0, state0, divergence_threshold, loop)
     run = lambda *a: _simulate(*a, key, t1, integrator, throw)
     if integrator.precision == "float64":
