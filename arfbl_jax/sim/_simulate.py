@@ -684,7 +684,7 @@ def _sampled(y0, args, key, n_samples, per_save, marks, integ):
         q_m0 - cdt * qdot0, qdot0, jnp.zeros((loop.delay, n)), jnp.zeros(n), diagnostics
     )
     shapes = jax.eval_shape(lambda: measure(jnp.asarray(0), y0, memory(None))[-1])
-    mem0 = memory(jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes))
+    mem0 = memory(_zeros(shapes))
     if loop.delay:
         tau0 = control(jnp.asarray(0), y0, mem0)[3].held[-1]
         mem0 = eqx.tree_at(lambda m: m.held, mem0, jnp.broadcast_to(tau0, (loop.delay, n)))
