@@ -231,6 +231,28 @@ def test_fine_steps_run_in_a_loop(plant, model, reference, gains):
     assert_tree_allclose(looped.obs, one_per_sample.obs, rtol=1e-12, atol=1e-12)
 
 
+def test_a_tableau_whose_stages_read_several_before_is_unrolled(plant, model, reference, gains):
+    """Tsit5's stages read all the stages before them: its fixed steps are unrolled,
+    continuous and sampled, and agree with RK4's to the methods' error at 1 ms on the
+    smoothed law (9e-8 rad, 1e-4 N m; a stage lost or misplaced would be orders more);
+    the observation is the first stage's."""
+    import diffrax
+
+    ctrl = aj.ARFBL(model, gains, switching=SMOOTH)
+    for loop in (None, aj.Loop(control_dt=1e-3)):
+        runs = [
+            jax.jit(
+                lambda c, solver=solver: aj.simulate(
+                    plant, c, reference, t1=0.05, loop=loop, integrator=aj.Integrator(solver=solver)
+                )
+            )(ctrl)
+            for solver in (None, diffrax.Tsit5())
+        ]
+        np.testing.assert_allclose(runs[1].obs.q, runs[0].obs.q, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(runs[1].obs.tau, runs[0].obs.tau, rtol=0, atol=1e-3)
+        np.testing.assert_allclose(runs[1].obs.e[0], runs[0].obs.e[0], rtol=0, atol=1e-15)
+
+
 def test_sliding_surfaces_match_finite_differences(monkeypatch, plant, model, reference, gains):
     """The terms that locate the hard law's sliding surfaces (the rho direction by its
     own JVP, the flow direction by a linearisation) against central differences of the

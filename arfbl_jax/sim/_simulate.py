@@ -508,12 +508,11 @@ def _erk_step(tableau, field, t, y, dt, extras=None, f0=None):
             _, total = jax.lax.fori_loop(0, len(b), lambda i, carry: stage(carry, i)[0], (f0[0], total))
             aux = f0[1]
         return jax.tree.map(lambda y0, s: y0 + dt * s, y, total), aux
-    ks, aux = ([], None) if f0 is None else ([f0[0]], f0[1])
-    rows = ((0.0, *tableau.c), ((), *tableau.a_lower)) if f0 is None else (tableau.c, tableau.a_lower)
-    for i, (c, a_row) in enumerate(zip(*rows)):
-        k, out = field(t + c * dt, _stage_state(combine(a_row, ks)) if ks else y, *extra(i))
-        ks.append(k)
-        aux = out if aux is None else aux
+    later = 0 if f0 is not None else 1  # the index in extras of the second stage
+    k0, aux = field(t, y, *extra(0)) if f0 is None else f0
+    ks = [k0]
+    for i, (c, a_row) in enumerate(zip(tableau.c, tableau.a_lower)):
+        ks.append(field(t + c * dt, _stage_state(combine(a_row, ks)), *extra(i + later))[0])
     return combine(tableau.b_sol, ks), aux
 
 
@@ -552,7 +551,7 @@ def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
     def sample(carry):
         k, y, p, acc = carry
         t = k.astype(float) * integ.sample_dt
-        if substeps == 1:
+        if substeps == 1:  # no loop of one step: its body would be compiled all the same
             y, p, obs = step(t, y, p)
         else:
             # A loop: compile time and memory do not grow with sample_dt / dt.
