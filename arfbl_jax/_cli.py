@@ -174,7 +174,42 @@ def _controllers(args):
 
 def main(argv=None) -> int:
     """The command line; ``argv`` (default: the process's arguments) as a list when
-    called from Python, where ``sweep`` keeps the process's devices unless told."""
+    called from Python, where ``sweep`` keeps the process's devices unless told.
+
+    Every error a user can cause is one line on stderr and exit 2; an interrupt is
+    exit 130.  At the command line an interrupt ends the process at once
+    (``os._exit``): the interpreter's shutdown, with XLA's threads still compiling,
+    can crash, and whatever was being written is a temporary file that the next run
+    removes."""
+    command_line = argv is None
+    if command_line:
+        sys.unraisablehook = _unraisable
+    try:
+        code = _main(argv, command_line)
+    except KeyboardInterrupt:  # before a command started
+        print("arfbl-jax: interrupted", file=sys.stderr)
+        code = 130
+    if code == 130 and command_line:
+        _exit(code)
+    return code
+
+
+def _exit(code: int):
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
+def _unraisable(info, default=sys.unraisablehook):
+    """An interrupt raised in a callback whose exceptions are ignored (JAX's garbage
+    collection callback) ends the process; it would otherwise be lost."""
+    if issubclass(info.exc_type, KeyboardInterrupt):
+        print("arfbl-jax: interrupted", file=sys.stderr)
+        _exit(130)
+    default(info)
+
+
+def _main(argv, command_line: bool) -> int:
     parser = argparse.ArgumentParser(prog="arfbl-jax", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("simulate", help="simulate one run described by a TOML file")
@@ -230,7 +265,7 @@ def main(argv=None) -> int:
     p.add_argument("--plugins", nargs="*", default=[], metavar="MODULE", help="modules that register more")
     p.set_defaults(func=_controllers)
     args = parser.parse_args(argv)
-    args.command_line = argv is None
+    args.command_line = command_line
 
     import arfbl_jax  # float64
 
@@ -244,6 +279,14 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print(f"arfbl-jax {args.command}: interrupted", file=sys.stderr)
         return 130
+    except Exception as err:  # noqa: BLE001 - one line for any input the checks above missed
+        if os.environ.get("ARFBL_JAX_TRACEBACK"):
+            raise
+        print(
+            f"arfbl-jax {args.command}: error: {type(err).__name__}: {err} (ARFBL_JAX_TRACEBACK=1 shows where)",
+            file=sys.stderr,
+        )
+        return 2
 
 
 if __name__ == "__main__":

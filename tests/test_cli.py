@@ -219,3 +219,23 @@ def test_simulate_a_chain_writes_every_joint(tmp_path):
     ds = xr.open_dataset(out)
     assert ds.sizes["joint"] == 3 and list(ds["joint"].values) == [1, 2, 3]
     assert ds.attrs["metric_status"] == 0 and np.all(np.isfinite(ds["tau"].values))
+
+
+def test_any_error_is_one_line_unless_its_traceback_is_asked_for(tmp_path, capsys, monkeypatch):
+    """An exception of a type the command line does not expect (here XLA's
+    RESOURCE_EXHAUSTED, a RuntimeError) is one line and exit 2, with a way to see
+    where it came from."""
+    from arfbl_jax.experiments._experiment import Experiment
+
+    def exhausted(*args, **kwargs):
+        raise RuntimeError("RESOURCE_EXHAUSTED: Out of memory allocating 800000000000 bytes")
+
+    monkeypatch.setattr(Experiment, "simulate", exhausted)
+    argv = ["simulate", str(_write(tmp_path, GOOD)), "--out", str(tmp_path / "x.nc")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "RuntimeError: RESOURCE_EXHAUSTED" in err and "ARFBL_JAX_TRACEBACK=1" in err
+    assert not (tmp_path / "x.nc").exists()
+    monkeypatch.setenv("ARFBL_JAX_TRACEBACK", "1")
+    with pytest.raises(RuntimeError, match="RESOURCE_EXHAUSTED"):
+        main(argv)

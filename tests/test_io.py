@@ -54,6 +54,22 @@ def test_ctrl_c_during_a_write_waits_for_it(tmp_path):
     assert path.read_text() == "first half, second half"
 
 
+def test_a_full_disk_is_named(tmp_path, monkeypatch):
+    """The netCDF library reports a full disk as "Permission denied" on the temporary
+    file: the error says what it is, names the file, and leaves nothing behind."""
+    from arfbl_jax.core import _files
+
+    def full(self, path, **kwargs):
+        raise PermissionError(13, "Permission denied", str(path))
+
+    monkeypatch.setattr(xr.Dataset, "to_netcdf", full)
+    monkeypatch.setattr(_files.shutil, "disk_usage", lambda p: types.SimpleNamespace(total=1, used=1, free=4096))
+    path = tmp_path / "run.nc"
+    with pytest.raises(OSError, match=f"{path}: cannot write netCDF: the disk is full \\(0.00391 MiB free\\)"):
+        write_netcdf(xr.Dataset({"x": ("t", np.zeros(3))}), path)
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_written_files_follow_the_umask(tmp_path):
     umask = os.umask(0)
     os.umask(umask)

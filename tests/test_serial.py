@@ -10,6 +10,7 @@ from helpers import ROUNDING
 
 import arfbl_jax as aj
 from arfbl_jax import robots
+from arfbl_jax._cli import main
 
 ARMS = {name: robots.load(name) for name in robots.ROBOTS}
 # The structural checks run on the first four joints (3-D offsets and axes in every
@@ -359,6 +360,25 @@ def test_branching_urdf_needs_a_tip(tmp_path):
     path.write_text("<robot name='x'><link name='a'>")
     with pytest.raises(ValueError, match="not a valid URDF"):
         aj.SerialArm.from_urdf(path)
+
+
+def test_a_chain_beyond_the_joint_limit_is_refused_unless_allowed(tmp_path, capsys):
+    """200 joints would compile for hours: refused (also at the command line, one line),
+    unless the Python caller raises the limit."""
+    names = ["base", *(f"l{i}" for i in range(200))]
+    parts = [
+        URDF_LINK.format(b, 1) + URDF_JOINT.format(f"j{i}", "revolute", a, b)
+        for i, (a, b) in enumerate(zip(names, names[1:]))
+    ]
+    path = write_urdf(tmp_path, *parts)
+    with pytest.raises(ValueError, match="has 200 moving joints, more than 32"):
+        aj.SerialArm.from_urdf(path)
+    assert aj.SerialArm.from_urdf(path, max_joints=200).n_joints == 200
+    run = tmp_path / "run.toml"
+    run.write_text(f'[plant]\nrobot = "urdf"\nurdf = "{path}"\n')
+    assert main(["simulate", str(run), "--out", str(tmp_path / "x.nc")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "200 moving joints" in err and not (tmp_path / "x.nc").exists()
 
 
 def test_rr_payload_is_the_chain_holding_it(strict_promotion):

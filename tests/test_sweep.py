@@ -128,6 +128,31 @@ def test_a_second_writer_is_refused_at_once(tmp_path, reference_store):
     assert aj.run_sweep(spec, store, chunk_size=7, progress=False)["simulated"] == 0
 
 
+def test_a_store_whose_chunks_cannot_be_written_is_refused_before_simulating(tmp_path, reference_store, monkeypatch):
+    """``chunks/`` read-only (here: every file made there refused, as for root on a
+    read-only mount): the resume fails at once, naming the folder, and simulates nothing."""
+    import tempfile
+
+    from arfbl_jax.core import _files
+    from arfbl_jax.experiments import _sweep
+
+    store = tmp_path / "store"
+    shutil.copytree(reference_store, store)
+    for p in sorted((store / "chunks").glob("*.nc"))[1:]:
+        p.unlink()
+    mkstemp = tempfile.mkstemp
+
+    def refused(*args, dir=None, **kwargs):
+        if Path(dir).name == "chunks":
+            raise PermissionError(13, "Permission denied")
+        return mkstemp(*args, dir=dir, **kwargs)
+
+    monkeypatch.setattr(_files.tempfile, "mkstemp", refused)
+    monkeypatch.setattr(_sweep, "_run", lambda *a: pytest.fail("simulated into a folder it cannot write"))
+    with pytest.raises(OSError, match=f"{store / 'chunks'}: cannot write there \\(Permission denied\\)"):
+        aj.run_sweep(aj.SweepSpec.load(_spec(tmp_path)), store, progress=False)
+
+
 def test_broken_stores_name_the_problem(tmp_path):
     spec = aj.SweepSpec.load(_spec(tmp_path))
     (tmp_path / "s").mkdir()
@@ -202,6 +227,10 @@ def test_failures_are_flagged_not_averaged(tmp_path):
         ("[sweep]\nseed = 12345678901234567890\n", "sweep.seed: must be in"),
         ("[base.reference]\nseed = -1\n", "reference.seed"),
         ("[sweep]\ntrajectories = 1000000000000\n", "sweep.trajectories: must be in"),
+        ("[grid]\nk_rho = [1000.0, nan]\n", "grid.k_rho: a value is NaN"),
+        # Sizes refused before anything is allocated, compiled or written.
+        ("[sweep]\nbatch = 100000000\n", "sweep.batch = 100000000: a batch takes about .* GiB, more than half"),
+        ("[base.reference]\nn_terms = 10000000\n", "reference.n_terms: must be in \\[1, 1000\\]"),
     ],
 )
 def test_bad_specs(text, match):
@@ -209,6 +238,18 @@ def test_bad_specs(text, match):
 
     with pytest.raises(aj.ConfigError, match=match):
         aj.SweepSpec.from_dict(tomllib.loads(text))
+
+
+def test_a_long_grid_axis_is_checked_at_its_ends(monkeypatch):
+    """A grid of 10^6 values is read without checking each value as a setting of its
+    own (an interval's ends decide), so a sweep of it starts in seconds."""
+    calls = []
+    check = aj.Experiment.check_param
+    monkeypatch.setattr(aj.Experiment, "check_param", lambda self, *a: calls.append(a) or check(self, *a))
+    spec = aj.SweepSpec.from_dict({"grid": {"k_rho": list(np.linspace(100.0, 5000.0, 10**6))}})
+    spec.hash(), spec.sampler()
+    assert len(calls) <= 16, len(calls)
+    assert spec.n_grid == 10**6
 
 
 def test_shipped_specs_are_valid():
@@ -314,6 +355,29 @@ def test_gp_data_size_axis(tmp_path):
     np.testing.assert_array_equal(resumed["trajectory"].values, np.arange(12))
     for k in ("ss_rms", "gp_nmll", "tv_per_s", "final_rho"):
         np.testing.assert_array_equal(resumed[k].values, ds[k].values)
+
+
+def test_report_plots_each_grid_axis_and_few_heat_maps(reference_run):
+    """Each grid axis gets its plot of every metric against its values, labelled with
+    its unit; heat maps over the first two axes are one per value of the others while
+    those have few values with data, else one pooled map (a 2 x 2 x 200 grid of few
+    trajectories made 200 maps, 192 empty)."""
+    from arfbl_jax.experiments._report import _axis, _heatmaps, axis_label
+    from arfbl_jax.experiments._sweep import Axis
+
+    fig = _axis(reference_run, Axis("k_rho", (500.0, 2000.0)))
+    panels = [ax for ax in fig.axes if ax.get_visible()]
+    assert panels[0].get_xlabel() == "k_rho [rad/s^3]" and panels[0].get_ylabel() == "ss_rms [rad]"
+    assert [line.get_label() for line in panels[0].get_lines()] == ["arfbl", "fbl"]
+    rho = next(ax for ax in panels if ax.get_ylabel().startswith("final_rho"))
+    assert [line.get_label() for line in rho.get_lines()] == ["arfbl", "fbl"]  # FBL's rho is 0, not NaN
+    assert axis_label("k_rho") == "k_rho [rad/s^3]" and axis_label("control_dt") == "control_dt [s]"
+    k_rho = Axis("k_rho", (500.0, 2000.0))
+    eps = Axis("eps", tuple(sorted(set(reference_run["eps"].values.tolist()))))
+    few = _heatmaps(reference_run, (k_rho, eps, Axis("draw", (0.0, 1.0, 99.0))))
+    assert sorted(few) == ["heatmap_k_rho_eps_draw=0.png", "heatmap_k_rho_eps_draw=1.png"]  # draw 99 has none
+    many = _heatmaps(reference_run, (k_rho, eps, Axis("trajectory", tuple(map(float, range(12))))))
+    assert list(many) == ["heatmap_k_rho_eps.png"]
 
 
 def test_report_with_every_pair_failed(tmp_path, reference_run):

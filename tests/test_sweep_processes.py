@@ -323,3 +323,46 @@ def test_jax_distributed_processes_make_the_one_process_store(tmp_path, referenc
     script.write_text(DISTRIBUTED)
     cmd = lambda k: [sys.executable, str(script), str(port), str(k), str(_spec(tmp_path)), str(store)]
     _together_make([cmd(k) for k in range(2)], store, reference_run)
+
+
+@pytest.mark.slow
+def test_an_interrupt_while_compiling_exits_130_every_time(tmp_path):
+    """Ctrl-C at moments through the first chunk's compile (and, with ``--jobs``, its
+    shards'): one line, exit 130, no crash of the interpreter's shutdown, no leaked
+    semaphore."""
+    spec, store = _spec(tmp_path), tmp_path / "store"
+    for delay, jobs in [(0.2, []), (1.0, []), (2.5, []), (4.0, []), (2.0, ["--jobs", "2"])]:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "arfbl_jax._cli", "sweep", str(spec), "--out", str(store), *jobs],
+            stderr=subprocess.PIPE,
+            text=True,
+            env=dict(os.environ, ARFBL_JAX_CACHE_DIR="off"),
+        )
+        while store.joinpath("spec.json").exists() is False and proc.poll() is None:
+            time.sleep(0.02)  # the store is made just before the first program is traced
+        time.sleep(delay)
+        proc.send_signal(signal.SIGINT)
+        err = proc.communicate(timeout=60)[1]
+        assert proc.returncode in (0, 130), (delay, jobs, proc.returncode, err[-2000:])
+        if proc.returncode == 130:
+            assert err.rstrip().endswith(": interrupted"), err[-2000:]
+        assert "Traceback" not in err and "Exception ignored" not in err and "leaked" not in err, err[-2000:]
+        shutil.rmtree(store)
+
+
+def test_an_interrupt_that_a_callback_swallows_still_ends_the_command(tmp_path):
+    """An interrupt raised where Python ignores exceptions (JAX's garbage collection
+    callback, a ``__del__``) ends the command line with 130 instead of running on."""
+    script = (
+        "import sys\n"
+        "from arfbl_jax import _cli\n"
+        "sys.unraisablehook = _cli._unraisable\n"
+        "class Dying:\n"
+        "    def __del__(self):\n"
+        "        raise KeyboardInterrupt\n"
+        "Dying()\n"
+        "print('ran on')\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert proc.returncode == 130 and "ran on" not in proc.stdout, proc
+    assert proc.stderr.strip() == "arfbl-jax: interrupted"

@@ -4,6 +4,7 @@ name and renamed, with interrupts held off meanwhile; figures drawn lazily."""
 import contextlib
 import glob
 import os
+import shutil
 import signal
 import tempfile
 import threading
@@ -103,7 +104,10 @@ def to_netcdf(ds: xr.Dataset, tmp: str | Path, path: str | Path) -> None:
     full disk, ...) is an ``OSError`` naming ``path``."""
     try:
         ds.to_netcdf(tmp, engine="netcdf4")
-    except RuntimeError as err:
+    except (RuntimeError, OSError) as err:
+        free = shutil.disk_usage(Path(tmp).parent).free
+        if free < ds.nbytes + 2**20:  # the library reports a full disk as "Permission denied"
+            raise OSError(f"{path}: cannot write netCDF: the disk is full ({free / 2**20:.3g} MiB free)") from None
         raise OSError(f"{path}: cannot write netCDF ({err})") from None
 
 

@@ -352,7 +352,8 @@ class ReferenceSettings(Section):
         "the pose the sinusoids are added to [rad]; not given: 0 (`rr`), the robot's home pose "
         "(arfbl_jax.robots.HOME), or the middle of each URDF joint's range",
     )
-    n_terms: int = setting(3, "K, sinusoids per joint", **at_least(1))
+    # A reference of more terms is noise, and each term is evaluated at every stage.
+    n_terms: int = setting(3, "K, sinusoids per joint", check=lambda v: 1 <= v <= 1000, allowed="in [1, 1000]")
     omega_min: float = setting(math.pi, "frequencies drawn from U[omega_min, omega_max] [rad/s]", **POSITIVE)
     omega_max: float = setting(3 * math.pi, "see omega_min", **POSITIVE)
 
@@ -360,9 +361,11 @@ class ReferenceSettings(Section):
 @dataclass(frozen=True)
 class GainsSettings(Section):
     name = "gains"
-    kp: float | tuple[float, ...] = setting(100.0, "K_P = diag(kp): one for all joints, or one per joint", **POSITIVE)
+    kp: float | tuple[float, ...] = setting(
+        100.0, "K_P = diag(kp) [1/s^2]: one for all joints, or one per joint", **POSITIVE
+    )
     kd: float | tuple[float, ...] | None = setting(
-        None, "K_D = diag(kd); not given: 2 sqrt(kp) (critical damping)", **POSITIVE
+        None, "K_D = diag(kd) [1/s]; not given: 2 sqrt(kp) (critical damping)", **POSITIVE
     )
     p: float = setting(1000.0, "Lyapunov weight: Q solves H^T Q + Q H = -p I", **POSITIVE)
 
@@ -717,8 +720,7 @@ class Experiment(Section):
             raise ConfigError(
                 f"run.t1 / integrator.dt = {steps:.3g} steps; at most 2^31 - 1 (a shorter t1 or a larger dt)"
             )
-        n = self.make_arm().n_joints
-        saved = (run.t1 / integ.save_dt + 1) * (5 * n + 8) * 8
+        saved = self.run_bytes(series=True)
         if saved > _memory() / 2:
             raise ConfigError(
                 f"run.t1 = {run.t1}: the saved series of one run take {saved / 2**30:.3g} GiB, more than half of "
@@ -746,6 +748,14 @@ class Experiment(Section):
         ``exp.replace(run={"t1": 2.0}, switching={"law": "hard"})``."""
         new = {k: _replaced(getattr(self, k), v) for k, v in sections.items()}
         return dataclasses.replace(self, **new)
+
+    def run_bytes(self, series: bool) -> float:
+        """An estimate of the memory [bytes] one run of this experiment takes in a
+        batch: the loop's buffers (about what XLA's memory analysis reports for the RR
+        arm and the Panda) and, with ``series``, its saved series."""
+        n = self.n_joints
+        saved = (self.run.t1 / self.integrator.save_dt + 1) * (5 * n + 8) if series else 0.0
+        return 8.0 * (150 + 40 * n**2 + saved)
 
     def check_param(self, name: str, value, where: str) -> None:
         """Raise ``ConfigError`` (naming ``where``) unless ``value`` is a valid value of

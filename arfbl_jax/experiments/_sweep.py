@@ -39,6 +39,7 @@ import re
 import signal
 import socket
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,7 +53,7 @@ import xarray as xr
 from tqdm import tqdm
 
 from ..controllers._registry import controller_entry, load_plugins, spec_folder
-from ..core._files import atomic_write, to_netcdf
+from ..core._files import atomic_write, check_writable, to_netcdf
 from ..core._references import AbstractReference
 from ..plants._dynamics import AbstractModel
 from ..plants._gp import MIN_SAMPLES, GPModel, fit_gp
@@ -61,6 +62,7 @@ from ..sim._simulate import GP_IN_FLOAT32
 from ._experiment import (
     Experiment,
     Params,
+    _memory,
     check_controller,
     check_model,
     param_names,
@@ -198,14 +200,17 @@ in the order of their names, axis n from `fold_in(key, 1000 + n)` of the draw's 
                 raise ConfigError(f"unknown grid axis grid.{a.name}; allowed: {', '.join((*params, *STATIC_AXES))}")
             if not a.values:
                 raise ConfigError(f"grid.{a.name}: expected a non-empty list of numbers")
-            for v in a.values:
-                if a.name in STATIC_AXES:
-                    section, key = STATIC_AXES[a.name]
+            if a.name in STATIC_AXES:
+                section, key = STATIC_AXES[a.name]
+                for v in a.values:
                     try:
                         base.replace(**{section: {key: v}})
                     except ConfigError as err:
                         raise ConfigError(f"grid.{a.name} = {v}: {err}") from None
-                else:
+            else:  # a parameter's allowed values are an interval (as for a random axis): its ends decide
+                if any(math.isnan(v) for v in a.values):
+                    raise ConfigError(f"grid.{a.name}: a value is NaN")
+                for v in {min(a.values), max(a.values)}:
                     base.check_param(a.name, v, f"grid.{a.name}")
         for a in self.random:
             if a.name not in params:
@@ -237,6 +242,12 @@ in the order of their names, axis n from `fold_in(key, 1000 + n)` of the draw's 
         for key in ("data_file", "model_file"):
             if "gp" in sw.models and getattr(base.gp, key) is not None:
                 raise ConfigError(f"sweep.models = gp draws a data set per draw: base.gp.{key} cannot be used")
+        need = sw.batch * base.run_bytes(series=self.store.time_series)
+        if need > _memory() / 2:
+            raise ConfigError(
+                f"sweep.batch = {sw.batch}: a batch takes about {need / 2**30:.3g} GiB, more than half of this "
+                f"machine's {_memory() / 2**30:.3g} GiB; a smaller batch"
+            )
         if "gp" in sw.models and not sw.gp_samples:
             object.__setattr__(self, "sweep", dataclasses.replace(sw, gp_samples=(base.gp.n_samples,)))
 
@@ -777,6 +788,7 @@ def run_sweep(
 
 def _resume(spec: SweepSpec, store: Path, chunk: int, shard: tuple[int, int], jobs: int, progress) -> dict:
     n = spec.sweep.trajectories
+    check_writable(store / "chunks", folder=True)  # before the first chunk is simulated
     for stale in (store / "chunks").glob(".*.tmp"):  # a write is renamed within seconds: older ones were killed
         with contextlib.suppress(FileNotFoundError):  # renamed meanwhile by another writer
             if time.time() - stale.stat().st_mtime > 60:
@@ -809,6 +821,8 @@ def _resume(spec: SweepSpec, store: Path, chunk: int, shard: tuple[int, int], jo
 
 
 def _shard_worker(spec, store, chunk, shard, cpu, plugins):
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C reaches the parent, which stops its shards
+    tqdm.set_lock(threading.RLock())  # not a named semaphore, which a shard stopped by SIGTERM would leak
     if cpu is not None:  # before the first computation starts XLA's thread pool
         os.sched_setaffinity(0, {cpu})
     _die_with_parent()

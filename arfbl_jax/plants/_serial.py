@@ -25,7 +25,7 @@ from jaxtyping import Array, Float, PRNGKeyArray
 from ..core._misc import joint_friction, materialised, sincos
 from ._dynamics import AbstractRigidBody
 from ._inertia import check_inertial, point_inertia
-from ._urdf import chain_from_urdf
+from ._urdf import MAX_JOINTS, chain_from_urdf
 
 # -- vectors of three scalars, with static coefficients --------------------------------
 # A "scalar" here is a JAX scalar or the Python float 0.0; a product with a static 0.0
@@ -550,12 +550,21 @@ class SerialArm(AbstractRigidBody):
         return self.scaled(mass=factors[0], size=factors[1])
 
     @classmethod
-    def from_urdf(cls, path, *, tip_link: str | None = None, gravity=(0.0, 0.0, -9.81), **kwargs) -> "SerialArm":
+    def from_urdf(
+        cls,
+        path,
+        *,
+        tip_link: str | None = None,
+        gravity=(0.0, 0.0, -9.81),
+        max_joints: int = MAX_JOINTS,
+        **kwargs,
+    ) -> "SerialArm":
         """The chain of a URDF file from its root link to ``tip_link`` (default: the one
         leaf).  Fixed joints are merged into their parent; joints off the chain are
-        locked at zero and their links merged into the chain.  ``kwargs`` go to the
-        constructor (``viscous``, ``coulomb``, ...)."""
-        return cls(**{**chain_from_urdf(path, tip_link), "gravity": gravity, **kwargs})
+        locked at zero and their links merged into the chain.  A chain of more than
+        ``max_joints`` moving joints is refused: its programs would compile for many
+        minutes.  ``kwargs`` go to the constructor (``viscous``, ``coulomb``, ...)."""
+        return cls(**{**chain_from_urdf(path, tip_link, max_joints), "gravity": gravity, **kwargs})
 
 
 @eqx.filter_custom_jvp

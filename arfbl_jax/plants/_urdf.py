@@ -70,14 +70,19 @@ def _parse(path: Path):
         raise ValueError(f"{path}: not a valid URDF ({type(err).__name__}: {err})") from None
 
 
-def chain_from_urdf(path, tip_link: str | None = None) -> dict:
+# The chain's recursions are unrolled over its joints, and the compile time grows
+# faster than their count (docs/benchmarks.md, Serial chains).
+MAX_JOINTS = 32
+
+
+def chain_from_urdf(path, tip_link: str | None = None, max_joints: int = MAX_JOINTS) -> dict:
     """The constructor arguments of :class:`arfbl_jax.SerialArm` for the chain of
     ``path`` from its root link to ``tip_link``.
 
     Raises ``ValueError`` naming the joint or link for: a closed chain (a link with two
     parents), a floating or planar joint on the chain, several leaves and no
-    ``tip_link``, or a moving body without a positive mass and a positive-definite
-    inertia.
+    ``tip_link``, a moving body without a positive mass and a positive-definite
+    inertia, or more than ``max_joints`` moving joints.
     """
     path = Path(path)
     robot = _parse(path)
@@ -123,6 +128,11 @@ def chain_from_urdf(path, tip_link: str | None = None) -> dict:
     moving = [j for j in on_chain if j.type in MOVABLE]
     if not moving:
         raise ValueError(f"{path}: the chain from {root!r} to {tip_link!r} has no revolute or prismatic joint")
+    if len(moving) > max_joints:
+        raise ValueError(
+            f"{path}: the chain from {root!r} to {tip_link!r} has {len(moving)} moving joints, more than "
+            f"{max_joints}, which would compile for many minutes (SerialArm.from_urdf(max_joints=...) allows more)"
+        )
 
     # Each link belongs to the moving body of the last moving chain joint above it
     # (-1: the base); `frames` is its pose in that body's frame, with every joint
