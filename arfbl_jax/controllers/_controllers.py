@@ -691,7 +691,9 @@ register_controller(
     "arfbl",
     _arfbl,
     {
-        "k_rho": Param(1000.0, 0.0, _INF, "ARFBL: growth rate of rho (eqs. 15, 18)", low_open=True, box=(1.0, 1e6)),
+        "k_rho": Param(
+            1000.0, 0.0, _INF, "ARFBL: growth rate of rho (eqs. 15, 18) [rad/s^3]", low_open=True, box=(1.0, 1e6)
+        ),
         "eps": _EPS,
         "eps1": Param(0.0, 0.0, _INF, "ARFBL: eq. 18's margin on V_dot (0 is eq. 15)", box=(1e-4, 10.0)),
         "sigma": Param(0.0, 0.0, _INF, "ARFBL, `leakage`: rho's leakage rate [1/s]", box=(1e-3, 1e3)),

@@ -4,6 +4,8 @@ store."""
 import csv
 import io
 import itertools
+import math
+import re
 from typing import TYPE_CHECKING
 
 import jax
@@ -11,11 +13,13 @@ import jax.numpy as jnp
 import numpy as np
 import xarray as xr
 
+from ..controllers._registry import registered_controllers
 from ..core._files import check_writable, new_figure, save_figure, write_text
 from ..sim._io import METRICS, PER_JOINT
 from ..sim._simulate import Metrics, Status
 from ._claims import CLAIMS
-from ._sweep import open_sweep, stored_spec
+from ._experiment import Experiment, param_setting
+from ._sweep import STATIC_AXES, open_sweep, stored_spec
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -256,32 +260,105 @@ def _heatmap(ds, a, b, sel) -> "Figure":
             im = ax.imshow(np.log10(med) if m == "tv_per_s" else med, origin="lower", aspect="auto", cmap="viridis")
             ax.set_xticks(range(len(b.values)), [f"{y:g}" for y in b.values])
             ax.set_yticks(range(len(a.values)), [f"{x:g}" for x in a.values])
-            ax.set_xlabel(b.name)
-            ax.set_ylabel(a.name)
+            ax.set_xlabel(axis_label(b.name))
+            ax.set_ylabel(axis_label(a.name))
             ax.set_title(f"{k}: median {m} [{'log10 ' if m == 'tv_per_s' else ''}{unit}]")
             fig.colorbar(im, ax=ax)
     return fig
 
 
+# At most this many heat maps, one per value of the axes after the first two; more
+# values are pooled into one map (the axis plots show each axis alone).
+MAX_HEATMAPS = 8
+
+
 def _heatmaps(ds, grid) -> dict[str, "Figure"]:
-    """A heat map over the first two grid axes for each combination of the others'
-    values, by file name."""
+    """Heat maps over the first two grid axes, by file name: one per combination of
+    the other axes' values that has finished trajectories, or one pooled over them
+    where they have more than :data:`MAX_HEATMAPS` combinations."""
     a, b, rest = grid[0], grid[1], grid[2:]
+    n = ds.sizes["trajectory"]
+    if math.prod(len(r.values) for r in rest) > MAX_HEATMAPS:
+        return {f"heatmap_{a.name}_{b.name}.png": _heatmap(ds, a, b, np.ones(n, bool))}
     out = {}
+    ok = ds["status"].values == Status.SUCCESS
     for values in itertools.product(*(r.values for r in rest)):
-        sel = np.ones(ds.sizes["trajectory"], bool)
+        sel = np.ones(n, bool)
         for r, v in zip(rest, values):
             sel &= ds[r.name].values == v
-        suffix = "".join(f"_{r.name}={v:g}" for r, v in zip(rest, values))
-        out[f"heatmap_{a.name}_{b.name}{suffix}.png"] = _heatmap(ds, a, b, sel)
+        if (sel & ok).any():
+            suffix = "".join(f"_{r.name}={v:g}" for r, v in zip(rest, values))
+            out[f"heatmap_{a.name}_{b.name}{suffix}.png"] = _heatmap(ds, a, b, sel)
     return out
+
+
+def axis_label(name: str) -> str:
+    """A grid axis's name with its unit, where its setting's description gives one in
+    brackets (``"q_noise [rad]"``)."""
+    section, key = STATIC_AXES.get(name) or param_setting(name)
+    if section == "controller":
+        docs = [e.params[key].doc for e in registered_controllers().values() if key in e.params]
+    else:
+        docs = [Experiment.__dataclass_fields__[section].default_factory.__dataclass_fields__[key].metadata["doc"]]
+    unit = re.search(r"\[([^],=]+)\]", docs[0]) if docs else None  # not a range such as U[0.8, 1.2]
+    return f"{name} [{unit.group(1)}]" if unit else name
+
+
+def _logarithmic(x: np.ndarray) -> bool:
+    """Whether the sorted grid values ``x`` are spaced for a log axis: positive, over a
+    decade or more, and not evenly spaced."""
+    step = np.diff(x)
+    return bool(x.size > 2 and x[0] > 0 and x[-1] >= 10 * x[0] and np.ptp(step) > 0.1 * step.mean())
+
+
+def _axis(ds, axis) -> "Figure | None":
+    """Each metric's median and interquartile band against the values of the grid
+    axis ``axis`` (pooled over the others), a line per controller; a metric no
+    controller has (rho for FBL alone) gets no panel."""
+    lab = labels(ds)
+    ok = ds["status"].values == Status.SUCCESS
+    kinds = list(dict.fromkeys(lab))
+    x = np.asarray(sorted(axis.values), dtype=float)
+    shown = [m for m in METRICS if np.isfinite(_scalar(ds, m)[ok]).any()]
+    if not shown:
+        return None
+    cols = min(4, len(shown))
+    fig = new_figure(figsize=(4 * cols, 3.2 * -(-len(shown) // cols)), layout="tight")
+    axes = fig.subplots(-(-len(shown) // cols), cols, squeeze=False).ravel()
+    for ax, m in zip(axes, shown):
+        y = _scalar(ds, m)
+        unit = Metrics.__dataclass_fields__[m].metadata["unit"]
+        for k in kinds:
+            bands = np.full((len(x), 3), np.nan)
+            for i, v in enumerate(x):
+                cell = y[(lab == k) & ok & (ds[axis.name].values == v)]
+                cell = cell[np.isfinite(cell)]
+                if cell.size:
+                    bands[i] = np.percentile(cell, (25, 50, 75))
+            if np.isfinite(bands[:, 1]).any():
+                (line,) = ax.plot(x, bands[:, 1], marker="o", ms=3, label=k)
+                ax.fill_between(x, bands[:, 0], bands[:, 2], color=line.get_color(), alpha=0.2, lw=0)
+        if _logarithmic(x):
+            ax.set_xscale("log")
+            ax.xaxis.set_minor_formatter("")
+        if m in ("ss_rms", "max_e", "tv_per_s", "mean_e2"):
+            ax.set_yscale("log")
+        ax.set_xlabel(axis_label(axis.name))
+        ax.set_ylabel(f"{m} [{unit}]")
+        largest = " (largest joint)" if m in PER_JOINT else ""
+        ax.set_title(f"median, 25-75 %: {m}{largest}", fontsize=9)
+    axes[0].legend(fontsize=8)
+    for ax in axes[len(shown) :]:
+        ax.set_visible(False)
+    return fig
 
 
 def report(store, out) -> list[dict]:
     """Write ``summary.md``, ``summary.csv``, ``distributions.png`` (per-joint metrics
-    at their largest joint), ``joints.png`` (per-joint metrics, a column per joint)
-    and heat maps of median ss_rms and TV/s over the first two grid axes (one per
-    value of the other axes) for the sweep in ``store``."""
+    at their largest joint), ``joints.png`` (per-joint metrics, a column per joint),
+    ``axis_<name>.png`` (each metric against each grid axis) and heat maps of median
+    ss_rms and TV/s over the first two grid axes (one per value of the other axes,
+    while they have few) for the sweep in ``store``."""
     ds = open_sweep(store)
     out = check_writable(out, folder=True)
     rows = summarise(ds)
@@ -295,6 +372,10 @@ def report(store, out) -> list[dict]:
     save_figure(_distributions(ds), out / "distributions.png")
     save_figure(_joints(ds), out / "joints.png")
     grid = stored_spec(ds).grid
+    for axis in grid:
+        fig = _axis(ds, axis)
+        if fig is not None:
+            save_figure(fig, out / f"axis_{axis.name}.png")
     if len(grid) >= 2:
         for name, fig in _heatmaps(ds, grid).items():
             save_figure(fig, out / name)
