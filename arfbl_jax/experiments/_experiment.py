@@ -354,7 +354,7 @@ class ReferenceSettings(Section):
     )
     # A reference of more terms is noise, and each term is evaluated at every stage.
     n_terms: int = setting(3, "K, sinusoids per joint", check=lambda v: 1 <= v <= 1000, allowed="in [1, 1000]")
-    omega_min: float = setting(math.pi, "frequencies drawn from U[omega_min, omega_max] [rad/s]", **POSITIVE)
+    omega_min: float = setting(math.pi, "frequencies [rad/s] drawn from U[omega_min, omega_max]", **POSITIVE)
     omega_max: float = setting(3 * math.pi, "see omega_min", **POSITIVE)
 
 
