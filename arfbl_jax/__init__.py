@@ -74,6 +74,9 @@ from .plants._gp import identification_data as identification_data
 from .plants._gp import model_quality as model_quality
 from .plants._payload import TimedPayload as TimedPayload
 from .plants._serial import SerialArm as SerialArm
+from .sim._animate import animate as animate
+from .sim._io import solution_dataset as solution_dataset
+from .sim._io import solution_from_dataset as solution_from_dataset
 from .sim._loop import Loop as Loop
 from .sim._simulate import RK4 as RK4
 from .sim._simulate import Integrator as Integrator

@@ -44,6 +44,33 @@ def _simulate(args):
     return 0 if status == Status.SUCCESS else 3
 
 
+def _animate(args):
+    import tomllib
+
+    import xarray as xr
+
+    from .experiments._experiment import Experiment
+    from .sim._animate import animate
+    from .sim._io import solution_from_dataset
+
+    try:
+        with xr.open_dataset(args.run, engine="netcdf4") as f:
+            ds = f.load()
+    except (OSError, ValueError) as err:
+        raise ValueError(f"{args.run}: cannot read the run ({err})") from None
+    try:
+        sol = solution_from_dataset(ds)
+        if "config" not in ds.attrs:
+            raise ValueError("it records no configuration")
+        exp = Experiment.from_dict(tomllib.loads(ds.attrs["config"]))
+    except ValueError as err:
+        raise ValueError(f"{args.run}: {err}") from None
+    title = args.title or f"{exp.plant.robot}, {exp.run.controller}"
+    out = animate(sol, exp.make_plant(), args.out, fps=args.fps, speed=args.speed, title=title)
+    print(f"wrote {out}: {exp.plant.robot} under {exp.run.controller}, {float(sol.ts[-1]):g} s")
+    return 0
+
+
 def _reproduce(args):
     from .experiments._reproduce import reproduce
 
@@ -217,6 +244,13 @@ def _main(argv, command_line: bool) -> int:
     p.add_argument("--out", required=True, help="netCDF file to write")
     p.add_argument("--save-gp", metavar="FILE.npz", help="model.kind = 'gp': also write the fitted GP there")
     p.set_defaults(func=_simulate)
+    p = sub.add_parser("animate", help="an animated GIF of a run written by simulate: the arm and its error")
+    p.add_argument("run", help="netCDF file written by arfbl-jax simulate --out")
+    p.add_argument("--out", required=True, help="GIF to write")
+    p.add_argument("--fps", type=float, default=20.0, help="frames per second of playback (default 20)")
+    p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per second of playback (default 1)")
+    p.add_argument("--title", default=None, help="the figure's title (default: the robot and the controller)")
+    p.set_defaults(func=_animate)
     p = sub.add_parser("reproduce", help="reproduce the paper's experiments")
     p.add_argument("--out", default="results", help="output folder (default: results/)")
     p.set_defaults(func=_reproduce)

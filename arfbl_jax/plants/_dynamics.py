@@ -84,6 +84,17 @@ class AbstractModel(eqx.Module):
         (:class:`arfbl_jax.TimedPayload` is the one that does)."""
         return self
 
+    def skeleton(self, q: Float[Array, " joint"]) -> Float[Array, "point 3"]:
+        """The points a drawing of the arm joins, in the base frame [m]: the base, each
+        joint's axis and the tip (what :func:`arfbl_jax.animate` draws).  A model
+        without kinematics (a GP model) has none."""
+        raise NotImplementedError(f"{type(self).__name__} has no kinematics to draw: it implements no skeleton(q)")
+
+    def held_mass(self, t) -> Float[Array, ""]:
+        """The payload [kg] the arm holds at time ``t``, unknown to the model (0: none;
+        :class:`arfbl_jax.TimedPayload` picks one up)."""
+        return jnp.zeros(())
+
 
 class AbstractRigidBody(AbstractModel):
     """A rigid-body model whose dynamics are linear in a vector of dynamic parameters
@@ -138,6 +149,12 @@ class RRArm(AbstractRigidBody):
     @property
     def n_joints(self) -> int:
         return 2
+
+    def skeleton(self, q) -> Float[Array, "3 3"]:
+        """Base, elbow and tip in the arm's vertical plane (``x`` horizontal, ``y`` up, ``z = 0``)."""
+        elbow = self.l1 * jnp.stack([jnp.cos(q[0]), jnp.sin(q[0]), 0.0 * q[0]])
+        tip = elbow + self.l2 * jnp.stack([jnp.cos(q[0] + q[1]), jnp.sin(q[0] + q[1]), 0.0 * q[0]])
+        return jnp.stack([jnp.zeros(3), elbow, tip])
 
     def with_payload(self, mass, com=None, inertia=None) -> "RRArm":
         """This arm holding a point mass ``mass`` [kg] at the tip of link 2 (``l2`` from

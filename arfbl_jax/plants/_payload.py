@@ -48,6 +48,12 @@ class TimedPayload(eqx.Module):
             s = s - _ramp((t - self.t_off) / self.ramp)
         return s
 
+    def skeleton(self, q):
+        return self.plant.skeleton(q)
+
+    def held_mass(self, t) -> Float[Array, ""]:
+        return self.fraction(t) * self.mass
+
     def at(self, t) -> AbstractModel:
         s = self.fraction(t)
         kw = {} if self.com is None else {"com": self.com}

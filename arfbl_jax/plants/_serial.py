@@ -461,6 +461,11 @@ class SerialArm(AbstractRigidBody):
         Rs, ps = self.link_poses(q)
         return Rs[-1] @ np.array(self.tip_rotation), ps[-1] + Rs[-1] @ np.array(self.tip_translation)
 
+    def skeleton(self, q) -> Float[Array, "point 3"]:
+        """The base, each link frame's origin and the tip frame's, in the base frame."""
+        _, ps = self.link_poses(q)
+        return jnp.concatenate([jnp.zeros((1, 3)), ps, self.tip_pose(q)[1][None]])
+
     def kinetic_energy(self, q, qdot) -> Float[Array, ""]:
         return 0.5 * qdot @ self.M(q) @ qdot
 

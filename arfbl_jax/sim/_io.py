@@ -62,3 +62,18 @@ def solution_dataset(sol: Solution, experiment=None) -> xr.Dataset:
                     value = json.dumps(value)
                 ds.attrs[f"config_{section.name}_{key}"] = value
     return ds
+
+
+def solution_from_dataset(ds: xr.Dataset) -> Solution:
+    """The :class:`Solution` of a run written by :func:`solution_dataset` (``arfbl-jax
+    simulate --out``): its time series, metrics and status."""
+    fields = [f.name for f in dataclasses.fields(Observation) if f.name != "diagnostics"]
+    missing = [name for name in ("time", *fields) if name not in ds.variables]
+    missing += [f"metric_{name}" for name in (*METRICS, "status") if f"metric_{name}" not in ds.attrs]
+    if missing:
+        raise ValueError(f"not a run written by arfbl-jax simulate: it lacks {', '.join(missing)}")
+    series = {name: np.asarray(ds[name].values) for name in fields}
+    diagnostics = {name: np.asarray(v.values) for name, v in ds.data_vars.items() if name not in series}
+    metrics = Metrics(**{name: np.asarray(ds.attrs[f"metric_{name}"], dtype=float) for name in METRICS})
+    obs = Observation(**series, diagnostics=diagnostics)
+    return Solution(np.asarray(ds["time"].values), obs, metrics, np.asarray(int(ds.attrs["metric_status"])))
