@@ -39,6 +39,8 @@ from .core._references import AbstractReference as AbstractReference
 from .core._references import MinJerkReference as MinJerkReference
 from .core._references import SampledReference as SampledReference
 from .core._references import SinusoidReference as SinusoidReference
+from .core._style import look as look
+from .core._style import use_style as use_style
 from .experiments._claims import CLAIMS as CLAIMS
 from .experiments._claims import Claim as Claim
 from .experiments._claims import decide_claim as decide_claim

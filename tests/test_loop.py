@@ -292,6 +292,7 @@ def test_a_sweep_over_noise_level_control_rate_and_friction(tmp_path):
     assert maps == ["heatmap_q_noise_control_dt_viscous=0.png", "heatmap_q_noise_control_dt_viscous=2.png"]
     axes = sorted(p.name for p in (tmp_path / "r").glob("axis_*.png"))
     assert axes == ["axis_control_dt.png", "axis_q_noise.png", "axis_viscous.png"]
+    assert all((tmp_path / "r" / name).with_suffix(".pdf").stat().st_size > 1000 for name in [*axes, *maps])
     assert "| fbl | control_dt | 0.002 |" in (tmp_path / "r" / "summary.md").read_text()
 
 

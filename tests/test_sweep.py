@@ -369,6 +369,9 @@ def test_report_plots_each_grid_axis_and_few_heat_maps(reference_run):
     panels = [ax for ax in fig.axes if ax.get_visible()]
     assert panels[0].get_xlabel() == "k_rho [rad/s^3]" and panels[0].get_ylabel() == "ss_rms [rad]"
     assert [line.get_label() for line in panels[0].get_lines()] == ["arfbl", "fbl"]
+    # Each controller in its colour, the same in every figure; the package's style sheet.
+    assert [line.get_color() for line in panels[0].get_lines()] == [aj.look("arfbl")["color"], aj.look("FBL")["color"]]
+    assert panels[0].xaxis.label.get_fontsize() == 9 and not panels[0].spines["top"].get_visible()
     rho = next(ax for ax in panels if ax.get_ylabel().startswith("final_rho"))
     assert [line.get_label() for line in rho.get_lines()] == ["arfbl", "fbl"]  # FBL's rho is 0, not NaN
     assert axis_label("k_rho") == "k_rho [rad/s^3]" and axis_label("control_dt") == "control_dt [s]"

@@ -123,6 +123,12 @@ def new_figure(**kw):
     return Figure(**kw)
 
 
-def save_figure(fig, path: str | Path, dpi: int = 100) -> None:
-    """A ``matplotlib.figure.Figure`` as PNG, written atomically."""
-    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=dpi))
+def save_figure(fig, path: str | Path, dpi: int = 100, pdf: bool = True) -> None:
+    """A ``matplotlib.figure.Figure`` as PNG at ``path`` and, with ``pdf``, as PDF
+    beside it (for a paper), each written atomically."""
+    from ._style import style
+
+    with style():
+        atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=dpi))
+        if pdf:
+            atomic_write(Path(path).with_suffix(".pdf"), lambda tmp: fig.savefig(tmp, format="pdf"))

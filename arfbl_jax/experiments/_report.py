@@ -15,6 +15,7 @@ import xarray as xr
 
 from ..controllers._registry import registered_controllers
 from ..core._files import check_writable, new_figure, save_figure, write_text
+from ..core._style import look, styled
 from ..sim._io import METRICS, PER_JOINT
 from ..sim._simulate import Metrics, Status
 from ._claims import CLAIMS
@@ -198,6 +199,16 @@ def _csv(rows) -> str:
     return buf.getvalue()
 
 
+def _boxes(ax, values, kinds) -> None:
+    """Box plots of ``values``, one per controller in its colour."""
+    boxes = ax.boxplot(values, tick_labels=kinds, showfliers=False, patch_artist=True)
+    for patch, k in zip(boxes["boxes"], kinds):
+        patch.set(facecolor=look(k)["color"], alpha=0.4)
+    for median in boxes["medians"]:
+        median.set(color="k")
+
+
+@styled
 def _distributions(ds) -> "Figure":
     lab = labels(ds)
     ok = ds["status"].values == Status.SUCCESS
@@ -207,7 +218,7 @@ def _distributions(ds) -> "Figure":
     axes = fig.subplots(-(-len(METRICS) // cols), cols, squeeze=False).ravel()
     for ax, m in zip(axes, METRICS):
         x = _scalar(ds, m)
-        ax.boxplot([x[(lab == k) & ok] for k in kinds], tick_labels=kinds, showfliers=False)
+        _boxes(ax, [x[(lab == k) & ok] for k in kinds], kinds)
         ax.tick_params(axis="x", labelrotation=90 if len(kinds) > 3 else 0)
         ax.set_title(m)
         if m in ("ss_rms", "max_e"):
@@ -217,6 +228,7 @@ def _distributions(ds) -> "Figure":
     return fig
 
 
+@styled
 def _joints(ds) -> "Figure":
     """One column per joint, one row per per-joint metric: the distribution of each
     controller's values."""
@@ -228,7 +240,7 @@ def _joints(ds) -> "Figure":
     for row, m in zip(fig.subplots(len(PER_JOINT), n, squeeze=False), PER_JOINT):
         x = ds[m].values
         for j, ax in enumerate(row):
-            ax.boxplot([x[(lab == k) & ok, j] for k in kinds], tick_labels=kinds, showfliers=False)
+            _boxes(ax, [x[(lab == k) & ok, j] for k in kinds], kinds)
             ax.tick_params(axis="x", labelrotation=90 if len(kinds) > 2 else 0)
             ax.set_title(f"joint {j + 1}: {m}")
             if m == "ss_rms_joint":
@@ -239,6 +251,7 @@ def _joints(ds) -> "Figure":
 HEATMAP_METRICS = ("ss_rms", "tv_per_s")
 
 
+@styled
 def _heatmap(ds, a, b, sel) -> "Figure":
     """Medians of :data:`HEATMAP_METRICS` over grid axes ``a`` x ``b``, for the
     trajectories ``sel``: a row per metric, a column per controller."""
@@ -311,6 +324,7 @@ def _logarithmic(x: np.ndarray) -> bool:
     return bool(x.size > 2 and x[0] > 0 and x[-1] >= 10 * x[0] and np.ptp(step) > 0.1 * step.mean())
 
 
+@styled
 def _axis(ds, axis) -> "Figure | None":
     """Each metric's median and interquartile band against the values of the grid
     axis ``axis`` (pooled over the others), a line per controller; a metric no
@@ -336,7 +350,7 @@ def _axis(ds, axis) -> "Figure | None":
                 if cell.size:
                     bands[i] = np.percentile(cell, (25, 50, 75))
             if np.isfinite(bands[:, 1]).any():
-                (line,) = ax.plot(x, bands[:, 1], marker="o", ms=3, label=k)
+                (line,) = ax.plot(x, bands[:, 1], marker="o", ms=3, label=k, **look(k))
                 ax.fill_between(x, bands[:, 0], bands[:, 2], color=line.get_color(), alpha=0.2, lw=0)
         if _logarithmic(x):
             ax.set_xscale("log")
@@ -358,7 +372,7 @@ def report(store, out) -> list[dict]:
     at their largest joint), ``joints.png`` (per-joint metrics, a column per joint),
     ``axis_<name>.png`` (each metric against each grid axis) and heat maps of median
     ss_rms and TV/s over the first two grid axes (one per value of the other axes,
-    while they have few) for the sweep in ``store``."""
+    while they have few) for the sweep in ``store``; each figure as PNG and PDF."""
     ds = open_sweep(store)
     out = check_writable(out, folder=True)
     rows = summarise(ds)

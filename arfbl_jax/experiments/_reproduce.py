@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..core._files import check_writable, new_figure, save_figure, write_text
+from ..core._style import TWO_COLUMNS, look, styled
 from ..plants._gp import fit_diagnostics, model_quality
 from ..sim._io import metrics_dict
 from ._claims import BY_NUMBER, EQ18_EPS1, decide_claim
@@ -360,6 +361,7 @@ def _gp_markdown(exp2) -> str:
     return "\n".join(lines) + "\n"
 
 
+@styled
 def _figure_tracking(runs, names, title) -> "Figure":
     ref = runs[names[0]]
     n = ref.obs.q.shape[-1]
@@ -369,9 +371,9 @@ def _figure_tracking(runs, names, title) -> "Figure":
         axes[0, j].plot(ref.ts, ref.obs.q_des[:, j], "k--", lw=1, label="reference")
         for name in names:
             s = runs[name]
-            axes[0, j].plot(s.ts, s.obs.q[:, j], lw=1, label=name)
-            axes[1, j].plot(s.ts, s.obs.e[:, j], lw=1, label=name)
-            axes[2, j].plot(s.ts, s.obs.tau[:, j], lw=0.8, label=name)
+            axes[0, j].plot(s.ts, s.obs.q[:, j], lw=1, label=name, **look(name))
+            axes[1, j].plot(s.ts, s.obs.e[:, j], lw=1, label=name, **look(name))
+            axes[2, j].plot(s.ts, s.obs.tau[:, j], lw=0.8, label=name, **look(name))
         axes[0, j].set_title(f"joint {j + 1}")
         axes[0, j].set_ylabel("q [rad]")
         axes[1, j].set_ylabel("e [rad]")
@@ -382,11 +384,12 @@ def _figure_tracking(runs, names, title) -> "Figure":
     return fig
 
 
+@styled
 def _figure_rho(runs, names, title) -> "Figure":
-    fig = new_figure(figsize=(7, 3.5), layout="tight")
+    fig = new_figure(figsize=(TWO_COLUMNS, 3.0), layout="tight")
     ax = fig.subplots()
     for name in names:
-        ax.plot(runs[name].ts, runs[name].obs.rho, lw=1, label=name)
+        ax.plot(runs[name].ts, runs[name].obs.rho, lw=1, label=name, **look(name))
     ax.set_xlabel("t [s]")
     ax.set_ylabel("rho [rad/s^2]")
     ax.set_title(title)
@@ -394,19 +397,20 @@ def _figure_rho(runs, names, title) -> "Figure":
     return fig
 
 
+@styled
 def _figure_payload(exp4, title: str) -> "Figure":
     """rho, ||z|| and joint 1's torque of every run of experiment 4, with the payload's
     fraction."""
     runs, plant = exp4["runs"], exp4["plant"]
     eps = exp4["experiment"].controller.value("arfbl", "eps")
-    fig = new_figure(figsize=(9, 8), layout="tight")
+    fig = new_figure(figsize=(TWO_COLUMNS, 7.0), layout="tight")
     axes = fig.subplots(3, 1, sharex=True)
     ts = runs["ARFBL"].ts
     held = np.asarray(jax.vmap(plant.fraction)(jnp.asarray(ts)))
     for name, s in runs.items():
-        axes[0].plot(s.ts, s.obs.rho, lw=1, label=name)
-        axes[1].plot(s.ts, s.obs.z_norm, lw=0.8, label=name)
-        axes[2].plot(s.ts, s.obs.tau[:, 0], lw=0.8, label=name)
+        axes[0].plot(s.ts, s.obs.rho, lw=1, label=name, **look(name))
+        axes[1].plot(s.ts, s.obs.z_norm, lw=0.8, label=name, **look(name))
+        axes[2].plot(s.ts, s.obs.tau[:, 0], lw=0.8, label=name, **look(name))
     axes[1].axhline(eps, color="k", ls="--", lw=1, label="eps")
     for ax in axes:
         ax.fill_between(ts, 0, 1, where=held > 0.5, color="0.9", transform=ax.get_xaxis_transform(), zorder=0)
@@ -417,12 +421,13 @@ def _figure_payload(exp4, title: str) -> "Figure":
     return fig
 
 
+@styled
 def _figure_chattering(exp5, continuous) -> "Figure":
     """ARFBL's torque in the real-robot loop against the continuous loop's: over half a
     second, its spectrum over [T/2, T], and TV/s and ss_rms against eps."""
     loop, cont = exp5["runs"]["ARFBL"], continuous["ARFBL"]
     t1 = float(loop.ts[-1])
-    fig = new_figure(figsize=(15, 4), layout="tight")
+    fig = new_figure(figsize=(TWO_COLUMNS * 1.5, 3.0), layout="tight")  # three panels: a page's width
     ax_t, ax_f, ax_e = fig.subplots(1, 3)
     for s, name in ((cont, "continuous"), (loop, "1 kHz loop")):
         window = (s.ts >= t1 / 2) & (s.ts <= t1 / 2 + 0.5)

@@ -28,6 +28,7 @@ from tqdm import tqdm
 
 from ..controllers._registry import controller_entry, spec_folder
 from ..core._files import check_writable, new_figure, save_figure, write_text
+from ..core._style import ONE_COLUMN, TWO_COLUMNS, styled
 from ._experiment import Experiment, param_setting
 from ._schema import (
     NONNEGATIVE,
@@ -936,11 +937,22 @@ def _write_outputs(out: Path, texts: dict[str, str], figures: dict[str, "Figure"
         save_figure(fig, out / name)
 
 
-OUTPUTS = ("tuned.toml", "evaluation.json", "evaluation.md", "progress.csv", "progress.png", "loss.csv", "loss.png")
+OUTPUTS = (
+    "tuned.toml",
+    "evaluation.json",
+    "evaluation.md",
+    "progress.csv",
+    "progress.png",
+    "progress.pdf",
+    "loss.csv",
+    "loss.png",
+    "loss.pdf",
+)
 
 
+@styled
 def _progress_figure(runs, methods, t) -> "Figure":
-    fig = new_figure(figsize=(10, 3.8), layout="tight")
+    fig = new_figure(figsize=(TWO_COLUMNS, 3.2), layout="tight")
     train, held = fig.subplots(1, 2)
     for i, method in enumerate(methods):
         color = f"C{i}"
@@ -958,8 +970,9 @@ def _progress_figure(runs, methods, t) -> "Figure":
     return fig
 
 
+@styled
 def _loss_figure(log) -> "Figure":
-    fig = new_figure(figsize=(6, 3.5), layout="tight")
+    fig = new_figure(figsize=(ONE_COLUMN * 1.4, 3.0), layout="tight")
     ax = fig.subplots()
     for start in sorted({r["start"] for r in log}):
         run = [r for r in log if r["start"] == start]

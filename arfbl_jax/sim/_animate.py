@@ -6,12 +6,14 @@ import jax
 import numpy as np
 
 from ..core._files import atomic_write, check_writable, new_figure
+from ..core._style import styled
 from ._simulate import Solution
 
-# Drawn with the report's colours: the actual arm and path, the desired path, the payload.
+# The actual arm and path, the desired path, the payload: the palette's blue, orange, vermillion.
 _ARM, _DESIRED, _PAYLOAD = "#0072B2", "#E69F00", "#D55E00"
 
 
+@styled
 def animate(
     solution: Solution,
     arm,
