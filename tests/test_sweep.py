@@ -344,6 +344,14 @@ def test_gp_data_size_axis(tmp_path):
     assert float(sol.metrics.ss_rms) == pytest.approx(ds["ss_rms"].values[7], rel=1e-5)
     gp = aj.claim_rows(ds, "fbl")
     assert gp[0]["pairs"] == 6 and {r["value"] for r in gp if r["axis"] == "model"} == {"gp10", "gp20"}
+    # The paired-difference figure: a panel per claim with a headline, its title the table's fraction.
+    from arfbl_jax.experiments._report import _claims_figure
+
+    titles = [ax.get_title() for ax in _claims_figure(ds, "fbl").axes if ax.get_visible()]
+    headlined = [c for c in aj.CLAIMS if c.partner == "fbl" and c.headline]
+    assert titles == [
+        f"claim {c.number}: holds on {gp[0][f'claim{c.number}_fraction']:.0%} of 6 pairs" for c in headlined
+    ]
     # Resumed with another chunk size: chunk [3, 6) starts inside draw 0 and reaches
     # into draw 1, then [6, 12).  The same records to the last bit (fits and runs in
     # the same programs of batch 2).
@@ -388,7 +396,7 @@ def test_report_with_every_pair_failed(tmp_path, reference_run):
     decide them on, said so (an IndexError before)."""
     import json
 
-    from arfbl_jax.experiments._report import _claims_markdown
+    from arfbl_jax.experiments._report import _claims_figure, _claims_markdown
 
     ds = reference_run.copy()
     spec = json.loads(ds.attrs["spec"])
@@ -399,6 +407,7 @@ def test_report_with_every_pair_failed(tmp_path, reference_run):
     rows = aj.claim_rows(ds, "fbl")
     assert rows == [{"axis": "all", "value": "", "pairs": 0, "excluded_pairs": 6}]
     assert "No pair to decide them on: in all 6 a member failed." in _claims_markdown(rows, "fbl")
+    assert _claims_figure(ds, "fbl") is None  # no empty panels
 
 
 @pytest.mark.slow

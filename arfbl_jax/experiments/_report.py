@@ -15,7 +15,7 @@ import xarray as xr
 
 from ..controllers._registry import registered_controllers
 from ..core._files import check_writable, new_figure, save_figure, write_text
-from ..core._style import look, styled
+from ..core._style import TWO_COLUMNS, look, styled
 from ..sim._io import METRICS, PER_JOINT
 from ..sim._simulate import Metrics, Status
 from ._claims import CLAIMS
@@ -101,11 +101,9 @@ def claim_rows(ds: xr.Dataset, partner: str) -> list[dict] | None:
         return None
     if partner == "fbl" and "gp" not in spec.sweep.models:
         return None
-    a, b, excluded = _pairs(ds, partner, gp_only=partner == "fbl")
+    a, b, excluded, decided = _decided(ds, partner)
     if a.size == 0:
         return [{"axis": "all", "value": "", "pairs": 0, "excluded_pairs": excluded}]
-    eps = ds["eps"].values[a] if "eps" in ds else np.full(a.size, spec.base.controller.value("arfbl", "eps"))
-    decided = [(c, *c.decide(_metrics(ds, a), _metrics(ds, b), eps)) for c in CLAIMS if c.partner == partner]
     step_limited = None  # RFBL's rho(T) beyond what the step integrates stably (rfbl_rho_limit)
     if partner == "rfbl" and (limit := _rfbl_rho_limits(spec, ds["trajectory"].values[b])) is not None:
         step_limited = ds["final_rho"].values[b] > limit
@@ -129,6 +127,45 @@ def claim_rows(ds: xr.Dataset, partner: str) -> list[dict] | None:
         rows.append(row)
     rows[0]["excluded_pairs"] = excluded
     return rows
+
+
+def _decided(ds, partner):
+    """The pairs ``(a, b)`` of ARFBL and ``partner``, the pairs excluded, and each claim
+    against ``partner`` decided on every pair: ``(claim, holds, evidence)``."""
+    a, b, excluded = _pairs(ds, partner, gp_only=partner == "fbl")
+    eps = ds["eps"].values[a] if "eps" in ds else np.full(a.size, stored_spec(ds).base.controller.value("arfbl", "eps"))
+    decided = [(c, *c.decide(_metrics(ds, a), _metrics(ds, b), eps)) for c in CLAIMS if c.partner == partner]
+    return a, b, excluded, decided
+
+
+@styled
+def _claims_figure(ds, partner) -> "Figure | None":
+    """Per claim against ``partner`` with a headline number: its distribution over the
+    paired draws, the pairs where the claim holds and those where it fails stacked."""
+    a, _, _, decided = _decided(ds, partner)
+    shown = [(c, holds, evidence[c.headline]) for c, holds, evidence in decided if c.headline and a.size]
+    if not shown:
+        return None
+    fig = new_figure(figsize=(TWO_COLUMNS, 2.6 * -(-len(shown) // 2)), layout="tight")
+    axes = fig.subplots(-(-len(shown) // 2), 2, squeeze=False).ravel()
+    for ax, (c, holds, x) in zip(axes, shown):
+        x = np.asarray(x, dtype=float)
+        finite = np.isfinite(x)
+        log = bool(np.all(x[finite] > 0) and x[finite].max() > 10 * x[finite].min())
+        edges = np.histogram_bin_edges(np.log10(x[finite]) if log else x[finite], bins=30)
+        edges = 10**edges if log else edges
+        parts = [x[finite & holds], x[finite & ~holds]]
+        ax.hist(parts, bins=edges, stacked=True, color=[look("arfbl")["color"], "#D55E00"], label=["holds", "fails"])
+        if log:
+            ax.set_xscale("log")
+            ax.xaxis.set_minor_formatter("")
+        ax.set_xlabel(c.headline)
+        ax.set_ylabel("pairs")
+        ax.set_title(f"claim {c.number}: holds on {np.mean(holds):.0%} of {holds.size} pairs")
+    axes[0].legend()
+    for ax in axes[len(shown) :]:
+        ax.set_visible(False)
+    return fig
 
 
 def _rfbl_rho_limits(spec, trajectories) -> np.ndarray | None:
@@ -372,17 +409,24 @@ def report(store, out) -> list[dict]:
     at their largest joint), ``joints.png`` (per-joint metrics, a column per joint),
     ``axis_<name>.png`` (each metric against each grid axis) and heat maps of median
     ss_rms and TV/s over the first two grid axes (one per value of the other axes,
-    while they have few) for the sweep in ``store``; each figure as PNG and PDF."""
+    while they have few), and ``claims_arfbl_vs_<partner>.png`` (each claim's headline
+    number over the paired draws) for the sweep in ``store``; each figure as PNG and
+    PDF."""
     ds = open_sweep(store)
     out = check_writable(out, folder=True)
     rows = summarise(ds)
     text = _summary_markdown(rows, ds)
+    figures = {}
     for partner in ("rfbl", "fbl"):
         claims = claim_rows(ds, partner)
         if claims:
             text += "\n" + _claims_markdown(claims, partner)
+            figures[f"claims_arfbl_vs_{partner}.png"] = _claims_figure(ds, partner)
     write_text(out / "summary.md", text)
     write_text(out / "summary.csv", _csv(rows))
+    for name, fig in figures.items():
+        if fig is not None:
+            save_figure(fig, out / name)
     save_figure(_distributions(ds), out / "distributions.png")
     save_figure(_joints(ds), out / "joints.png")
     grid = stored_spec(ds).grid
