@@ -382,6 +382,15 @@ def test_report_plots_each_grid_axis_and_few_heat_maps(reference_run):
     assert panels[0].xaxis.label.get_fontsize() == 9 and not panels[0].spines["top"].get_visible()
     rho = next(ax for ax in panels if ax.get_ylabel().startswith("final_rho"))
     assert [line.get_label() for line in rho.get_lines()] == ["arfbl", "fbl"]  # FBL's rho is 0, not NaN
+    # A controller that records no rho (its rho metrics NaN): no empty rho panels.
+    from arfbl_jax.experiments._report import _distributions
+
+    no_rho = reference_run.copy()
+    for m in ("final_rho", "mean_rho_ss", "rho_q3"):
+        no_rho[m] = no_rho[m] * np.nan
+    titles = [ax.get_title() for ax in _distributions(no_rho).axes if ax.get_visible()]
+    assert "ss_rms" in titles and not {"final_rho", "mean_rho_ss", "rho_q3"} & set(titles)
+    assert not any("rho" in ax.get_ylabel() for ax in _axis(no_rho, Axis("k_rho", (500.0, 2000.0))).axes)
     assert axis_label("k_rho") == "k_rho [rad/s^3]" and axis_label("control_dt") == "control_dt [s]"
     k_rho = Axis("k_rho", (500.0, 2000.0))
     eps = Axis("eps", tuple(sorted(set(reference_run["eps"].values.tolist()))))

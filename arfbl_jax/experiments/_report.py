@@ -247,20 +247,25 @@ def _boxes(ax, values, kinds) -> None:
 
 @styled
 def _distributions(ds) -> "Figure":
+    """A panel per metric that some controller has (rho: not FBL alone): each
+    controller's distribution, labelled with the metric's unit."""
     lab = labels(ds)
     ok = ds["status"].values == Status.SUCCESS
     kinds = list(dict.fromkeys(lab))
+    shown = [m for m in METRICS if np.isfinite(_scalar(ds, m)[ok]).any()] or list(METRICS)
     cols = 4
-    fig = new_figure(figsize=(4 * cols, 3.5 * -(-len(METRICS) // cols)), layout="tight")
-    axes = fig.subplots(-(-len(METRICS) // cols), cols, squeeze=False).ravel()
-    for ax, m in zip(axes, METRICS):
+    fig = new_figure(figsize=(4 * cols, 3.5 * -(-len(shown) // cols)), layout="tight")
+    axes = fig.subplots(-(-len(shown) // cols), cols, squeeze=False).ravel()
+    for ax, m in zip(axes, shown):
         x = _scalar(ds, m)
-        _boxes(ax, [x[(lab == k) & ok] for k in kinds], kinds)
+        _boxes(ax, [x[(lab == k) & ok & np.isfinite(x)] for k in kinds], kinds)
         ax.tick_params(axis="x", labelrotation=90 if len(kinds) > 3 else 0)
-        ax.set_title(m)
+        largest = " (largest joint)" if m in PER_JOINT else ""
+        ax.set_title(f"{m}{largest}")
+        ax.set_ylabel(f"[{Metrics.__dataclass_fields__[m].metadata['unit']}]")
         if m in ("ss_rms", "max_e"):
             ax.set_yscale("log")
-    for ax in axes[len(METRICS) :]:
+    for ax in axes[len(shown) :]:
         ax.set_visible(False)
     return fig
 

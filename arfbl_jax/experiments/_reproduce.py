@@ -446,6 +446,7 @@ def _figure_chattering(exp5, continuous) -> "Figure":
     ax_s = ax_e.twinx()
     ax_s.loglog(eps, [float(scan[e].metrics.ss_rms) for e in eps], "s:", color="C3", label="ARFBL ss_rms")
     ax_s.set_ylabel("ss_rms [rad]")
+    ax_s.spines["right"].set_visible(True)  # the style hides right spines; this axis is there
     for ax in (ax_t, ax_f):
         ax.legend(fontsize=8)
     ax_e.legend(fontsize=8, loc="lower left")
