@@ -95,3 +95,48 @@ def test_smoothed_law_converges_to_scipy_hard_law(plant, gains, case):
     print("q error", q_err, "rho rel error", rho_err)
     assert np.all(np.diff(q_err) < 0) and np.all(np.diff(rho_err) < 0)
     assert q_err[-1] < 1e-3
+
+
+@pytest.fixture(scope="module")
+def draw_p100(plant):
+    """A Monte-Carlo draw of experiment 1 under p = 100: rho grows only in ON windows
+    shorter than a 1 ms step (1.7 ms of growth in all over 1 s); the SciPy solution."""
+    gains = aj.Gains.default(p=100.0)
+    model, ref, _ = _cases(plant, None)["draw"]
+    law = HardARFBL(
+        _params(plant), _params(model), ref.omega, float(ref.amplitude), 100.0, 20.0, gains.Q(), 1000.0, 0.5, 0.0
+    )
+    qd0, vd0, _ = law.ref(0.0)
+    x, rho, _ = law.simulate(np.concatenate([qd0, vd0]), T1, TS)
+    return gains, model, ref, x, rho
+
+
+def _errors_at(plant, controller, ref, x, rho, dt):
+    sol = aj.simulate(plant, controller, ref, t1=T1, integrator=aj.Integrator(dt=dt, sample_dt=1e-3, save_dt=1e-2))
+    return np.max(np.abs(np.asarray(sol.obs.q) - x[:, :2])), abs(float(sol.obs.rho[-1]) / rho[-1] - 1)
+
+
+@pytest.mark.slow
+def test_the_hard_law_converges_to_scipy_as_the_step_shrinks(plant, draw_p100):
+    """The pointwise law, which switches exactly at each stage, converges to the
+    independent reference as dt shrinks (so the reference is the limit), by about the
+    step's ratio each time: 5.9e-4, 5.5e-5 and 6.5e-6 rad, rho(T) 11 %, 1.0 % and
+    0.12 % off at dt = 100, 25 and 6.25 us."""
+    gains, model, ref, x, rho = draw_p100
+    ctrl = aj.ARFBL(model, gains, sliding="pointwise")
+    errors = np.array([_errors_at(plant, ctrl, ref, x, rho, dt) for dt in (1e-4, 2.5e-5, 6.25e-6)])
+    print("q error, rho(T) relative error", errors)
+    assert np.all(errors[1:] < errors[:-1] / 4), errors
+    assert errors[-1, 0] < 2e-5 and errors[-1, 1] < 5e-3
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=True,
+    reason="the sliding treatment misses growth in ON windows shorter than a step: at 1 ms, 5.2e-4 rad and "
+    "rho(T) 9.7 % low (6.3 % at 62.5 us); issue 51 asks for 2e-4 rad and 1 %",
+)
+def test_the_sliding_treatment_meets_the_sub_step_target(plant, draw_p100):
+    gains, model, ref, x, rho = draw_p100
+    q_err, rho_err = _errors_at(plant, aj.ARFBL(model, gains), ref, x, rho, 1e-3)
+    assert q_err < 2e-4 and rho_err < 0.01
