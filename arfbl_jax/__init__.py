@@ -34,6 +34,8 @@ from .controllers._registry import Param as Param
 from .controllers._registry import register_controller as register_controller
 from .controllers._registry import registered_controllers as registered_controllers
 from .controllers._registry import unregister_controller as unregister_controller
+from .controllers._residual import ResidualPolicy as ResidualPolicy
+from .controllers._residual import WithResidual as WithResidual
 from .core._cache import enable_compilation_cache as enable_compilation_cache
 from .core._references import AbstractReference as AbstractReference
 from .core._references import MinJerkReference as MinJerkReference
