@@ -48,6 +48,9 @@ from .experiments._claims import Claim as Claim
 from .experiments._claims import decide_claim as decide_claim
 from .experiments._experiment import Experiment as Experiment
 from .experiments._experiment import Params as Params
+from .experiments._learn import load_policy as load_policy
+from .experiments._learn import save_policy as save_policy
+from .experiments._learn import train_policy as train_policy
 from .experiments._report import claim_rows as claim_rows
 from .experiments._report import report as report
 from .experiments._schema import ConfigError as ConfigError

@@ -5,6 +5,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from helpers import ROUNDING
 
 import arfbl_jax as aj
@@ -60,3 +61,37 @@ def test_the_residual_gradient_is_the_finite_differences(plant, reference, gains
     assert abs(float(ad)) > 1e-8 and abs(float(fd) / float(ad) - 1) < 1e-6, (float(fd), float(ad))
     without = _cost(base, plant, reference)[0]
     assert abs(float(value) / float(without) - 1) > 1e-3
+
+
+def test_a_policy_saves_and_loads_to_itself(tmp_path):
+    policy = aj.ResidualPolicy(jax.random.key(3), 7, width=16, depth=1, out_scale=5.0)
+    leaves, tree = jax.tree.flatten(eqx.filter(policy.mlp, eqx.is_array))
+    mlp = jax.tree.unflatten(tree, [x + 1.0 for x in leaves])
+    policy = eqx.tree_at(lambda p: p.mlp, policy, eqx.combine(mlp, policy.mlp))
+    path = aj.save_policy(tmp_path / "policy.eqx", policy)
+    again = aj.load_policy(path)
+    assert again.scales == policy.scales and again.out_scale == 5.0 and again.n_parameters == policy.n_parameters
+    for a, b in zip(jax.tree.leaves(again), jax.tree.leaves(policy)):
+        np.testing.assert_array_equal(a, b)
+    (tmp_path / "bad.eqx").write_bytes(b'{"n_joints": 2}\n')
+    with pytest.raises(ValueError, match="bad.eqx: not a policy written by save_policy"):
+        aj.load_policy(tmp_path / "bad.eqx")
+    with pytest.raises(ValueError, match="missing.eqx: cannot read the policy"):
+        aj.load_policy(tmp_path / "missing.eqx")
+
+
+@pytest.mark.slow
+def test_training_lowers_the_cost_on_draws_it_never_saw():
+    """12 adam steps, each on 8 new draws (T = 0.5 s): the hard law's cost on 8 check
+    draws that no step trained on falls (measured: 17 %), and the accounting counts
+    every simulated trajectory."""
+    import tomllib
+
+    spec = aj.TuneSpec.from_dict(
+        tomllib.loads("[tune]\ntrain_trajectories = 8\ncheck_trajectories = 8\n[base.run]\nt1 = 0.5\n")
+    )
+    out = aj.train_policy(spec, steps=12, learning_rate=3e-3, check_every=4, progress=False)
+    assert out["check_cost"] < 0.95 * out["default_check_cost"], out
+    assert out["trajectories"] == 8 + 12 * 8 + 3 * 8
+    checks = [r["check_cost"] for r in out["log"] if np.isfinite(r["check_cost"])]
+    assert len(checks) == 3 and min(checks) == out["check_cost"]

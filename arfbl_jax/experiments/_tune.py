@@ -27,6 +27,7 @@ import optax
 from tqdm import tqdm
 
 from ..controllers._registry import controller_entry, spec_folder
+from ..controllers._residual import ResidualPolicy, WithResidual
 from ..core._files import check_writable, new_figure, save_figure, write_text
 from ..core._style import ONE_COLUMN, TWO_COLUMNS, styled
 from ._experiment import Experiment, param_setting
@@ -482,12 +483,15 @@ class BatchCost(eqx.Module):
         experiment = spec.base.replace(switching=switching)
         return cls(CostTerms.of(t), experiment, sampler.plant, refs, models, keys)
 
-    def __call__(self, values: dict):
+    def __call__(self, values: dict, policy: ResidualPolicy | None = None):
+        """Each draw's ``(cost, status, mean ||e||^2)`` with the parameter ``values``, and
+        with the learned residual ``policy`` on top of the controller if given."""
         exp = self.experiment
 
         def one(ref, model, key):
             params = exp.make_params(**values)
             ctrl = exp.make_controller(model, params)
+            ctrl = ctrl if policy is None else WithResidual(ctrl, policy, model)
             sol = exp.simulate(self.plant, ctrl, ref, params, key=key, throw=False)
             m = sol.metrics
             eps = params.controller.get("eps")  # the layer term's (checked there with layer_weight)

@@ -1,0 +1,169 @@
+"""Training a learned residual (:class:`arfbl_jax.ResidualPolicy`) through the batched
+closed loop: reverse-mode gradients of the tuning cost with respect to all of its
+weights, on draws resampled at every step."""
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from tqdm import tqdm
+
+from ..controllers._residual import ResidualPolicy
+from ..core._files import atomic_write
+from ._tune import BatchCost, CostTerms, TuneSpec, aggregate
+
+# The check draws are the training seed's first ones; each step's training batch is a
+# block of draws after them, so no step trains on the draws early stopping judges by.
+_CHECK_BLOCK = 1
+
+
+def _batch(spec: TuneSpec, sampler, start: int, n: int, law: str) -> BatchCost:
+    """The draws ``start .. start + n - 1`` of the training seed as a :class:`BatchCost`
+    under the switching law ``law`` (``"smooth"``: the tuner's smoothing)."""
+    idx = jnp.arange(start, start + n)
+    refs, models, keys = _draws(sampler, spec.base.run.controller, idx)
+    t = spec.tune
+    switching = {"law": law, "temperature": t.temperature, "vdot_scale": t.vdot_scale, "kernel": t.kernel}
+    return BatchCost(CostTerms.of(t), spec.base.replace(switching=switching), sampler.plant, refs, models, keys)
+
+
+@eqx.filter_jit
+def _draws(sampler, kind, idx):
+    _, refs, models = jax.vmap(lambda i: sampler.draw(i, kind))(idx)
+    return refs, models, jax.vmap(sampler.noise_key)(idx)
+
+
+@eqx.filter_jit
+def _loss_and_grad(cost: BatchCost, values: dict, policy: ResidualPolicy):
+    params, static = eqx.partition(policy, eqx.is_array)
+
+    def objective(params):
+        costs = cost(values, eqx.combine(params, static))[0]
+        return aggregate(cost.terms, costs)
+
+    return jax.value_and_grad(objective)(params)
+
+
+@eqx.filter_jit
+def _check(cost: BatchCost, values: dict, policy: ResidualPolicy):
+    costs, status, _ = cost(values, policy)
+    return aggregate(cost.terms, costs), jnp.sum(status != 0)
+
+
+def train_policy(
+    spec: TuneSpec,
+    policy: ResidualPolicy | None = None,
+    *,
+    steps: int = 200,
+    learning_rate: float = 1e-3,
+    clip: float = 1.0,
+    check_every: int = 10,
+    patience: int = 5,
+    key=None,
+    progress: bool = True,
+) -> dict:
+    """Train ``policy`` (default: a new :class:`ResidualPolicy`, its last layer zero) on
+    top of ``spec``'s controller at its base values, by adam (``learning_rate``, the
+    gradient clipped to global norm ``clip``) on ``spec``'s cost (``[tune]``: tracking,
+    effort, chattering and torque-limit terms, their mean or CVaR over the draws).
+
+    Each step trains on ``tune.train_trajectories`` new draws (reference, model
+    perturbation, noise) with the smoothed law; every ``check_every`` steps the policy
+    is judged with the hard law on ``tune.check_trajectories`` fixed draws that no step
+    trains on, and training stops after ``patience`` checks without a lower cost.
+    Returns ``{"policy": the best checked, "log": [...], "check_cost", "default_check_cost",
+    "trajectories"}`` (trajectories simulated in all, checks included)."""
+    t = spec.tune
+    if min(steps, check_every, patience) < 1 or not (learning_rate > 0 and clip > 0):
+        raise ValueError(
+            "train_policy: steps, check_every and patience must be >= 1, learning_rate and clip > 0; got "
+            f"{steps}, {check_every}, {patience}, {learning_rate}, {clip}"
+        )
+    n, n_check = t.train_trajectories, t.check_trajectories or t.train_trajectories
+    sampler = spec.draws(t.seed).sampler()
+    if policy is None:
+        policy = ResidualPolicy(jax.random.key(t.seed) if key is None else key, spec.base.n_joints)
+    values = {k: jnp.asarray(v) for k, v in spec.defaults().items()}
+    check = _batch(spec, sampler, 0, n_check, "hard")
+    optim = optax.chain(optax.clip_by_global_norm(clip), optax.adam(learning_rate))
+    state = optim.init(eqx.filter(policy, eqx.is_array))
+
+    default_cost = float(_check(check, values, policy)[0])
+    best, best_policy, stale, log, simulated = default_cost, policy, 0, [], n_check
+    bar = tqdm(total=steps, desc="policy", unit="step", disable=not progress, file=sys.stderr)
+    for step in range(steps):
+        batch = _batch(spec, sampler, n_check * _CHECK_BLOCK + step * n, n, "smooth")
+        loss, grads = _loss_and_grad(batch, values, policy)
+        simulated += n
+        row = {"step": step, "loss": float(loss), "check_cost": math.nan, "check_failures": 0}
+        if np.isfinite(row["loss"]):
+            updates, state = optim.update(grads, state, eqx.filter(policy, eqx.is_array))
+            policy = eqx.apply_updates(policy, updates)
+        if (step + 1) % check_every == 0 or step + 1 == steps:
+            cost, failures = map(float, _check(check, values, policy))
+            simulated += n_check
+            row.update(check_cost=cost, check_failures=int(failures))
+            if np.isfinite(cost) and cost < best and failures == 0:
+                best, best_policy, stale = cost, policy, 0
+            else:
+                stale += 1
+        log.append(row)
+        bar.set_postfix_str(f"loss {row['loss']:.4g} check best {best:.4g}", refresh=False)
+        bar.update()
+        if stale >= patience:
+            break
+    bar.close()
+    return {
+        "policy": best_policy,
+        "log": log,
+        "check_cost": best,
+        "default_check_cost": default_cost,
+        "trajectories": simulated,
+    }
+
+
+def save_policy(path, policy: ResidualPolicy) -> Path:
+    """Write ``policy`` to ``path`` (``.eqx``): a JSON line with its shape and scales,
+    then its weights (``equinox.tree_serialise_leaves``); written atomically."""
+    header = {
+        "n_joints": int(policy.mlp.out_size),
+        "width": int(policy.mlp.width_size),
+        "depth": int(policy.mlp.depth),
+        "scales": list(policy.scales),
+        "out_scale": policy.out_scale,
+    }
+
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            f.write((json.dumps(header) + "\n").encode())
+            eqx.tree_serialise_leaves(f, policy)
+
+    return atomic_write(path, write)
+
+
+def load_policy(path) -> ResidualPolicy:
+    """A policy written by :func:`save_policy`; a file that is not one is a
+    ``ValueError`` naming it."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            header = json.loads(f.readline())
+            like = ResidualPolicy(
+                jax.random.key(0),
+                header["n_joints"],
+                width=header["width"],
+                depth=header["depth"],
+                scales=header["scales"],
+                out_scale=header["out_scale"],
+            )
+            return eqx.tree_deserialise_leaves(f, like)
+    except OSError as err:
+        raise ValueError(f"{path}: cannot read the policy ({err.strerror or err})") from None
+    except (ValueError, KeyError, TypeError, RuntimeError) as err:
+        raise ValueError(f"{path}: not a policy written by save_policy ({type(err).__name__}: {err})") from None
