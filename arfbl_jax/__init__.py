@@ -36,6 +36,8 @@ from .controllers._registry import registered_controllers as registered_controll
 from .controllers._registry import unregister_controller as unregister_controller
 from .controllers._residual import ResidualPolicy as ResidualPolicy
 from .controllers._residual import WithResidual as WithResidual
+from .controllers._residual import load_policy as load_policy
+from .controllers._residual import save_policy as save_policy
 from .core._cache import enable_compilation_cache as enable_compilation_cache
 from .core._references import AbstractReference as AbstractReference
 from .core._references import MinJerkReference as MinJerkReference
@@ -48,8 +50,7 @@ from .experiments._claims import Claim as Claim
 from .experiments._claims import decide_claim as decide_claim
 from .experiments._experiment import Experiment as Experiment
 from .experiments._experiment import Params as Params
-from .experiments._learn import load_policy as load_policy
-from .experiments._learn import save_policy as save_policy
+from .experiments._learn import evaluate_policy as evaluate_policy
 from .experiments._learn import train_policy as train_policy
 from .experiments._report import claim_rows as claim_rows
 from .experiments._report import report as report

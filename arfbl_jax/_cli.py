@@ -185,6 +185,59 @@ def _tune(args):
     return 0
 
 
+def _train(args):
+    import csv
+    import io
+    import json
+
+    from .controllers._residual import save_policy
+    from .core._files import check_writable, write_text
+    from .experiments._learn import evaluate_policy, train_policy
+    from .experiments._tune import TuneSpec
+
+    spec = TuneSpec.load(args.spec)
+    out = check_writable(args.out, folder=True)
+    result = train_policy(
+        spec,
+        steps=args.steps,
+        learning_rate=args.learning_rate,
+        check_every=args.check_every,
+        patience=args.patience,
+        progress=args.command_line,
+    )
+    held = evaluate_policy(spec, result["policy"])
+    save_policy(out / "policy.eqx", result["policy"])
+    log = io.StringIO()
+    writer = csv.DictWriter(log, fieldnames=list(result["log"][0]))
+    writer.writeheader()
+    writer.writerows(result["log"])
+    write_text(out / "train_log.csv", log.getvalue())
+    evaluation = {
+        "objective": spec.tune.objective,
+        "default_cost": held["default"]["cost"],
+        "default": held["default"],
+        "methods": {
+            "policy": {
+                **held["policy"],
+                "trajectories": result["trajectories"],
+                "iterations": len(result["log"]),
+                "parameters": result["policy"].n_parameters,
+                "check_cost": result["check_cost"],
+                "default_check_cost": result["default_check_cost"],
+            }
+        },
+    }
+    write_text(out / "evaluation.json", json.dumps(evaluation, indent=2) + "\n")
+    d, p = held["default"], held["policy"]
+    print(
+        f"wrote {out}/policy.eqx ({result['policy'].n_parameters} weights, {len(result['log'])} steps, "
+        f"{result['trajectories']} trajectories): held-out cost {p['cost']:.4g} against the defaults' {d['cost']:.4g} "
+        f"({d['cost'] / p['cost']:.3g}x lower), worst {p['worst']:.4g} against {d['worst']:.4g}, "
+        f"{p['failed']} of {p['trajectories']} failed"
+    )
+    return 0
+
+
 def _controllers(args):
     from .controllers._registry import load_plugins, registered_controllers
 
@@ -295,6 +348,16 @@ def _main(argv, command_line: bool) -> int:
     p.add_argument("spec", help="tuning spec (TOML)")
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=_tune)
+    p = sub.add_parser(
+        "train", help="train a learned residual on top of a tuning spec's controller, evaluate it on held-out draws"
+    )
+    p.add_argument("spec", help="tuning spec (TOML): its draws, cost and controller")
+    p.add_argument("--out", required=True, help="output folder: policy.eqx, train_log.csv, evaluation.json")
+    p.add_argument("--steps", type=int, default=200, help="adam steps at most (default 200)")
+    p.add_argument("--learning-rate", type=float, default=1e-3, help="adam's step (default 1e-3)")
+    p.add_argument("--check-every", type=int, default=10, help="steps between checks on the check draws (default 10)")
+    p.add_argument("--patience", type=int, default=5, help="checks without a lower cost before stopping (default 5)")
+    p.set_defaults(func=_train)
     p = sub.add_parser("controllers", help="list the registered controllers and their parameters")
     p.add_argument("--plugins", nargs="*", default=[], metavar="MODULE", help="modules that register more")
     p.set_defaults(func=_controllers)

@@ -81,17 +81,62 @@ def test_a_policy_saves_and_loads_to_itself(tmp_path):
 
 
 @pytest.mark.slow
-def test_training_lowers_the_cost_on_draws_it_never_saw():
-    """12 adam steps, each on 8 new draws (T = 0.5 s): the hard law's cost on 8 check
-    draws that no step trained on falls (measured: 17 %), and the accounting counts
-    every simulated trajectory."""
-    import tomllib
+def test_training_lowers_the_cost_on_draws_it_never_saw(tmp_path, capsys):
+    """``arfbl-jax train``: 12 adam steps, each on 8 new draws (T = 0.5 s). The hard
+    law's cost on the 8 check draws no step trained on falls (measured: 17 %), and so
+    does the held-out draws' (32, another seed; measured 9 %); every simulated
+    trajectory is counted; the policy it writes runs from a run's settings."""
+    import json
 
-    spec = aj.TuneSpec.from_dict(
-        tomllib.loads("[tune]\ntrain_trajectories = 8\ncheck_trajectories = 8\n[base.run]\nt1 = 0.5\n")
+    from arfbl_jax._cli import main
+
+    spec = tmp_path / "learn.toml"
+    spec.write_text(
+        "[tune]\ntrain_trajectories = 8\ncheck_trajectories = 8\ntest_trajectories = 32\n[base.run]\nt1 = 0.5\n"
     )
-    out = aj.train_policy(spec, steps=12, learning_rate=3e-3, check_every=4, progress=False)
-    assert out["check_cost"] < 0.95 * out["default_check_cost"], out
-    assert out["trajectories"] == 8 + 12 * 8 + 3 * 8
-    checks = [r["check_cost"] for r in out["log"] if np.isfinite(r["check_cost"])]
-    assert len(checks) == 3 and min(checks) == out["check_cost"]
+    argv = ["train", str(spec), "--out", str(tmp_path / "out"), "--steps", "12", "--check-every", "4"]
+    assert main([*argv, "--learning-rate", "3e-3"]) == 0
+    assert "held-out cost" in capsys.readouterr().out
+    ev = json.loads((tmp_path / "out" / "evaluation.json").read_text())
+    policy = ev["methods"]["policy"]
+    assert policy["check_cost"] < 0.95 * policy["default_check_cost"], policy
+    assert policy["cost"] < ev["default_cost"] and policy["failed"] == 0
+    assert policy["trajectories"] == 8 + 12 * 8 + 3 * 8 and policy["iterations"] == 12 and policy["parameters"] == 5122
+    log = (tmp_path / "out" / "train_log.csv").read_text().splitlines()
+    assert len(log) == 13 and log[0].startswith("step,loss,check_cost")
+    run = tmp_path / "run.toml"
+    run.write_text(f'[run]\nt1 = 0.5\n[residual]\npolicy = "{tmp_path / "out" / "policy.eqx"}"\n')
+    assert main(["simulate", str(run), "--out", str(tmp_path / "run.nc")]) == 0
+    assert main([*argv, "--steps", "0"]) == 2
+    assert "steps, check_every and patience must be >= 1" in capsys.readouterr().err
+
+
+def test_a_saved_policy_runs_from_the_settings_and_defines_a_store(tmp_path):
+    """``[residual] policy`` wraps the run's controller: a new policy's run is the plain
+    one; a policy of another arm is refused naming the key; the policy's weights, not
+    its file's name, are part of a sweep store's identity."""
+    path = aj.save_policy(tmp_path / "p.eqx", aj.ResidualPolicy(jax.random.key(0), 2))
+    plain = {"run": {"t1": 0.05}, "switching": {"sliding": "pointwise"}}
+    exp = aj.Experiment.from_dict({**plain, "residual": {"policy": str(path)}})
+    ctrl = exp.build_controller(exp.make_plant(), exp.make_model(exp.make_arm()), exp.make_reference())
+    assert isinstance(ctrl, aj.WithResidual)
+    base = aj.Experiment.from_dict(plain)
+    runs = [
+        e.simulate(
+            e.make_plant(),
+            e.build_controller(e.make_plant(), e.make_model(e.make_arm()), e.make_reference()),
+            e.make_reference(),
+        )
+        for e in (exp, base)
+    ]
+    np.testing.assert_allclose(runs[0].obs.q, runs[1].obs.q, rtol=ROUNDING, atol=ROUNDING)
+    aj.save_policy(tmp_path / "seven.eqx", aj.ResidualPolicy(jax.random.key(0), 7))
+    with pytest.raises(aj.ConfigError, match="residual.policy: .*seven.eqx is a policy of 7 joints, for an arm of 2"):
+        aj.Experiment.from_dict({"residual": {"policy": str(tmp_path / "seven.eqx")}})
+    with pytest.raises(aj.ConfigError, match="residual.policy: .*missing.eqx"):
+        aj.Experiment.from_dict({"residual": {"policy": str(tmp_path / "missing.eqx")}})
+    spec = lambda: aj.SweepSpec.from_dict({"base": {"residual": {"policy": str(path)}}})
+    before = spec().hash()
+    policy = aj.ResidualPolicy(jax.random.key(0), 2)
+    aj.save_policy(path, eqx.tree_at(lambda p: p.mlp.layers[-1].bias, policy, policy.mlp.layers[-1].bias + 1.0))
+    assert spec().hash() != before

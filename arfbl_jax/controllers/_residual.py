@@ -1,11 +1,15 @@
 """A learned residual on top of any controller: a small MLP that corrects the outer
 loop's acceleration, trained through the batched closed loop."""
 
+import json
+from pathlib import Path
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, PRNGKeyArray, PyTree
 
+from ..core._files import atomic_write
 from ..plants._dynamics import AbstractModel
 from ._controllers import AbstractController, Response, Signals, Slopes
 
@@ -92,3 +96,44 @@ class WithResidual(AbstractController):
 
     def feasible(self):
         return self.base.feasible()
+
+
+def save_policy(path, policy: ResidualPolicy) -> Path:
+    """Write ``policy`` to ``path`` (``.eqx``): a JSON line with its shape and scales,
+    then its weights (``equinox.tree_serialise_leaves``); written atomically."""
+    header = {
+        "n_joints": int(policy.mlp.out_size),
+        "width": int(policy.mlp.width_size),
+        "depth": int(policy.mlp.depth),
+        "scales": list(policy.scales),
+        "out_scale": policy.out_scale,
+    }
+
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            f.write((json.dumps(header) + "\n").encode())
+            eqx.tree_serialise_leaves(f, policy)
+
+    return atomic_write(path, write)
+
+
+def load_policy(path) -> ResidualPolicy:
+    """A policy written by :func:`save_policy`; a file that is not one is a
+    ``ValueError`` naming it."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            header = json.loads(f.readline())
+            like = ResidualPolicy(
+                jax.random.key(0),
+                header["n_joints"],
+                width=header["width"],
+                depth=header["depth"],
+                scales=header["scales"],
+                out_scale=header["out_scale"],
+            )
+            return eqx.tree_deserialise_leaves(f, like)
+    except OSError as err:
+        raise ValueError(f"{path}: cannot read the policy ({err.strerror or err})") from None
+    except (ValueError, KeyError, TypeError, RuntimeError) as err:
+        raise ValueError(f"{path}: not a policy written by save_policy ({type(err).__name__}: {err})") from None

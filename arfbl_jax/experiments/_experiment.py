@@ -34,6 +34,7 @@ from ..controllers._registry import (
     registered_controllers,
     spec_folder,
 )
+from ..controllers._residual import ResidualPolicy, WithResidual, load_policy
 from ..core._misc import known_zero
 from ..core._references import AbstractReference, MinJerkReference, SampledReference, SinusoidReference
 from ..plants import robots
@@ -542,6 +543,22 @@ class BoundsSettings(Section):
     )
 
 
+@dataclass(frozen=True)
+class ResidualSettings(Section):
+    """A learned residual on top of `run.controller` (`arfbl_jax.WithResidual`): its
+    correction of the outer-loop acceleration, through the model's inertia."""
+
+    name = "residual"
+    policy: str | None = setting(
+        None, "`.eqx` of a trained policy (`arfbl-jax train`, `arfbl_jax.save_policy`); not given: none"
+    )
+
+
+@functools.lru_cache(maxsize=8)
+def _policy(path: str, modified_ns: int) -> ResidualPolicy:
+    return load_policy(path)
+
+
 def _as_float(x):
     return None if x is None else jnp.asarray(x, dtype=float)
 
@@ -643,6 +660,7 @@ class Experiment(Section):
     integrator: IntegratorSettings = field(default_factory=IntegratorSettings)
     loop: LoopSettings = field(default_factory=LoopSettings)
     bounds: BoundsSettings = field(default_factory=BoundsSettings)
+    residual: ResidualSettings = field(default_factory=ResidualSettings)
 
     def __post_init__(self):
         super().__post_init__()
@@ -719,6 +737,11 @@ class Experiment(Section):
         if not steps < 2**31:
             raise ConfigError(
                 f"run.t1 / integrator.dt = {steps:.3g} steps; at most 2^31 - 1 (a shorter t1 or a larger dt)"
+            )
+        if self.residual.policy is not None and self.residual_policy().mlp.out_size != n:
+            raise ConfigError(
+                f"residual.policy: {self.residual.policy} is a policy of {self.residual_policy().mlp.out_size} "
+                f"joints, for an arm of {n}"
             )
         saved = self.run_bytes(series=True)
         if saved > _memory() / 2:
@@ -986,7 +1009,17 @@ class Experiment(Section):
             raise ValueError(
                 f"controller {kind!r}: its factory returned {type(ctrl).__name__}, not an arfbl_jax.AbstractController"
             )
-        return ctrl
+        return ctrl if self.residual.policy is None else WithResidual(ctrl, self.residual_policy(), model)
+
+    def residual_policy(self) -> ResidualPolicy | None:
+        """The policy of ``[residual]`` (read once per file version), or ``None``."""
+        path = self.residual.policy
+        if path is None:
+            return None
+        try:
+            return _policy(str(Path(path).resolve()), os.stat(path).st_mtime_ns)
+        except (OSError, ValueError) as err:
+            raise ConfigError(f"residual.policy: {err}") from None
 
     def simulate(
         self,

@@ -2,10 +2,8 @@
 closed loop: reverse-mode gradients of the tuning cost with respect to all of its
 weights, on draws resampled at every step."""
 
-import json
 import math
 import sys
-from pathlib import Path
 
 import equinox as eqx
 import jax
@@ -15,7 +13,6 @@ import optax
 from tqdm import tqdm
 
 from ..controllers._residual import ResidualPolicy
-from ..core._files import atomic_write
 from ._tune import BatchCost, CostTerms, TuneSpec, aggregate
 
 # The check draws are the training seed's first ones; each step's training batch is a
@@ -128,42 +125,30 @@ def train_policy(
     }
 
 
-def save_policy(path, policy: ResidualPolicy) -> Path:
-    """Write ``policy`` to ``path`` (``.eqx``): a JSON line with its shape and scales,
-    then its weights (``equinox.tree_serialise_leaves``); written atomically."""
-    header = {
-        "n_joints": int(policy.mlp.out_size),
-        "width": int(policy.mlp.width_size),
-        "depth": int(policy.mlp.depth),
-        "scales": list(policy.scales),
-        "out_scale": policy.out_scale,
-    }
-
-    def write(tmp):
-        with open(tmp, "wb") as f:
-            f.write((json.dumps(header) + "\n").encode())
-            eqx.tree_serialise_leaves(f, policy)
-
-    return atomic_write(path, write)
+@eqx.filter_jit
+def _held_out(cost: BatchCost, values: dict, policy: ResidualPolicy | None):
+    return cost(values, policy)
 
 
-def load_policy(path) -> ResidualPolicy:
-    """A policy written by :func:`save_policy`; a file that is not one is a
-    ``ValueError`` naming it."""
-    path = Path(path)
-    try:
-        with open(path, "rb") as f:
-            header = json.loads(f.readline())
-            like = ResidualPolicy(
-                jax.random.key(0),
-                header["n_joints"],
-                width=header["width"],
-                depth=header["depth"],
-                scales=header["scales"],
-                out_scale=header["out_scale"],
-            )
-            return eqx.tree_deserialise_leaves(f, like)
-    except OSError as err:
-        raise ValueError(f"{path}: cannot read the policy ({err.strerror or err})") from None
-    except (ValueError, KeyError, TypeError, RuntimeError) as err:
-        raise ValueError(f"{path}: not a policy written by save_policy ({type(err).__name__}: {err})") from None
+def evaluate_policy(spec: TuneSpec, policy: ResidualPolicy) -> dict:
+    """The defaults and ``policy`` on ``tune.test_trajectories`` held-out draws (the
+    seed after the training seed's, as the tuners' evaluation) with the hard law: for
+    each, the objective, the 95th percentile and the worst draw's cost, the mean
+    tracking cost ``mean ||e||^2`` and the draws that failed (diverged or worse)."""
+    t = spec.tune
+    sampler = spec.draws(t.seed + 1).sampler()
+    cost = _batch(spec, sampler, 0, t.test_trajectories, "hard")
+    values = {k: jnp.asarray(v) for k, v in spec.defaults().items()}
+    out = {}
+    for name, p in (("default", None), ("policy", policy)):
+        costs, status, e2 = map(np.asarray, _held_out(cost, values, p))
+        ok = status == 0
+        out[name] = {
+            "cost": float(aggregate(t, costs[ok])) if ok.any() else math.nan,
+            "p95": float(np.percentile(costs[ok], 95)) if ok.any() else math.nan,
+            "worst": float(costs[ok].max()) if ok.any() else math.nan,
+            "tracking": float(np.mean(e2[ok])) if ok.any() else math.nan,
+            "failed": int((~ok).sum()),
+            "trajectories": int(costs.size),
+        }
+    return out

@@ -330,7 +330,10 @@ in the order of their names, axis n from `fold_in(key, 1000 + n)` of the draw's 
         return dataclasses.replace(self, sweep=dataclasses.replace(self.sweep, trajectories=1, chunk_size=1))
 
     def hash(self) -> str:
-        text = json.dumps(dataclasses.asdict(self.definition()), sort_keys=True)
+        definition = dataclasses.asdict(self.definition())
+        if self.base.residual.policy is not None:  # the weights define the trajectories, not the file's name
+            definition["residual_sha256"] = hashlib.sha256(Path(self.base.residual.policy).read_bytes()).hexdigest()
+        text = json.dumps(definition, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     def sampler(self) -> "Sampler":
