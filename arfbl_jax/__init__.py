@@ -51,6 +51,7 @@ from .experiments._claims import decide_claim as decide_claim
 from .experiments._experiment import Experiment as Experiment
 from .experiments._experiment import Params as Params
 from .experiments._learn import evaluate_policy as evaluate_policy
+from .experiments._learn import evolve_policy as evolve_policy
 from .experiments._learn import train_policy as train_policy
 from .experiments._report import claim_rows as claim_rows
 from .experiments._report import report as report

@@ -189,52 +189,61 @@ def _train(args):
     import csv
     import io
     import json
+    import math
 
     from .controllers._residual import save_policy
     from .core._files import check_writable, write_text
-    from .experiments._learn import evaluate_policy, train_policy
-    from .experiments._tune import TuneSpec
+    from .experiments._learn import evaluate_policy, evolve_policy, train_policy
+    from .experiments._tune import TuneSpec, tune
 
     spec = TuneSpec.load(args.spec)
     out = check_writable(args.out, folder=True)
-    result = train_policy(
-        spec,
-        steps=args.steps,
-        learning_rate=args.learning_rate,
-        check_every=args.check_every,
-        patience=args.patience,
-        progress=args.command_line,
-    )
-    held = evaluate_policy(spec, result["policy"])
-    save_policy(out / "policy.eqx", result["policy"])
+    t, progress = spec.tune, args.command_line
+    options = dict(learning_rate=args.learning_rate, check_every=args.check_every, patience=args.patience)
+    runs = {"policy": train_policy(spec, steps=args.steps, progress=progress, **options)}
+    gains = {}
+    if args.baselines:
+        # The evolution strategy on the same weights with 10x the policy's trajectories.
+        n, n_check = t.train_trajectories, t.check_trajectories or t.train_trajectories
+        per_generation = 2 * args.es_population * n + n_check
+        generations = max(1, math.ceil((10 * runs["policy"]["trajectories"] - n_check) / per_generation))
+        runs["es"] = evolve_policy(spec, generations=generations, population=args.es_population, progress=progress)
+        tuned = tune(spec, progress=progress)
+        gains["gradient"] = tuned["tuned"]
+    held = evaluate_policy(spec, {k: r["policy"] for k, r in runs.items()}, gains)
+    save_policy(out / "policy.eqx", runs["policy"]["policy"])
     log = io.StringIO()
-    writer = csv.DictWriter(log, fieldnames=list(result["log"][0]))
+    writer = csv.DictWriter(log, fieldnames=["method", *runs["policy"]["log"][0]])
     writer.writeheader()
-    writer.writerows(result["log"])
+    writer.writerows({"method": k, **row} for k, r in runs.items() for row in r["log"])
     write_text(out / "train_log.csv", log.getvalue())
-    evaluation = {
-        "objective": spec.tune.objective,
-        "default_cost": held["default"]["cost"],
-        "default": held["default"],
-        "methods": {
-            "policy": {
-                **held["policy"],
-                "trajectories": result["trajectories"],
-                "iterations": len(result["log"]),
-                "parameters": result["policy"].n_parameters,
-                "check_cost": result["check_cost"],
-                "default_check_cost": result["default_check_cost"],
-            }
-        },
+    methods = {
+        k: {
+            **held[k],
+            "trajectories": r["trajectories"],
+            "iterations": len(r["log"]),
+            "check_cost": r["check_cost"],
+            "default_check_cost": r["default_check_cost"],
+        }
+        for k, r in runs.items()
     }
-    write_text(out / "evaluation.json", json.dumps(evaluation, indent=2) + "\n")
-    d, p = held["default"], held["policy"]
-    print(
-        f"wrote {out}/policy.eqx ({result['policy'].n_parameters} weights, {len(result['log'])} steps, "
-        f"{result['trajectories']} trajectories): held-out cost {p['cost']:.4g} against the defaults' {d['cost']:.4g} "
-        f"({d['cost'] / p['cost']:.3g}x lower), worst {p['worst']:.4g} against {d['worst']:.4g}, "
-        f"{p['failed']} of {p['trajectories']} failed"
-    )
+    if args.baselines:
+        methods["gradient"] = {
+            **held["gradient"],
+            "trajectories": tuned["train_trajectories"],
+            "iterations": tuned["iterations"],
+            "tuned": tuned["tuned"],
+        }
+    methods["policy"]["parameters"] = runs["policy"]["policy"].n_parameters
+    evaluation = {"objective": t.objective, "default_cost": held["default"]["cost"], "default": held["default"]}
+    write_text(out / "evaluation.json", json.dumps({**evaluation, "methods": methods}, indent=2) + "\n")
+    d = held["default"]
+    print(f"wrote {out}/policy.eqx, train_log.csv, evaluation.json: held-out cost of the defaults {d['cost']:.4g}")
+    for k, m in methods.items():
+        print(
+            f"  {k}: {m['cost']:.4g} ({d['cost'] / m['cost']:.3g}x lower), worst {m['worst']:.4g}, "
+            f"{m['failed']} of {m['draws']} failed, {m['trajectories']} trajectories"
+        )
     return 0
 
 
@@ -357,6 +366,12 @@ def _main(argv, command_line: bool) -> int:
     p.add_argument("--learning-rate", type=float, default=1e-3, help="adam's step (default 1e-3)")
     p.add_argument("--check-every", type=int, default=10, help="steps between checks on the check draws (default 10)")
     p.add_argument("--patience", type=int, default=5, help="checks without a lower cost before stopping (default 5)")
+    p.add_argument(
+        "--baselines",
+        action="store_true",
+        help="also an evolution strategy on the same weights (10x the trajectories) and gradient-tuned gains",
+    )
+    p.add_argument("--es-population", type=int, default=8, help="the evolution strategy's pairs a generation")
     p.set_defaults(func=_train)
     p = sub.add_parser("controllers", help="list the registered controllers and their parameters")
     p.add_argument("--plugins", nargs="*", default=[], metavar="MODULE", help="modules that register more")

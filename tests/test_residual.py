@@ -82,10 +82,11 @@ def test_a_policy_saves_and_loads_to_itself(tmp_path):
 
 @pytest.mark.slow
 def test_training_lowers_the_cost_on_draws_it_never_saw(tmp_path, capsys):
-    """``arfbl-jax train``: 12 adam steps, each on 8 new draws (T = 0.5 s). The hard
-    law's cost on the 8 check draws no step trained on falls (measured: 17 %), and so
-    does the held-out draws' (32, another seed; measured 9 %); every simulated
-    trajectory is counted; the policy it writes runs from a run's settings."""
+    """``arfbl-jax train --baselines``: 12 adam steps, each on 8 new draws (T = 0.5 s).
+    The hard law's cost on the 8 check draws no step trained on falls (measured: 17 %),
+    and so does the held-out draws' (32, another seed; measured 9 %); the evolution
+    strategy gets 10x the trajectories, every simulated one counted; the policy written
+    runs from a run's settings."""
     import json
 
     from arfbl_jax._cli import main
@@ -95,15 +96,17 @@ def test_training_lowers_the_cost_on_draws_it_never_saw(tmp_path, capsys):
         "[tune]\ntrain_trajectories = 8\ncheck_trajectories = 8\ntest_trajectories = 32\n[base.run]\nt1 = 0.5\n"
     )
     argv = ["train", str(spec), "--out", str(tmp_path / "out"), "--steps", "12", "--check-every", "4"]
-    assert main([*argv, "--learning-rate", "3e-3"]) == 0
+    assert main([*argv, "--learning-rate", "3e-3", "--baselines"]) == 0
     assert "held-out cost" in capsys.readouterr().out
     ev = json.loads((tmp_path / "out" / "evaluation.json").read_text())
-    policy = ev["methods"]["policy"]
+    assert sorted(ev["methods"]) == ["es", "gradient", "policy"]
+    es, policy = ev["methods"]["es"], ev["methods"]["policy"]
+    assert 10 * policy["trajectories"] <= es["trajectories"] < 11 * policy["trajectories"]  # one accounting
     assert policy["check_cost"] < 0.95 * policy["default_check_cost"], policy
     assert policy["cost"] < ev["default_cost"] and policy["failed"] == 0
     assert policy["trajectories"] == 8 + 12 * 8 + 3 * 8 and policy["iterations"] == 12 and policy["parameters"] == 5122
     log = (tmp_path / "out" / "train_log.csv").read_text().splitlines()
-    assert len(log) == 13 and log[0].startswith("step,loss,check_cost")
+    assert len([row for row in log if row.startswith("policy,")]) == 12 and log[0].startswith("method,step,loss")
     run = tmp_path / "run.toml"
     run.write_text(f'[run]\nt1 = 0.5\n[residual]\npolicy = "{tmp_path / "out" / "policy.eqx"}"\n')
     assert main(["simulate", str(run), "--out", str(tmp_path / "run.nc")]) == 0

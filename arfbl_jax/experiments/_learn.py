@@ -130,18 +130,22 @@ def _held_out(cost: BatchCost, values: dict, policy: ResidualPolicy | None):
     return cost(values, policy)
 
 
-def evaluate_policy(spec: TuneSpec, policy: ResidualPolicy) -> dict:
-    """The defaults and ``policy`` on ``tune.test_trajectories`` held-out draws (the
-    seed after the training seed's, as the tuners' evaluation) with the hard law: for
-    each, the objective, the 95th percentile and the worst draw's cost, the mean
-    tracking cost ``mean ||e||^2`` and the draws that failed (diverged or worse)."""
+def evaluate_policy(spec: TuneSpec, policies: dict, gains: dict | None = None) -> dict:
+    """The defaults, each of ``policies`` (name -> :class:`ResidualPolicy`, on top of the
+    default values) and each of ``gains`` (name -> parameter values, as ``tune``'s
+    ``"tuned"``) on ``tune.test_trajectories`` held-out draws (the seed after the
+    training seed's, as the tuners' evaluation) with the hard law: for each, the
+    objective, the 95th percentile and the worst draw's cost, the mean tracking cost
+    ``mean ||e||^2`` and the draws that failed (diverged or worse)."""
     t = spec.tune
     sampler = spec.draws(t.seed + 1).sampler()
     cost = _batch(spec, sampler, 0, t.test_trajectories, "hard")
-    values = {k: jnp.asarray(v) for k, v in spec.defaults().items()}
+    defaults = {k: jnp.asarray(v) for k, v in spec.defaults().items()}
+    runs = {"default": (defaults, None), **{k: (defaults, p) for k, p in policies.items()}}
+    runs.update({k: ({n: jnp.asarray(v) for n, v in g.items()}, None) for k, g in (gains or {}).items()})
     out = {}
-    for name, p in (("default", None), ("policy", policy)):
-        costs, status, e2 = map(np.asarray, _held_out(cost, values, p))
+    for name, (values, policy) in runs.items():
+        costs, status, e2 = map(np.asarray, _held_out(cost, values, policy))
         ok = status == 0
         out[name] = {
             "cost": float(aggregate(t, costs[ok])) if ok.any() else math.nan,
@@ -149,6 +153,84 @@ def evaluate_policy(spec: TuneSpec, policy: ResidualPolicy) -> dict:
             "worst": float(costs[ok].max()) if ok.any() else math.nan,
             "tracking": float(np.mean(e2[ok])) if ok.any() else math.nan,
             "failed": int((~ok).sum()),
-            "trajectories": int(costs.size),
+            "draws": int(costs.size),
         }
     return out
+
+
+@eqx.filter_jit
+def _population_loss(cost: BatchCost, values: dict, params, static):
+    """The objective of each of a population of policies (``params`` stacked on a
+    leading axis) on the same draws: one batch of candidates x draws."""
+    return jax.vmap(lambda p: aggregate(cost.terms, cost(values, eqx.combine(p, static))[0]))(params)
+
+
+def evolve_policy(
+    spec: TuneSpec,
+    policy: ResidualPolicy | None = None,
+    *,
+    generations: int = 50,
+    population: int = 16,
+    sigma: float = 0.02,
+    learning_rate: float = 1e-2,
+    key=None,
+    progress: bool = True,
+) -> dict:
+    """The black-box baseline on the same weights: OpenAI's evolution strategy
+    (Salimans et al. 2017), antithetic Gaussian perturbations of all the policy's
+    weights (``sigma``), their costs on the generation's ``tune.train_trajectories``
+    new draws (the smoothed law, as :func:`train_policy`), centred ranks as fitness,
+    and adam on the estimated gradient.  ``population`` pairs a generation.  The
+    check, the result and its accounting are :func:`train_policy`'s (checked after
+    every generation; no early stopping: the budget is spent)."""
+    t = spec.tune
+    if min(generations, population) < 1 or not (sigma > 0 and learning_rate > 0):
+        raise ValueError(
+            f"evolve_policy: generations and population must be >= 1, sigma and learning_rate > 0; got "
+            f"{generations}, {population}, {sigma}, {learning_rate}"
+        )
+    n, n_check = t.train_trajectories, t.check_trajectories or t.train_trajectories
+    sampler = spec.draws(t.seed).sampler()
+    key = jax.random.key(t.seed + 1) if key is None else key
+    if policy is None:
+        policy = ResidualPolicy(jax.random.key(t.seed), spec.base.n_joints)
+    values = {k: jnp.asarray(v) for k, v in spec.defaults().items()}
+    check = _batch(spec, sampler, 0, n_check, "hard")
+    params, static = eqx.partition(policy, eqx.is_array)
+    optim = optax.adam(learning_rate)
+    state = optim.init(params)
+    default_cost = float(_check(check, values, policy)[0])
+    best, best_policy, log, simulated = default_cost, policy, [], n_check
+    bar = tqdm(total=generations, desc="es", unit="generation", disable=not progress, file=sys.stderr)
+    for g in range(generations):
+        key, k = jax.random.split(key)
+        leaves, tree = jax.tree.flatten(params)
+        noise = [
+            jax.random.normal(kk, (population, *x.shape)) for kk, x in zip(jax.random.split(k, len(leaves)), leaves)
+        ]
+        candidates = jax.tree.unflatten(
+            tree, [jnp.concatenate([x + sigma * e, x - sigma * e]) for x, e in zip(leaves, noise)]
+        )
+        batch = _batch(spec, sampler, n_check * _CHECK_BLOCK + g * n, n, "smooth")
+        losses = np.asarray(_population_loss(batch, values, candidates, static))
+        simulated += 2 * population * n
+        ranks = np.argsort(np.argsort(np.nan_to_num(losses, nan=np.inf))) / (losses.size - 1) - 0.5
+        weight = jnp.asarray(ranks[:population] - ranks[population:])  # antithetic pairs
+        grad = jax.tree.unflatten(tree, [jnp.tensordot(weight, e, axes=1) / (2 * population * sigma) for e in noise])
+        updates, state = optim.update(grad, state, params)
+        params = eqx.apply_updates(params, updates)
+        cost, failures = map(float, _check(check, values, eqx.combine(params, static)))
+        simulated += n_check
+        if np.isfinite(cost) and cost < best and failures == 0:
+            best, best_policy = cost, eqx.combine(params, static)
+        log.append({"step": g, "loss": float(np.nanmean(losses)), "check_cost": cost, "check_failures": int(failures)})
+        bar.set_postfix_str(f"loss {log[-1]['loss']:.4g} check best {best:.4g}", refresh=False)
+        bar.update()
+    bar.close()
+    return {
+        "policy": best_policy,
+        "log": log,
+        "check_cost": best,
+        "default_check_cost": default_cost,
+        "trajectories": simulated,
+    }
