@@ -53,6 +53,28 @@ def _check(cost: BatchCost, values: dict, policy: ResidualPolicy):
     return aggregate(cost.terms, costs), jnp.sum(status != 0)
 
 
+def _start(spec: TuneSpec, policy: ResidualPolicy | None, key):
+    """The training seed's sampler, the default values, the check draws, the policy (a
+    new one from ``key``, default the training seed's) and its check cost."""
+    t = spec.tune
+    sampler = spec.draws(t.seed).sampler()
+    if policy is None:
+        policy = ResidualPolicy(jax.random.key(t.seed) if key is None else key, spec.base.n_joints)
+    values = {k: jnp.asarray(v) for k, v in spec.defaults().items()}
+    check = _batch(spec, sampler, 0, t.check_trajectories or t.train_trajectories, "hard")
+    return sampler, values, check, policy, float(_check(check, values, policy)[0])
+
+
+def _result(policy, log, check_cost, default_check_cost, trajectories) -> dict:
+    return {
+        "policy": policy,
+        "log": log,
+        "check_cost": check_cost,
+        "default_check_cost": default_check_cost,
+        "trajectories": trajectories,
+    }
+
+
 def train_policy(
     spec: TuneSpec,
     policy: ResidualPolicy | None = None,
@@ -82,16 +104,10 @@ def train_policy(
             "train_policy: steps, check_every and patience must be >= 1, learning_rate and clip > 0; got "
             f"{steps}, {check_every}, {patience}, {learning_rate}, {clip}"
         )
-    n, n_check = t.train_trajectories, t.check_trajectories or t.train_trajectories
-    sampler = spec.draws(t.seed).sampler()
-    if policy is None:
-        policy = ResidualPolicy(jax.random.key(t.seed) if key is None else key, spec.base.n_joints)
-    values = {k: jnp.asarray(v) for k, v in spec.defaults().items()}
-    check = _batch(spec, sampler, 0, n_check, "hard")
+    sampler, values, check, policy, default_cost = _start(spec, policy, key)
+    n, n_check = t.train_trajectories, check.keys.shape[0]
     optim = optax.chain(optax.clip_by_global_norm(clip), optax.adam(learning_rate))
     state = optim.init(eqx.filter(policy, eqx.is_array))
-
-    default_cost = float(_check(check, values, policy)[0])
     best, best_policy, stale, log, simulated = default_cost, policy, 0, [], n_check
     bar = tqdm(total=steps, desc="policy", unit="step", disable=not progress, file=sys.stderr)
     for step in range(steps):
@@ -116,13 +132,7 @@ def train_policy(
         if stale >= patience:
             break
     bar.close()
-    return {
-        "policy": best_policy,
-        "log": log,
-        "check_cost": best,
-        "default_check_cost": default_cost,
-        "trajectories": simulated,
-    }
+    return _result(best_policy, log, best, default_cost, simulated)
 
 
 @eqx.filter_jit
@@ -189,17 +199,12 @@ def evolve_policy(
             f"evolve_policy: generations and population must be >= 1, sigma and learning_rate > 0; got "
             f"{generations}, {population}, {sigma}, {learning_rate}"
         )
-    n, n_check = t.train_trajectories, t.check_trajectories or t.train_trajectories
-    sampler = spec.draws(t.seed).sampler()
+    sampler, values, check, policy, default_cost = _start(spec, policy, None)
+    n, n_check = t.train_trajectories, check.keys.shape[0]
     key = jax.random.key(t.seed + 1) if key is None else key
-    if policy is None:
-        policy = ResidualPolicy(jax.random.key(t.seed), spec.base.n_joints)
-    values = {k: jnp.asarray(v) for k, v in spec.defaults().items()}
-    check = _batch(spec, sampler, 0, n_check, "hard")
     params, static = eqx.partition(policy, eqx.is_array)
     optim = optax.adam(learning_rate)
     state = optim.init(params)
-    default_cost = float(_check(check, values, policy)[0])
     best, best_policy, log, simulated = default_cost, policy, [], n_check
     bar = tqdm(total=generations, desc="es", unit="generation", disable=not progress, file=sys.stderr)
     for g in range(generations):
@@ -227,10 +232,4 @@ def evolve_policy(
         bar.set_postfix_str(f"loss {log[-1]['loss']:.4g} check best {best:.4g}", refresh=False)
         bar.update()
     bar.close()
-    return {
-        "policy": best_policy,
-        "log": log,
-        "check_cost": best,
-        "default_check_cost": default_cost,
-        "trajectories": simulated,
-    }
+    return _result(best_policy, log, best, default_cost, simulated)
