@@ -738,10 +738,10 @@ class Experiment(Section):
             raise ConfigError(
                 f"run.t1 / integrator.dt = {steps:.3g} steps; at most 2^31 - 1 (a shorter t1 or a larger dt)"
             )
-        if self.residual.policy is not None and self.residual_policy().mlp.out_size != n:
+        policy = self.residual_policy()
+        if policy is not None and policy.mlp.out_size != n:
             raise ConfigError(
-                f"residual.policy: {self.residual.policy} is a policy of {self.residual_policy().mlp.out_size} "
-                f"joints, for an arm of {n}"
+                f"residual.policy: {self.residual.policy} is a policy of {policy.mlp.out_size} joints, for an arm of {n}"
             )
         saved = self.run_bytes(series=True)
         if saved > _memory() / 2:

@@ -48,9 +48,14 @@ def _loss_and_grad(cost: BatchCost, values: dict, policy: ResidualPolicy):
 
 
 @eqx.filter_jit
-def _check(cost: BatchCost, values: dict, policy: ResidualPolicy):
-    costs, status, _ = cost(values, policy)
-    return aggregate(cost.terms, costs), jnp.sum(status != 0)
+def _held_out(cost: BatchCost, values: dict, policy: ResidualPolicy | None):
+    return cost(values, policy)
+
+
+def _check(cost: BatchCost, values: dict, policy: ResidualPolicy) -> tuple[float, int]:
+    """The objective on the check draws and how many of them failed."""
+    costs, status, _ = map(np.asarray, _held_out(cost, values, policy))
+    return float(aggregate(cost.terms, costs)), int(np.sum(status != 0))
 
 
 def _start(spec: TuneSpec, policy: ResidualPolicy | None, key):
@@ -62,7 +67,7 @@ def _start(spec: TuneSpec, policy: ResidualPolicy | None, key):
         policy = ResidualPolicy(jax.random.key(t.seed) if key is None else key, spec.base.n_joints)
     values = {k: jnp.asarray(v) for k, v in spec.defaults().items()}
     check = _batch(spec, sampler, 0, t.check_trajectories or t.train_trajectories, "hard")
-    return sampler, values, check, policy, float(_check(check, values, policy)[0])
+    return sampler, values, check, policy, _check(check, values, policy)[0]
 
 
 def _result(policy, log, check_cost, default_check_cost, trajectories) -> dict:
@@ -119,7 +124,7 @@ def train_policy(
             updates, state = optim.update(grads, state, eqx.filter(policy, eqx.is_array))
             policy = eqx.apply_updates(policy, updates)
         if (step + 1) % check_every == 0 or step + 1 == steps:
-            cost, failures = map(float, _check(check, values, policy))
+            cost, failures = _check(check, values, policy)
             simulated += n_check
             row.update(check_cost=cost, check_failures=int(failures))
             if np.isfinite(cost) and cost < best and failures == 0:
@@ -133,11 +138,6 @@ def train_policy(
             break
     bar.close()
     return _result(best_policy, log, best, default_cost, simulated)
-
-
-@eqx.filter_jit
-def _held_out(cost: BatchCost, values: dict, policy: ResidualPolicy | None):
-    return cost(values, policy)
 
 
 def evaluate_policy(spec: TuneSpec, policies: dict, gains: dict | None = None) -> dict:
@@ -224,7 +224,7 @@ def evolve_policy(
         grad = jax.tree.unflatten(tree, [jnp.tensordot(weight, e, axes=1) / (2 * population * sigma) for e in noise])
         updates, state = optim.update(grad, state, params)
         params = eqx.apply_updates(params, updates)
-        cost, failures = map(float, _check(check, values, eqx.combine(params, static)))
+        cost, failures = _check(check, values, eqx.combine(params, static))
         simulated += n_check
         if np.isfinite(cost) and cost < best and failures == 0:
             best, best_policy = cost, eqx.combine(params, static)
