@@ -115,6 +115,20 @@ def _check_black_box_runs(spec, ev, out):
             "tune.parameters: a non-empty list of distinct names from kp, kd, p, k_rho",
         ),
         ("[grid]\nk_rho = [1.0]\neps = [-1.0]\n", "grid.eps"),
+        ("[random]\nk_rho = {uniform = [1.0, 2.0]}\n", "random.k_rho: k_rho is tuned"),
+        ("[random]\npayload_mass = {uniform = [-1.0, 1.0]}\n", "random.payload_mass"),
+        ("[random]\npayload_mass = [0.0, 1.0]\n", r"random.payload_mass: expected \{uniform"),
+        ("[ood.heavy]\nk_rho = 5.0\n", "ood.heavy.k_rho: k_rho is tuned"),
+        ("[ood.heavy]\ngain = 5.0\n", "ood.heavy.gain: not a parameter of a draw"),
+        ("[ood.heavy]\npayload_mass = -1.0\n", "ood.heavy.payload_mass: must be"),
+        ("[ood.heavy]\npayload_mass = 'a lot'\n", "ood.heavy.payload_mass"),
+        ("[ood]\nheavy = 3.0\n", "ood.heavy: a table"),
+        ("[ood.heavy]\n", "ood.heavy: a table of fixed values"),
+        ("[learn]\nsteps = 0\n", "learn.steps"),
+        ("[learn]\nsurrogate = 'pd'\n", "learn.surrogate: unknown controller 'pd'"),
+        ("[learn]\nwindow = 0.015\n", "learn.window = 0.015: integrator: gradient_window = 0.015 must be"),
+        ("[learn]\nwidht = 8\n", "learn.widht"),
+        ("learn = 3\n", r"\[learn\] must be a table"),
     ],
 )
 def test_bad_tune_specs(text, match):
@@ -361,3 +375,32 @@ def test_per_joint_cvar_gradient_with_penalties_matches_reverse_mode_and_differe
     np.testing.assert_allclose(forward, np.asarray(reverse)[0], rtol=1e-8, atol=1e-14)
     np.testing.assert_allclose(forward, fd, rtol=2e-4, atol=1e-10)
     assert np.all(np.abs(forward) > 0)
+
+
+def test_random_axes_and_ood_scenarios_are_a_sweeps_draws(tmp_path):
+    """A tuning's draws with ``[random]`` axes and an ``[ood]`` scenario are the sweep's
+    of the same spec, trajectory for trajectory: the drawn payload, picked up at 0.1 s,
+    reaches the plant (before, the tuners' plant was the arm the GP is identified on,
+    without its timed payload), and the scenario fixes it for every draw."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from arfbl_jax.experiments._tune import BatchCost, _costs
+
+    text = (
+        "[tune]\ntest_trajectories = 3\n[random]\npayload_mass = {uniform = [0.5, 1.5]}\n[ood.heavy]\npayload_mass = 3.0\n"
+        "[base.plant]\npayload_mass = 1.0\npayload_t_on = 0.1\npayload_t_off = 0.25\n[base.run]\nt1 = 0.3\n"
+    )
+    spec = aj.TuneSpec.from_dict(tomllib.loads(text))
+    values = {k: jnp.asarray(v) for k, v in spec.defaults().items()}
+    tracking = {}
+    for name, overrides in {"held-out": (), "heavy": spec.ood[0][1]}.items():
+        cost = BatchCost.make(spec, 1, 3, "hard", overrides)
+        tracking[name] = np.asarray(_costs(cost, values)[2])
+        sweep = spec.draws(1, law="hard", trajectories=3, overrides=overrides)
+        aj.run_sweep(sweep, tmp_path / name, progress=False)
+        ds = aj.open_sweep(tmp_path / name)
+        np.testing.assert_allclose(np.asarray(cost.axes["payload_mass"]), ds["payload_mass"].values, rtol=1e-15)
+        np.testing.assert_allclose(tracking[name], ds["mean_e2"].values, rtol=1e-9)
+    assert np.all(np.asarray(BatchCost.make(spec, 1, 3, "hard", spec.ood[0][1]).axes["payload_mass"]) == 3.0)
+    assert tracking["heavy"].mean() > 10 * tracking["held-out"].mean()  # the 3 kg payload reaches the plant

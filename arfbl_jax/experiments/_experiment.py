@@ -525,6 +525,12 @@ class IntegratorSettings(Section):
     precision: Literal["float64", "float32"] = setting(
         "float64", "arithmetic of the closed loop; float32 for throughput (claims are decided in float64)"
     )
+    gradient_window: float | None = setting(
+        None,
+        "derivatives through the state cut every this many seconds (truncated backpropagation; a multiple "
+        "of save_dt, fixed step); no effect on any value",
+        **POSITIVE,
+    )
 
 
 @dataclass(frozen=True)
@@ -601,6 +607,7 @@ class Params(eqx.Module):
 
 
 assert tuple(f.name for f in dataclasses.fields(Params))[:-1] == EXPERIMENT_PARAMS
+PLANT_PARAMS = ("viscous", "coulomb", "payload_mass", "t_on", "t_off")  # the true arm's, in make_plant's order
 # The setting each experiment parameter defaults to: an axis value passes that setting's check.
 _EXPERIMENT_SETTINGS = {
     "kp": ("gains", "kp"),
@@ -807,11 +814,10 @@ class Experiment(Section):
         ``params``, default ``[plant]``'s); a :class:`TimedPayload` when the payload is
         picked up at ``payload_t_on``."""
         p = self.plant
-        names = ("viscous", "coulomb", "payload_mass", "t_on", "t_off")
         if params is None:  # the settings' numbers: known at trace time (no friction terms for 0)
-            viscous, coulomb, mass, t_on, t_off = (getattr(p, param_setting(k)[1]) for k in names)
+            viscous, coulomb, mass, t_on, t_off = (getattr(p, param_setting(k)[1]) for k in PLANT_PARAMS)
         else:
-            viscous, coulomb, mass, t_on, t_off = (getattr(params, k) for k in names)
+            viscous, coulomb, mass, t_on, t_off = (getattr(params, k) for k in PLANT_PARAMS)
         arm = self.make_arm().with_friction(viscous, coulomb)
         payload = {}  # the RR arm's payload is a point mass at its tip; a chain's has a shape
         if p.robot != "rr":
@@ -942,6 +948,7 @@ class Experiment(Section):
             atol=i.atol,
             max_steps=i.max_steps,
             precision=i.precision,
+            gradient_window=i.gradient_window,
         )
 
     def make_params(self, kind: str | None = None, **overrides) -> Params:

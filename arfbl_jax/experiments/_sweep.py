@@ -260,19 +260,10 @@ in the order of their names, axis n from `fold_in(key, 1000 + n)` of the draw's 
             if section not in allowed:
                 raise ConfigError(f"unknown section [{section}]; allowed: {', '.join(allowed)}")
         grid = tuple(Axis(k, convert(f"grid.{k}", v, tuple[float, ...])) for k, v in _table(raw, "grid").items())
-        rand = []
-        for k, dist in _table(raw, "random").items():
-            if not (isinstance(dist, dict) and len(dist) == 1 and next(iter(dist)) in ("uniform", "log_uniform")):
-                raise ConfigError(f"random.{k}: expected {{uniform = [lo, hi]}} or {{log_uniform = [lo, hi]}}")
-            ((kind, bounds),) = dist.items()
-            lohi = convert(f"random.{k}.{kind}", bounds, tuple[float, ...])
-            if len(lohi) != 2:
-                raise ConfigError(f"random.{k}.{kind}: expected [lo, hi], got {list(lohi)}")
-            rand.append(RandomAxis(k, kind, *lohi))
         return cls(
             sweep=from_dict(SweepSettings, _table(raw, "sweep"), "sweep"),
             grid=grid,
-            random=tuple(sorted(rand, key=lambda a: a.name)),
+            random=random_axes(_table(raw, "random")),
             base=from_dict(Experiment, _table(raw, "base"), "base"),
             store=from_dict(StoreSettings, _table(raw, "store"), "store"),
         )
@@ -341,6 +332,21 @@ in the order of their names, axis n from `fold_in(key, 1000 + n)` of the draw's 
         arm = base.make_arm()
         plant = base.identified_plant()  # the GP's data
         return Sampler(self.definition(), plant, arm, base.make_model(arm), base.make_reference())
+
+
+def random_axes(table: dict) -> tuple[RandomAxis, ...]:
+    """A ``[random]`` table (``name = {uniform = [lo, hi]}`` or ``{log_uniform = [lo,
+    hi]}``) as random axes, in the order of their names (the order they are drawn in)."""
+    axes = []
+    for k, dist in table.items():
+        if not (isinstance(dist, dict) and len(dist) == 1 and next(iter(dist)) in ("uniform", "log_uniform")):
+            raise ConfigError(f"random.{k}: expected {{uniform = [lo, hi]}} or {{log_uniform = [lo, hi]}}")
+        ((kind, bounds),) = dist.items()
+        lohi = convert(f"random.{k}.{kind}", bounds, tuple[float, ...])
+        if len(lohi) != 2:
+            raise ConfigError(f"random.{k}.{kind}: expected [lo, hi], got {list(lohi)}")
+        axes.append(RandomAxis(k, kind, *lohi))
+    return tuple(sorted(axes, key=lambda a: a.name))
 
 
 def _table(raw, name):

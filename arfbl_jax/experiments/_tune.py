@@ -27,10 +27,10 @@ import optax
 from tqdm import tqdm
 
 from ..controllers._registry import controller_entry, spec_folder
-from ..controllers._residual import ResidualPolicy, WithResidual
+from ..controllers._residual import ResidualPolicy, SurrogateGradient, WithResidual
 from ..core._files import check_writable, new_figure, save_figure, write_text
 from ..core._style import ONE_COLUMN, TWO_COLUMNS, styled
-from ._experiment import Experiment, param_setting
+from ._experiment import PLANT_PARAMS, Experiment, check_controller, param_names, param_setting
 from ._schema import (
     NONNEGATIVE,
     POSITIVE,
@@ -44,7 +44,7 @@ from ._schema import (
     read_toml,
     setting,
 )
-from ._sweep import Axis, SweepSettings, SweepSpec, open_sweep, run_sweep
+from ._sweep import Axis, RandomAxis, Sampler, SweepSettings, SweepSpec, open_sweep, random_axes, run_sweep
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -148,6 +148,36 @@ class TuneSettings(Section):
 
 
 @dataclass(frozen=True)
+class LearnSettings(Section):
+    name = "learn"
+    steps: int = setting(200, "train: adam steps at most", **at_least(1))
+    learning_rate: float = setting(1e-3, "train: adam's step", **POSITIVE)
+    clip: float = setting(1.0, "train: the gradient is clipped to this global norm", **POSITIVE)
+    check_every: int = setting(10, "train: steps between checks on the check draws", **at_least(1))
+    patience: int = setting(5, "train: checks without a lower cost before training stops", **at_least(1))
+    surrogate: str | None = setting(
+        None,
+        "train: a stateless registered controller (fbl) whose derivatives stand in for base.run.controller's "
+        "in the training batches (straight through; the values stay the controller's)",
+    )
+    window: float | None = setting(
+        None,
+        "train: truncated backpropagation, the gradient through the state cut every this many seconds "
+        "(integrator.gradient_window of the training batches; a multiple of base.integrator.save_dt)",
+        **POSITIVE,
+    )
+    width: int = setting(64, "the policy's hidden layers' width", **at_least(1))
+    depth: int = setting(2, "the policy's hidden layers", **at_least(1))
+    out_scale: float = setting(10.0, "the correction an output of 1 means [rad/s^2]", **POSITIVE)
+    es_population: int = setting(8, "es: antithetic pairs a generation", **at_least(1))
+    es_sigma: float = setting(0.02, "es: the weights' perturbation", **POSITIVE)
+    es_learning_rate: float = setting(1e-2, "es: adam's step on the estimated gradient", **POSITIVE)
+    es_factor: float = setting(
+        10.0, "es: trajectories it may simulate, as a multiple of the policy's training", **POSITIVE
+    )
+
+
+@dataclass(frozen=True)
 class Space:
     """The search coordinates ``x`` of the tuned parameters: one per parameter, one per
     joint for ``kp`` and ``kd``.  A log-space parameter's coordinate is ``log(value)``;
@@ -235,6 +265,9 @@ class TuneSpec:
     starts: tuple[tuple[tuple[str, float | tuple[float, ...]], ...], ...] = ()
     bounds: tuple[tuple[str, tuple[float, float]], ...] = ()
     grid: tuple[Axis, ...] = ()
+    random: tuple[RandomAxis, ...] = ()
+    ood: tuple[tuple[str, tuple[tuple[str, float], ...]], ...] = ()
+    learn: LearnSettings = field(default_factory=LearnSettings)
     base: Experiment = field(default_factory=Experiment)
     schema_notes = (
         """
@@ -246,7 +279,12 @@ controller is `base.run.controller`.
 `tune.starts`: a list of tables, each giving some of the tuned parameters inside their bounds
 (a number, or one per joint for kp and kd).
 `[grid]` (optional): one list of values per tuned parameter, no other axis; scalar
-parameters only."""
+parameters only.
+`[random]` (optional): random axes of every draw, training, check and held-out alike, as
+a sweep's (`payload_mass = {uniform = [0.0, 2.0]}`).
+`[ood.NAME]` (optional): out-of-distribution scenarios of the held-out evaluation, each a
+table of fixed values of `arfbl_jax.Params` fields (`[ood.heavy] payload_mass = 3.0`):
+the held-out draws again, those fields set (a random axis of the same name replaced)."""
     )
 
     def __post_init__(self):
@@ -303,6 +341,30 @@ parameters only."""
         for name in names:
             where = ".".join(param_setting(name))
             self._check_in_box(f"tune.parameters: {name} starts at base.{where}", name, defaults[name], space, where)
+        if self.learn.surrogate is not None:
+            check_controller("learn.surrogate", self.learn.surrogate)
+        if self.learn.window is not None:
+            try:
+                self.base.replace(integrator={"gradient_window": self.learn.window})
+            except ConfigError as err:
+                raise ConfigError(f"learn.window = {self.learn.window}: {err}") from None
+        for a in self.random:
+            if a.name in names:
+                raise ConfigError(f"random.{a.name}: {a.name} is tuned (tune.parameters), not drawn")
+        for scenario, values in self.ood:
+            if not values:
+                raise ConfigError(f"ood.{scenario}: a table of fixed values, e.g. {{payload_mass = 3.0}}")
+            for k, v in values:
+                if k in names:
+                    raise ConfigError(f"ood.{scenario}.{k}: {k} is tuned (tune.parameters), not fixed")
+                if k not in param_names():
+                    raise ConfigError(
+                        f"ood.{scenario}.{k}: not a parameter of a draw; allowed: {', '.join(param_names())}"
+                    )
+                self.base.check_param(k, v, f"ood.{scenario}.{k}")
+            self.draws(0, overrides=values)
+        if not self.grid:
+            self.draws(0)  # the random axes pass the run's checks
         if self.grid:
             if {a.name for a in self.grid} != set(names) or len(self.grid) != len(names):
                 raise ConfigError(f"[grid] must give values for exactly the tuned parameters {list(names)}")
@@ -325,9 +387,12 @@ parameters only."""
     def from_dict(cls, raw: dict) -> "TuneSpec":
         if not isinstance(raw, dict):
             raise ConfigError("a tune spec must be a table")
+        allowed = ("tune", "grid", "random", "ood", "learn", "base")
         for section in raw:
-            if section not in ("tune", "grid", "base"):
-                raise ConfigError(f"unknown section [{section}]; allowed: tune, grid, base")
+            if section not in allowed:
+                raise ConfigError(f"unknown section [{section}]; allowed: {', '.join(allowed)}")
+            if not isinstance(raw[section], dict):
+                raise ConfigError(f"[{section}] must be a table")
         tune = dict(raw.get("tune", {}))
         starts = tune.pop("starts", [])
         if not isinstance(starts, list) or not all(isinstance(s, dict) for s in starts):
@@ -343,14 +408,19 @@ parameters only."""
         for k, v in bounds:
             if len(v) != 2:
                 raise ConfigError(f"tune.bounds.{k}: [lower, upper], got {list(v)}")
-        grid = raw.get("grid", {})
-        if not isinstance(grid, dict):
-            raise ConfigError("[grid] must be a table")
+        ood = []
+        for scenario, values in raw.get("ood", {}).items():
+            if not isinstance(values, dict):
+                raise ConfigError(f"ood.{scenario}: a table of fixed values, e.g. {{payload_mass = 3.0}}")
+            ood.append((scenario, tuple((k, convert(f"ood.{scenario}.{k}", v, float)) for k, v in values.items())))
         return cls(
             tune=from_dict(TuneSettings, tune, "tune"),
             starts=starts,
             bounds=bounds,
-            grid=tuple(Axis(k, convert(f"grid.{k}", v, tuple[float, ...])) for k, v in grid.items()),
+            grid=tuple(Axis(k, convert(f"grid.{k}", v, tuple[float, ...])) for k, v in raw.get("grid", {}).items()),
+            random=random_axes(raw.get("random", {})),
+            ood=tuple(ood),
+            learn=from_dict(LearnSettings, raw.get("learn", {}), "learn"),
             base=from_dict(Experiment, raw.get("base", {}), "base"),
         )
 
@@ -379,8 +449,10 @@ parameters only."""
             hi=tuple(float(box[n][1]) for n in names),
         )
 
-    def draws(self, seed: int, grid=(), law: str | None = None, trajectories: int = 1) -> SweepSpec:
-        """The sweep of the tuned controller whose draws this tuning trains, checks and tests on."""
+    def draws(self, seed: int, grid=(), law: str | None = None, trajectories: int = 1, overrides=()) -> SweepSpec:
+        """The sweep of the tuned controller whose draws this tuning trains, checks and
+        tests on; ``overrides`` (``(name, value)`` pairs, an ``[ood]`` scenario's) fix
+        some of its parameters, in place of a random axis of the same name."""
         base = self.base if law is None else self.base.replace(switching={"law": law})
         sweep = SweepSettings(
             trajectories=trajectories,
@@ -389,7 +461,10 @@ parameters only."""
             controllers=(self.base.run.controller,),
             perturbation_delta=self.tune.perturbation_delta,
         )
-        return SweepSpec(sweep=sweep, grid=tuple(grid), base=base)
+        fixed = dict(overrides)
+        random = tuple(a for a in self.random if a.name not in fixed)
+        grid = (*grid, *(Axis(k, (v,)) for k, v in fixed.items()))
+        return SweepSpec(sweep=sweep, grid=grid, random=random, base=base)
 
     def defaults(self) -> dict:
         """Where every tuner starts: the base experiment's values (kp and kd one per
@@ -468,37 +543,57 @@ class BatchCost(eqx.Module):
 
     terms: CostTerms = eqx.field(static=True)
     experiment: Experiment = eqx.field(static=True)
-    plant: eqx.Module
+    surrogate: str | None = eqx.field(static=True)  # a controller whose derivatives stand in for the tuned one's
+    plant: eqx.Module | None  # the true arm when no draw changes it; else each draw's is made from its axes
     refs: eqx.Module
     models: eqx.Module
     keys: jax.Array  # each draw's measurement noise
+    axes: dict[str, jax.Array]  # each draw's values of the random axes and the fixed ones (an [ood] scenario)
 
     @classmethod
-    def make(cls, spec: TuneSpec, seed: int, n: int, law: str) -> "BatchCost":
-        sampler = spec.draws(seed).sampler()
-        _, refs, models = jax.vmap(lambda i: sampler.draw(i, spec.base.run.controller))(jnp.arange(n))
-        keys = jax.vmap(sampler.noise_key)(jnp.arange(n))
+    def make(cls, spec: TuneSpec, seed: int, n: int, law: str, overrides=()) -> "BatchCost":
+        """The first ``n`` draws of ``seed``, the parameters ``overrides`` fixed."""
+        return cls.of(spec, spec.draws(seed, overrides=overrides).sampler(), jnp.arange(n), law)
+
+    @classmethod
+    def of(cls, spec: TuneSpec, sampler: Sampler, index, law: str, surrogate: str | None = None) -> "BatchCost":
+        """The draws ``index`` of ``sampler`` (one of ``spec.draws``); the controller's
+        derivatives ``surrogate``'s if given (:class:`arfbl_jax.SurrogateGradient`)."""
+        refs, models, keys, axes = _draws(sampler, spec.base.run.controller, index)
         t = spec.tune
         switching = {"law": law, "temperature": t.temperature, "vdot_scale": t.vdot_scale, "kernel": t.kernel}
-        experiment = spec.base.replace(switching=switching)
-        return cls(CostTerms.of(t), experiment, sampler.plant, refs, models, keys)
+        plant = None if set(axes) & set(PLANT_PARAMS) else spec.base.make_plant()
+        exp = spec.base.replace(switching=switching)
+        return cls(CostTerms.of(t), exp, surrogate, plant, refs, models, keys, axes)
 
     def __call__(self, values: dict, policy: ResidualPolicy | None = None):
         """Each draw's ``(cost, status, mean ||e||^2)`` with the parameter ``values``, and
         with the learned residual ``policy`` on top of the controller if given."""
         exp = self.experiment
 
-        def one(ref, model, key):
-            params = exp.make_params(**values)
+        def one(ref, model, key, axes):
+            params = exp.make_params(**axes, **values)
             ctrl = exp.make_controller(model, params)
+            if self.surrogate is not None:
+                ctrl = SurrogateGradient(ctrl, exp.make_controller(model, params, kind=self.surrogate))
             ctrl = ctrl if policy is None else WithResidual(ctrl, policy, model)
-            sol = exp.simulate(self.plant, ctrl, ref, params, key=key, throw=False)
+            plant = exp.make_plant(params) if self.plant is None else self.plant
+            sol = exp.simulate(plant, ctrl, ref, params, key=key, throw=False)
             m = sol.metrics
             eps = params.controller.get("eps")  # the layer term's (checked there with layer_weight)
             cost = trajectory_cost(self.terms, m.mean_e2, m.mean_tau2, m.tv_per_s, m.peak_tau, m.max_z_q4, eps)
             return cost, sol.status, m.mean_e2
 
-        return jax.vmap(one)(self.refs, self.models, self.keys)
+        return jax.vmap(one)(self.refs, self.models, self.keys, self.axes)
+
+
+@eqx.filter_jit
+def _draws(sampler: Sampler, kind: str, index):
+    def one(i):
+        params, ref, model = sampler.draw(i, kind)
+        return ref, model, sampler.noise_key(i), {a: getattr(params, a) for a in sampler.spec.axis_names}
+
+    return jax.vmap(one)(index)
 
 
 @eqx.filter_jit
