@@ -35,6 +35,7 @@ from .controllers._registry import register_controller as register_controller
 from .controllers._registry import registered_controllers as registered_controllers
 from .controllers._registry import unregister_controller as unregister_controller
 from .controllers._residual import ResidualPolicy as ResidualPolicy
+from .controllers._residual import SurrogateGradient as SurrogateGradient
 from .controllers._residual import WithResidual as WithResidual
 from .controllers._residual import load_policy as load_policy
 from .controllers._residual import save_policy as save_policy

@@ -187,6 +187,7 @@ def _tune(args):
 
 def _train(args):
     import csv
+    import dataclasses
     import io
     import json
     import math
@@ -198,16 +199,26 @@ def _train(args):
 
     spec = TuneSpec.load(args.spec)
     out = check_writable(args.out, folder=True)
-    t, progress = spec.tune, args.command_line
-    options = dict(learning_rate=args.learning_rate, check_every=args.check_every, patience=args.patience)
-    runs = {"policy": train_policy(spec, steps=args.steps, progress=progress, **options)}
+    flags = dict(
+        steps=args.steps,
+        learning_rate=args.learning_rate,
+        check_every=args.check_every,
+        patience=args.patience,
+        es_population=args.es_population,
+    )
+    spec = dataclasses.replace(
+        spec, learn=dataclasses.replace(spec.learn, **{k: v for k, v in flags.items() if v is not None})
+    )
+    t, learn, progress = spec.tune, spec.learn, args.command_line
+    runs = {"policy": train_policy(spec, progress=progress)}
     gains = {}
     if args.baselines:
-        # The evolution strategy on the same weights with 10x the policy's trajectories.
+        # The evolution strategy on the same weights with es_factor x the policy's trajectories.
         n, n_check = t.train_trajectories, t.check_trajectories or t.train_trajectories
-        per_generation = 2 * args.es_population * n + n_check
-        generations = max(1, math.ceil((10 * runs["policy"]["trajectories"] - n_check) / per_generation))
-        runs["es"] = evolve_policy(spec, generations=generations, population=args.es_population, progress=progress)
+        per_generation = 2 * learn.es_population * n + n_check
+        budget = learn.es_factor * runs["policy"]["trajectories"]
+        generations = max(1, math.ceil((budget - n_check) / per_generation))
+        runs["es"] = evolve_policy(spec, generations=generations, progress=progress)
         tuned = tune(spec, progress=progress)
         gains["gradient"] = tuned["tuned"]
     held = evaluate_policy(spec, {k: r["policy"] for k, r in runs.items()}, gains)
@@ -239,10 +250,12 @@ def _train(args):
     write_text(out / "evaluation.json", json.dumps({**evaluation, "methods": methods}, indent=2) + "\n")
     d = held["default"]
     print(f"wrote {out}/policy.eqx, train_log.csv, evaluation.json: held-out cost of the defaults {d['cost']:.4g}")
-    for k, m in methods.items():
+    for k, m in {"default": d, **methods}.items():
+        ood = f", out of distribution worst {m['ood_worst']:.4g}" if "ood_worst" in m else ""
         print(
-            f"  {k}: {m['cost']:.4g} ({d['cost'] / m['cost']:.3g}x lower), worst {m['worst']:.4g}, "
-            f"{m['failed']} of {m['draws']} failed, {m['trajectories']} trajectories"
+            f"  {k}: {m['cost']:.4g} ({d['cost'] / m['cost']:.3g}x lower), tracking {m['tracking']:.4g}, "
+            f"worst {m['worst']:.4g}{ood}, {m['failed']} of {m['draws']} failed"
+            + (f", {m['trajectories']} trajectories" if "trajectories" in m else "")
         )
     return 0
 
@@ -362,16 +375,19 @@ def _main(argv, command_line: bool) -> int:
     )
     p.add_argument("spec", help="tuning spec (TOML): its draws, cost and controller")
     p.add_argument("--out", required=True, help="output folder: policy.eqx, train_log.csv, evaluation.json")
-    p.add_argument("--steps", type=int, default=200, help="adam steps at most (default 200)")
-    p.add_argument("--learning-rate", type=float, default=1e-3, help="adam's step (default 1e-3)")
-    p.add_argument("--check-every", type=int, default=10, help="steps between checks on the check draws (default 10)")
-    p.add_argument("--patience", type=int, default=5, help="checks without a lower cost before stopping (default 5)")
+    p.add_argument("--steps", type=int, help="adam steps at most (default: learn.steps)")
+    p.add_argument("--learning-rate", type=float, help="adam's step (default: learn.learning_rate)")
+    p.add_argument("--check-every", type=int, help="steps between checks on the check draws (learn.check_every)")
+    p.add_argument("--patience", type=int, help="checks without a lower cost before stopping (learn.patience)")
     p.add_argument(
         "--baselines",
         action="store_true",
-        help="also an evolution strategy on the same weights (10x the trajectories) and gradient-tuned gains",
+        help="also an evolution strategy on the same weights (learn.es_factor x the trajectories) and "
+        "gradient-tuned gains",
     )
-    p.add_argument("--es-population", type=int, default=8, help="the evolution strategy's pairs a generation")
+    p.add_argument(
+        "--es-population", type=int, help="the evolution strategy's pairs a generation (learn.es_population)"
+    )
     p.set_defaults(func=_train)
     p = sub.add_parser("controllers", help="list the registered controllers and their parameters")
     p.add_argument("--plugins", nargs="*", default=[], metavar="MODULE", help="modules that register more")

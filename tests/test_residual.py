@@ -86,16 +86,18 @@ def test_training_lowers_the_cost_on_draws_it_never_saw(tmp_path, capsys):
     The hard law's cost on the 8 check draws no step trained on falls (measured: 17 %),
     and so does the held-out draws' (32, another seed; measured 9 %); the evolution
     strategy gets 10x the trajectories, every simulated one counted; the policy written
-    runs from a run's settings."""
+    runs from a run's settings.  The spec's ``[learn]`` settings are read, a flag
+    overrides one; every method is also judged in the ``[ood]`` scenario."""
     import json
 
     from arfbl_jax._cli import main
 
     spec = tmp_path / "learn.toml"
     spec.write_text(
-        "[tune]\ntrain_trajectories = 8\ncheck_trajectories = 8\ntest_trajectories = 32\n[base.run]\nt1 = 0.5\n"
+        "[tune]\ntrain_trajectories = 8\ncheck_trajectories = 8\ntest_trajectories = 32\n"
+        "[learn]\nsteps = 12\ncheck_every = 4\n[ood.heavy]\npayload_mass = 1.0\n[base.run]\nt1 = 0.5\n"
     )
-    argv = ["train", str(spec), "--out", str(tmp_path / "out"), "--steps", "12", "--check-every", "4"]
+    argv = ["train", str(spec), "--out", str(tmp_path / "out")]
     assert main([*argv, "--learning-rate", "3e-3", "--baselines"]) == 0
     assert "held-out cost" in capsys.readouterr().out
     ev = json.loads((tmp_path / "out" / "evaluation.json").read_text())
@@ -110,8 +112,10 @@ def test_training_lowers_the_cost_on_draws_it_never_saw(tmp_path, capsys):
     run = tmp_path / "run.toml"
     run.write_text(f'[run]\nt1 = 0.5\n[residual]\npolicy = "{tmp_path / "out" / "policy.eqx"}"\n')
     assert main(["simulate", str(run), "--out", str(tmp_path / "run.nc")]) == 0
+    for m in (ev["default"], *ev["methods"].values()):
+        assert m["ood"]["heavy"]["draws"] == 32 and m["ood_worst"] == m["ood"]["heavy"]["worst"] > m["worst"]
     assert main([*argv, "--steps", "0"]) == 2
-    assert "steps, check_every and patience must be >= 1" in capsys.readouterr().err
+    assert "learn.steps: must be >= 1" in capsys.readouterr().err
 
 
 def test_a_saved_policy_runs_from_the_settings_and_defines_a_store(tmp_path):
@@ -143,3 +147,65 @@ def test_a_saved_policy_runs_from_the_settings_and_defines_a_store(tmp_path):
     policy = aj.ResidualPolicy(jax.random.key(0), 2)
     aj.save_policy(path, eqx.tree_at(lambda p: p.mlp.layers[-1].bias, policy, policy.mlp.layers[-1].bias + 1.0))
     assert spec().hash() != before
+
+
+def test_training_settings_are_checked_before_anything_runs():
+    """An override of ``[learn]`` passes its settings' checks, naming the key."""
+    spec = aj.TuneSpec()
+    with pytest.raises(aj.ConfigError, match="learn.steps: must be >= 1"):
+        aj.train_policy(spec, steps=0)
+    with pytest.raises(aj.ConfigError, match=r"learn: unknown settings \['stpes'\]"):
+        aj.train_policy(spec, stpes=3)
+    with pytest.raises(aj.ConfigError, match="learn.es_sigma: must be > 0"):
+        aj.evolve_policy(spec, es_sigma=0.0)
+
+
+@pytest.mark.parametrize("sampled", [False, pytest.param(True, marks=pytest.mark.slow)], ids=["continuous", "sampled"])
+def test_a_gradient_window_cuts_derivatives_not_values(plant, reference, gains, sampled):
+    """``Integrator(gradient_window=W)``: every value is the plain run's, bit for bit; the
+    final state no longer depends on the initial error (its effect is cut at the first
+    window's end), while a derivative within the last window survives.  Both loops:
+    the continuous one and the 1 kHz sampled one (its filter and held torque cut too)."""
+    model = aj.nominal_model(plant)
+    ctrl = aj.ARFBL(model, gains, switching=aj.Switching("smooth", 0.3))
+    loop = aj.Loop(control_dt=1e-3, velocity="filtered") if sampled else None
+    plain, windowed = aj.Integrator(), aj.Integrator(gradient_window=0.02)
+
+    def final(e0, integrator, kp=1.0):
+        c = eqx.tree_at(lambda c: c.gains.kp, ctrl, kp * ctrl.gains.kp)
+        sol = aj.simulate(plant, c, reference, t1=0.05, e0=e0, integrator=integrator, loop=loop)
+        return sol.obs.q[-1], sol
+
+    e0 = jnp.array([0.01, -0.02])
+    a, b = final(e0, plain)[1], final(e0, windowed)[1]
+    for x, y in zip(jax.tree.leaves(a.obs), jax.tree.leaves(b.obs)):
+        np.testing.assert_array_equal(x, y)
+    d_plain = jax.jacfwd(lambda e: final(e, plain)[0])(e0)
+    d_cut = jax.jacrev(lambda e: final(e, windowed)[0])(e0)
+    assert np.abs(d_plain).max() > 1e-3 and np.all(d_cut == 0)
+    d_kp = jax.grad(lambda k: final(e0, windowed, k)[0][0])(1.0)
+    assert np.isfinite(d_kp) and d_kp != 0
+    with pytest.raises(ValueError, match="gradient_window = 0.015 must be a whole multiple of save_dt"):
+        aj.Integrator(gradient_window=0.015)
+
+
+def test_a_surrogate_gradient_has_the_base_values_and_the_surrogate_derivatives(plant, gains):
+    """``SurrogateGradient(ARFBL, FBL)``: ARFBL's torque (to rounding), FBL's derivative
+    of the torque with respect to the errors (the robust term's derivative, of order
+    rho / eps inside the boundary layer, taken as zero)."""
+    model = aj.nominal_model(plant)
+    arfbl = aj.ARFBL(model, gains, eps=0.01, switching=aj.Switching("smooth", 0.3))
+    fbl = aj.FBL(model, gains)
+    both = aj.SurrogateGradient(arfbl, fbl)
+    q = jnp.array([0.3, -0.5])
+    signals = lambda e: aj.Signals(
+        jnp.asarray(0.1), q, jnp.array([0.2, 0.1]), q + e, jnp.array([0.1, 0.0]), jnp.array([1.0, -2.0]), e, e
+    )
+    rho, e = jnp.asarray(50.0), jnp.array([1e-3, -2e-3])  # ||z|| inside the layer
+    tau, rate = both.torque(rho, signals(e))
+    tau_a, rate_a = arfbl.torque(rho, signals(e))
+    np.testing.assert_allclose(tau, tau_a, rtol=ROUNDING, atol=ROUNDING)
+    assert rate is None and rate_a is None  # ARFBL's rate comes from response_rate, the base's
+    jac = lambda c, state: jax.jacfwd(lambda e: c.torque(state, signals(e))[0])(e)
+    np.testing.assert_allclose(jac(both, rho), jac(fbl, fbl.init_state(2)), rtol=1e-12)
+    assert np.abs(jac(arfbl, rho) - jac(both, rho)).max() > 100 * np.abs(jac(both, rho)).max()

@@ -98,6 +98,44 @@ class WithResidual(AbstractController):
         return self.base.feasible()
 
 
+class SurrogateGradient(AbstractController):
+    """``base``'s torques and state with ``surrogate``'s derivatives: ``tau =
+    tau_s + stop_gradient(tau_base - tau_s)`` (``tau_base`` to rounding), the base's
+    state rate without derivatives.  A straight-through estimator for training through
+    a law whose own derivatives are useless: ARFBL's robust term chatters at a fixed
+    step, and the closed loop's tangents grow without bound along it (docs/learning.md);
+    a smooth ``surrogate`` on the same model and gains (FBL: the robust term's
+    derivative taken as zero) gives a gradient of bounded size.  ``surrogate`` must be
+    stateless (its ``init_state`` is used at every evaluation)."""
+
+    base: AbstractController
+    surrogate: AbstractController
+
+    def for_step(self, dt: float) -> "SurrogateGradient":
+        return SurrogateGradient(self.base.for_step(dt), self.surrogate.for_step(dt))
+
+    def init_state(self, n_joints: int) -> PyTree:
+        return self.base.init_state(n_joints)
+
+    def torque(self, state, s: Signals):
+        tau, rate = self.base.torque(state, s)
+        tau_s, _ = self.surrogate.torque(self.surrogate.init_state(s.q.shape[-1]), s)
+        return tau_s + jax.lax.stop_gradient(tau - tau_s), jax.lax.stop_gradient(rate)
+
+    def diagnostics(self, state, s: Signals, tau, response: Response) -> dict:
+        return self.base.diagnostics(state, s, tau, response)
+
+    def response_rate(self, state, diagnostics: dict, slopes: Slopes | None) -> PyTree:
+        return jax.lax.stop_gradient(self.base.response_rate(state, diagnostics, slopes))
+
+    @property
+    def uses_slopes(self) -> bool:
+        return self.base.uses_slopes
+
+    def feasible(self):
+        return self.base.feasible()
+
+
 def save_policy(path, policy: ResidualPolicy) -> Path:
     """Write ``policy`` to ``path`` (``.eqx``): a JSON line with its shape and scales,
     then its weights (``equinox.tree_serialise_leaves``); written atomically."""

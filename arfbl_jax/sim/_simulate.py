@@ -287,6 +287,12 @@ class Integrator(eqx.Module):
     metrics) in single precision for throughput; the :class:`Solution` still comes
     back in float64 (its values carry float32's accuracy).  Claims are decided in
     float64; docs/usage.md says where float32 agrees with it.
+
+    ``gradient_window`` [s] (a multiple of ``save_dt``): derivatives through the state
+    are cut every so often, truncated backpropagation through time.  A derivative then
+    sees each parameter's effect within the window it acts in, not on later windows:
+    biased, but of bounded variance on long horizons of a chattering loop.  The values
+    are unchanged.
     """
 
     dt: float = eqx.field(default=1e-3, static=True)
@@ -298,6 +304,7 @@ class Integrator(eqx.Module):
     atol: float = eqx.field(default=1e-10, static=True)
     max_steps: int = eqx.field(default=1_000_000, static=True)
     precision: Literal["float64", "float32"] = eqx.field(default="float64", static=True)
+    gradient_window: float | None = eqx.field(default=None, static=True)
 
     def __check_init__(self):
         if self.precision not in ("float64", "float32"):
@@ -307,6 +314,10 @@ class Integrator(eqx.Module):
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         _ratio("sample_dt", self.sample_dt, "dt", self.dt)
         _ratio("save_dt", self.save_dt, "sample_dt", self.sample_dt)
+        if self.gradient_window is not None:
+            if self.adaptive:
+                raise ValueError("gradient_window: needs a fixed step, not adaptive=True")
+            _ratio("gradient_window", self.gradient_window, "save_dt", self.save_dt)
         if not self.adaptive and not isinstance(self.solver, diffrax.AbstractERK | None):
             raise ValueError(
                 f"solver: a fixed step needs an explicit Runge-Kutta solver "
@@ -568,6 +579,7 @@ def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
     @jax.checkpoint
     def block(carry, _):
         k, y, acc = carry
+        y = _truncated(integ, k, y)
         carry = (k, y, reference.phase(k.astype(float) * integ.sample_dt), acc)
 
         def body(c, j):
@@ -670,6 +682,8 @@ def _sampled(y0, args, key, n_samples, per_save, marks, integ):
 
     @jax.checkpoint
     def block(carry, _):
+        i, k, y, mem, acc = carry
+        carry = (i, k, *_truncated(integ, i, (y, mem)), acc)
         carry, obs = sample(carry)
         carry, _ = jax.lax.scan(lambda c, _: (sample(c)[0], None), carry, length=per_save - 1)
         return carry, obs
@@ -693,6 +707,16 @@ def _sampled(y0, args, key, n_samples, per_save, marks, integ):
     last = control(k, y1, mem)[0]
     acc = acc.update(last, i, marks)
     return _stack_last(saved, last), acc, y1, jnp.asarray(Status.SUCCESS)
+
+
+def _truncated(integ, k, tree):
+    """``tree`` with its derivatives cut if sample ``k`` starts a gradient window (never
+    the first: nothing to cut); its values bit for bit."""
+    if integ.gradient_window is None:
+        return tree
+    cut = (k > 0) & (k % _ratio("gradient_window", integ.gradient_window, "sample_dt", integ.sample_dt) == 0)
+    cut_leaf = lambda x: jnp.where(cut, jax.lax.stop_gradient(x), x) if eqx.is_inexact_array(x) else x
+    return jax.tree.map(cut_leaf, tree)
 
 
 def _stack_last(saved, last):
