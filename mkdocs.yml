@@ -18,6 +18,7 @@ nav:
       - Robots: robots.md
       - The 1 kHz loop: loop.md
       - Gain tuning: tuning.md
+      - A learned residual: learning.md
       - Theory: theory.md
       - Conventions and claims: conventions.md
       - Calibration: calibration.md

@@ -195,7 +195,7 @@ def _train(args):
     from .controllers._residual import save_policy
     from .core._files import check_writable, write_text
     from .experiments._learn import evaluate_policy, evolve_policy, train_policy
-    from .experiments._tune import TuneSpec, tune
+    from .experiments._tune import TuneError, TuneSpec, tune
 
     spec = TuneSpec.load(args.spec)
     out = check_writable(args.out, folder=True)
@@ -211,7 +211,8 @@ def _train(args):
     )
     t, learn, progress = spec.tune, spec.learn, args.command_line
     runs = {"policy": train_policy(spec, progress=progress)}
-    gains = {}
+    save_policy(out / "policy.eqx", runs["policy"]["policy"])  # kept whatever a baseline does
+    gains, failed = {}, {}
     if args.baselines:
         # The evolution strategy on the same weights with es_factor x the policy's trajectories.
         n, n_check = t.train_trajectories, t.check_trajectories or t.train_trajectories
@@ -219,10 +220,13 @@ def _train(args):
         budget = learn.es_factor * runs["policy"]["trajectories"]
         generations = max(1, math.ceil((budget - n_check) / per_generation))
         runs["es"] = evolve_policy(spec, generations=generations, progress=progress)
-        tuned = tune(spec, progress=progress)
-        gains["gradient"] = tuned["tuned"]
+        try:
+            tuned = tune(spec, progress=progress)
+            gains["gradient"] = tuned["tuned"]
+        except TuneError as err:  # a baseline that cannot run is a result, not the command's failure
+            failed["gradient"] = {"error": str(err)}
+            print(f"gradient-tuned gains: {err}", file=sys.stderr)
     held = evaluate_policy(spec, {k: r["policy"] for k, r in runs.items()}, gains)
-    save_policy(out / "policy.eqx", runs["policy"]["policy"])
     log = io.StringIO()
     writer = csv.DictWriter(log, fieldnames=["method", *runs["policy"]["log"][0]])
     writer.writeheader()
@@ -238,7 +242,8 @@ def _train(args):
         }
         for k, r in runs.items()
     }
-    if args.baselines:
+    methods.update(failed)
+    if "gradient" in gains:
         methods["gradient"] = {
             **held["gradient"],
             "trajectories": tuned["train_trajectories"],
@@ -251,6 +256,9 @@ def _train(args):
     d = held["default"]
     print(f"wrote {out}/policy.eqx, train_log.csv, evaluation.json: held-out cost of the defaults {d['cost']:.4g}")
     for k, m in {"default": d, **methods}.items():
+        if "error" in m:
+            print(f"  {k}: did not run ({m['error']})")
+            continue
         ood = f", out of distribution worst {m['ood_worst']:.4g}" if "ood_worst" in m else ""
         print(
             f"  {k}: {m['cost']:.4g} ({d['cost'] / m['cost']:.3g}x lower), tracking {m['tracking']:.4g}, "

@@ -209,3 +209,29 @@ def test_a_surrogate_gradient_has_the_base_values_and_the_surrogate_derivatives(
     jac = lambda c, state: jax.jacfwd(lambda e: c.torque(state, signals(e))[0])(e)
     np.testing.assert_allclose(jac(both, rho), jac(fbl, fbl.init_state(2)), rtol=1e-12)
     assert np.abs(jac(arfbl, rho) - jac(both, rho)).max() > 100 * np.abs(jac(both, rho)).max()
+
+
+@pytest.mark.slow
+def test_a_baseline_that_cannot_run_is_reported_and_the_policy_kept(tmp_path, capsys, monkeypatch):
+    """The gradient tuner's refusal (an unusable gradient) is a result of ``train
+    --baselines``: reported in evaluation.json and on stderr, the policy and the other
+    baselines written, exit 0."""
+    import json
+
+    from arfbl_jax._cli import main
+    from arfbl_jax.experiments import _tune
+
+    def refuse(spec, **kwargs):
+        raise _tune.TuneError("tune: the gradient at start 0 is unusable (a test)")
+
+    monkeypatch.setattr(_tune, "tune", refuse)
+    spec = tmp_path / "learn.toml"
+    spec.write_text(
+        "[tune]\ntrain_trajectories = 2\ncheck_trajectories = 2\ntest_trajectories = 2\n"
+        "[learn]\nsteps = 1\nes_factor = 1.0\n[base.run]\nt1 = 0.05\n"
+    )
+    assert main(["train", str(spec), "--out", str(tmp_path / "out"), "--baselines"]) == 0
+    ev = json.loads((tmp_path / "out" / "evaluation.json").read_text())
+    assert ev["methods"]["gradient"] == {"error": "tune: the gradient at start 0 is unusable (a test)"}
+    assert ev["methods"]["es"]["draws"] == 2 and (tmp_path / "out" / "policy.eqx").exists()
+    assert "gradient: did not run" in capsys.readouterr().out

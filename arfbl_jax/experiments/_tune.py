@@ -730,9 +730,11 @@ def _descend(t, space: Space, grad_fn, x, start, progress):
             break
         if not ok:
             if prev is None:
+                size = np.abs(np.nan_to_num(log_grad, nan=np.inf)).max(axis=1)
                 raise TuneError(
-                    f"tune: the gradient at start {start} is unusable (loss {value:.3g}, "
-                    f"d log cost / d x per draw = {log_grad.tolist()}); "
+                    f"tune: the gradient at start {start} is unusable (loss {value:.3g}; |d log cost / d x| of "
+                    f"{(~sane).sum()} of {len(sane)} {'draws' if per_draw else 'objectives'} above "
+                    f"max_log_gradient = {t.max_log_gradient:g}, from {size.min():.3g} to {size.max():.3g}); "
                     "start from other gains or a larger temperature"
                 )
             # Back to the last good point; the same adam step, half as long.
