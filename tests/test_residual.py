@@ -160,7 +160,8 @@ def test_training_settings_are_checked_before_anything_runs():
         aj.evolve_policy(spec, es_sigma=0.0)
 
 
-@pytest.mark.parametrize("sampled", [False, pytest.param(True, marks=pytest.mark.slow)], ids=["continuous", "sampled"])
+@pytest.mark.slow
+@pytest.mark.parametrize("sampled", [False, True], ids=["continuous", "sampled"])
 def test_a_gradient_window_cuts_derivatives_not_values(plant, reference, gains, sampled):
     """``Integrator(gradient_window=W)``: every value is the plain run's, bit for bit; the
     final state no longer depends on the initial error (its effect is cut at the first
