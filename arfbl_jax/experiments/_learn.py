@@ -60,12 +60,7 @@ def _settings(spec: TuneSpec, overrides: dict) -> LearnSettings:
 
 def _windowed(spec: TuneSpec, window: float | None) -> TuneSpec:
     """``spec`` whose runs cut their derivatives every ``window`` seconds (none: itself)."""
-    if window is None:
-        return spec
-    try:
-        return dataclasses.replace(spec, base=spec.base.replace(integrator={"gradient_window": window}))
-    except ConfigError as err:
-        raise ConfigError(f"learn.window = {window}: {err}") from None
+    return spec if window is None else dataclasses.replace(spec, base=spec.windowed_base(window))
 
 
 def _start(spec: TuneSpec, learn: LearnSettings, policy: ResidualPolicy | None, key):

@@ -343,11 +343,7 @@ the held-out draws again, those fields set (a random axis of the same name repla
             self._check_in_box(f"tune.parameters: {name} starts at base.{where}", name, defaults[name], space, where)
         if self.learn.surrogate is not None:
             check_controller("learn.surrogate", self.learn.surrogate)
-        if self.learn.window is not None:
-            try:
-                self.base.replace(integrator={"gradient_window": self.learn.window})
-            except ConfigError as err:
-                raise ConfigError(f"learn.window = {self.learn.window}: {err}") from None
+        self.windowed_base(self.learn.window)
         for a in self.random:
             if a.name in names:
                 raise ConfigError(f"random.{a.name}: {a.name} is tuned (tune.parameters), not drawn")
@@ -382,6 +378,16 @@ the held-out draws again, those fields set (a random axis of the same name repla
         if not np.all((lo <= v) & (v <= hi)):
             fix = f", outside its box [{lo:g}, {hi:g}]; set base.{setting_at}" if setting_at else ""
             raise ConfigError(f"{key} = {v.tolist()}{fix or f': must be in [{lo:g}, {hi:g}]'}")
+
+    def windowed_base(self, window: float | None) -> Experiment:
+        """The base experiment whose runs cut their derivatives every ``window`` seconds
+        (``[learn] window``; none: the base itself)."""
+        if window is None:
+            return self.base
+        try:
+            return self.base.replace(integrator={"gradient_window": window})
+        except ConfigError as err:
+            raise ConfigError(f"learn.window = {window}: {err}") from None
 
     @classmethod
     def from_dict(cls, raw: dict) -> "TuneSpec":
