@@ -74,7 +74,7 @@ def _animate(args):
 def _reproduce(args):
     from .experiments._reproduce import reproduce
 
-    reproduce(args.out)
+    reproduce(args.out, jobs=args.jobs)
     return 0
 
 
@@ -336,6 +336,12 @@ def _main(argv, command_line: bool) -> int:
     p.set_defaults(func=_animate)
     p = sub.add_parser("reproduce", help="reproduce the paper's experiments")
     p.add_argument("--out", default="results", help="output folder (default: results/)")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=None,
+        help="2: the Panda's experiments in a second process (default where there are two cores); 1: one process",
+    )
     p.set_defaults(func=_reproduce)
     p = sub.add_parser("sweep", help="run or resume a sweep described by a TOML spec")
     p.add_argument("spec", help="sweep spec (TOML)")

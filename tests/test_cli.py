@@ -1,4 +1,6 @@
+import functools
 import json
+import math
 import os
 import re
 import stat
@@ -13,6 +15,8 @@ import xarray as xr
 
 import arfbl_jax as aj
 from arfbl_jax._cli import main
+from arfbl_jax.core._process import Background
+from arfbl_jax.experiments._reproduce import reproduce
 
 GOOD = """
 [run]
@@ -151,6 +155,16 @@ def test_command_line_exit_code(tmp_path):
     )
     assert proc.returncode == 2 and "not found" in proc.stderr
     assert not (tmp_path / "x.nc").exists()
+
+
+def test_a_background_process_gives_its_value_or_raises_its_error(tmp_path):
+    # reproduce's second process: its value comes back, and so does its exception.
+    assert Background(functools.partial(math.sqrt, 16.0)).result() == 4.0
+    with pytest.raises(ValueError, match="invalid literal"):
+        Background(functools.partial(int, "x")).result()
+    with pytest.raises(ValueError, match="--jobs: 1 or 2"):
+        reproduce(tmp_path / "out", jobs=3)
+    assert not (tmp_path / "out").exists()
 
 
 @pytest.mark.reproduce

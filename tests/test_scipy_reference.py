@@ -140,3 +140,37 @@ def test_the_sliding_treatment_meets_the_sub_step_target(plant, draw_p100):
     gains, model, ref, x, rho = draw_p100
     q_err, rho_err = _errors_at(plant, aj.ARFBL(model, gains), ref, x, rho, 1e-3)
     assert q_err < 2e-4 and rho_err < 0.01
+
+
+@pytest.fixture(scope="module", params=[1000.0, 100.0], ids=["p1000", "p100"])
+def monte_carlo(request, plant):
+    """A dozen draws of experiment 1's Monte-Carlo distribution (models perturbed by
+    U[0.8, 1.2], random references), zero initial error, and the SciPy solution of each."""
+    gains = aj.Gains.default(p=request.param)
+    draws = []
+    for seed in range(100, 112):
+        k_model, k_ref = jax.random.split(jax.random.key(seed))
+        model, ref = aj.random_perturbation(k_model, plant, 0.2), aj.SinusoidReference.random(k_ref)
+        law = HardARFBL(
+            _params(plant), _params(model), ref.omega, float(ref.amplitude), 100.0, 20.0, gains.Q(), 1000.0, 0.5, 0.0
+        )
+        qd0, vd0, _ = law.ref(0.0)
+        x, rho, _ = law.simulate(np.concatenate([qd0, vd0]), T1, TS)
+        draws.append((seed, model, ref, x, rho))
+    return gains, draws
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=True,
+    reason="the sliding treatment of the face ||z|| = eps lands softly on it, where the exact solution "
+    "crosses it: at p = 1000 one draw of 12 is 1.1e-3 rad off; at p = 100, 9 of 12 miss (rho(T) up to 39 % "
+    "low); issue 51 asks for 2e-4 rad and 1 % on every draw",
+)
+def test_the_sliding_treatment_meets_the_target_on_monte_carlo_draws(plant, monte_carlo):
+    gains, draws = monte_carlo
+    errors = {
+        seed: _errors(plant, aj.ARFBL(model, gains), (model, ref, 0.0, x, rho)) for seed, model, ref, x, rho in draws
+    }
+    print("q error, rho(T) relative error by seed:", errors)
+    assert all(q < 2e-4 and r < 0.01 for q, r in errors.values()), errors

@@ -3,6 +3,7 @@ figures like the paper's and the claims (:mod:`arfbl_jax.experiments._claims`) d
 numbers."""
 
 import json
+import os
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -12,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..core._files import check_writable, new_figure, save_figure, write_text
+from ..core._process import Background
 from ..core._style import TWO_COLUMNS, look, styled
 from ..plants._gp import fit_diagnostics, model_quality
 from ..sim._io import metrics_dict
@@ -454,11 +456,33 @@ def _figure_chattering(exp5, continuous) -> "Figure":
     return fig
 
 
-def reproduce(out_dir: str | Path = "results", *, progress=print) -> list[dict]:
+def _panda_experiments() -> tuple[dict, dict]:
+    """Experiment 3 and experiment 4 on the Panda (the chain's programs, half of the work)."""
+    return experiment3(), experiment4(exp=Experiment.from_dict(PANDA_PAYLOAD), smc=False)
+
+
+def reproduce(out_dir: str | Path = "results", *, jobs: int | None = None, progress=print) -> list[dict]:
     """Run the paper's experiments and write figures, ``claims.md`` and ``claims.json``
-    to ``out_dir``.  Every file is written atomically."""
+    to ``out_dir``.  Every file is written atomically.
+
+    ``jobs = 2`` (default where the machine has two cores or more, else 1) runs the
+    Panda's experiments in a second process while this one runs the planar arm's;
+    the numbers are the same as with ``jobs = 1``."""
+    if jobs is None:
+        jobs = 2 if len(os.sched_getaffinity(0)) >= 2 else 1
+    if jobs not in (1, 2):
+        raise ConfigError(f"--jobs: 1 or 2 (the Panda's experiments in a second process), got {jobs}")
     out = check_writable(out_dir, folder=True)
     start = time.perf_counter()
+    panda = Background(_panda_experiments) if jobs == 2 else None
+    try:
+        return _reproduce(out, start, panda, progress)
+    finally:
+        if panda is not None:
+            panda.stop()
+
+
+def _reproduce(out: Path, start: float, panda: Background | None, progress) -> list[dict]:
     progress("experiment 1: perturbed nominal model (ARFBL, RFBL, FBL, ARFBL eq. 18)")
     exp1 = experiment1()
     claims = claims_experiment1(exp1)
@@ -488,7 +512,7 @@ def reproduce(out_dir: str | Path = "results", *, progress=print) -> list[dict]:
         "fig5_gp_rho.png": _figure_rho(exp2["runs"], ["ARFBL"], "Experiment 2: rho of ARFBL with the GP model"),
     }
     progress("experiment 3: the Panda, unknown 0.1 kg payload and inertial errors (ARFBL, RFBL, FBL, ARFBL eq. 18)")
-    exp3 = experiment3()
+    exp3, exp4_panda = _panda_experiments() if panda is None else panda.result()
     panda_claims = claims_experiment3(exp3)
     tables["Experiment 3 runs (Panda)"] = {k: metrics_dict(s) for k, s in exp3["runs"].items()}
     b = exp3["bounds"]
@@ -513,8 +537,7 @@ def reproduce(out_dir: str | Path = "results", *, progress=print) -> list[dict]:
 
     payload(experiment4(exp2["model"]), "", "fig10_payload.png", "a 2 kg payload held from 2 to 5 s")
     progress("experiment 4 on the Panda: 2 kg held from 1 to 2.5 s (ARFBL: the three laws; Slotine-Li)")
-    exp4 = experiment4(exp=Experiment.from_dict(PANDA_PAYLOAD), smc=False)
-    payload(exp4, "-panda", "fig11_panda_payload.png", "the Panda, 2 kg held from 1 to 2.5 s")
+    payload(exp4_panda, "-panda", "fig11_panda_payload.png", "the Panda, 2 kg held from 1 to 2.5 s")
     progress(
         "experiment 5: experiments 1 and 2 in a 1 kHz loop with noise, filtered velocities, torque limits "
         "and friction (ARFBL, RFBL, FBL, ARFBL eq. 18; FBL and ARFBL with the GP)"

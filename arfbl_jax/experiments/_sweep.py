@@ -27,7 +27,6 @@ as coordinates: ``variant``, ``grid_point`` and ``draw`` of each trajectory.
 
 import bisect
 import contextlib
-import ctypes
 import dataclasses
 import fcntl
 import hashlib
@@ -54,6 +53,7 @@ from tqdm import tqdm
 
 from ..controllers._registry import controller_entry, load_plugins, spec_folder
 from ..core._files import atomic_write, check_writable, to_netcdf
+from ..core._process import die_with_parent
 from ..core._references import AbstractReference
 from ..plants._dynamics import AbstractModel
 from ..plants._gp import MIN_SAMPLES, GPModel, fit_gp
@@ -834,19 +834,9 @@ def _shard_worker(spec, store, chunk, shard, cpu, plugins):
     tqdm.set_lock(threading.RLock())  # not a named semaphore, which a shard stopped by SIGTERM would leak
     if cpu is not None:  # before the first computation starts XLA's thread pool
         os.sched_setaffinity(0, {cpu})
-    _die_with_parent()
+    die_with_parent()
     _import_plugins(plugins)  # a spawned process has the built-in controllers only
     run_sweep(spec, store, chunk_size=chunk, shard=shard, progress=False, _locked=True)
-
-
-def _die_with_parent() -> None:
-    """Have the kernel kill this process when its parent dies (Linux): a shard left
-    running would write into a store its parent's locks no longer hold."""
-    with contextlib.suppress(OSError, AttributeError):
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    if os.getppid() == 1:  # the parent died before the call
-        os._exit(1)
 
 
 def _run_jobs(spec, store, chunk, jobs, progress) -> dict:
