@@ -69,11 +69,21 @@ def _spectral_norm(A):
     return jnp.linalg.norm(A, ord=2)
 
 
+# Jitted, so that the search's call sites (grid, compass, refinement) share one trace of
+# the dynamics, a chain's most of all.
+@eqx.filter_jit
 def _inv_norms(plant: AbstractModel, model: AbstractModel, q):
     M, M_hat = plant.M(q), model.M(q)
     eye = jnp.eye(M.shape[0])
     M_inv = jax.vmap(lambda col: solve(M, col), in_axes=1, out_axes=1)(eye)
     return _spectral_norm(eye - M_inv @ M_hat), _spectral_norm(M_inv)
+
+
+@eqx.filter_jit
+def _n_error(plant: AbstractModel, model: AbstractModel, x):
+    """``||n_hat - n||`` at ``x = (q, qdot)``."""
+    n = x.shape[0] // 2
+    return jnp.linalg.norm(model.n(x[:n], x[n:]) - plant.n(x[:n], x[n:]))
 
 
 def _refine(f, x0, lo, hi, steps, lr=1e-2):
@@ -170,10 +180,7 @@ def _search(plant, model, reference, t1, velocity_factor, grid) -> RobustBounds:
     alpha = _refine(lambda q: _inv_norms(plant, model, q)[0], qs[jnp.argmax(alphas)], lo_q, hi_q, steps)
     M_max = _refine(lambda q: _inv_norms(plant, model, q)[1], qs[jnp.argmax(m_invs)], lo_q, hi_q, steps)
 
-    def n_err(x):
-        q, qdot = x[:2], x[2:]
-        return jnp.linalg.norm(model.n(q, qdot) - plant.n(q, qdot))
-
+    n_err = lambda x: _n_error(plant, model, x)
     unit = jnp.linspace(-1.0, 1.0, grid.qdot)
     angles = jnp.linspace(-jnp.pi, jnp.pi, grid.q_coarse)
     xs = jnp.stack(jnp.meshgrid(angles, angles, unit, unit, indexing="ij"), -1).reshape(-1, 4)
@@ -206,7 +213,7 @@ def _estimate(plant, model, v_max, Q_M, grid: BoundsGrid) -> RobustBounds:
         refined = jax.lax.map(lambda x0: _compass(f, x0, lo, hi, grid.refine_steps), starts)
         return (1 + grid.estimate_margin) * jnp.max(refined)
 
-    n_err = lambda x: jnp.linalg.norm(model.n(x[:n], x[n:]) - plant.n(x[:n], x[n:]))
+    n_err = lambda x: _n_error(plant, model, x)
     alphas, m_invs = jax.vmap(lambda q: _inv_norms(plant, model, q))(xs[:, :n])  # one pass for both
     alpha = best(lambda q: _inv_norms(plant, model, q)[0], lo_q, hi_q, xs[:, :n], alphas)
     M_max = best(lambda q: _inv_norms(plant, model, q)[1], lo_q, hi_q, xs[:, :n], m_invs)

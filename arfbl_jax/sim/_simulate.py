@@ -113,6 +113,10 @@ def _signals(t, q, qdot, reference, phase=None) -> Signals:
     return Signals(t, q, qdot, q_des, qdot_des, qdd_des, e, edot)
 
 
+# Jitted: the loop's stages, the last sample and the observation's structure call it
+# with the same shapes and share one trace of it (and of its batching under vmap): a
+# chain's program traces in a third of the time, to the same numbers.
+@eqx.filter_jit
 def _evaluate(t, q, qdot, state, plant, controller, reference, loop, phase=None):
     """The plant's acceleration, what is observed at ``(t, q, qdot, state)``, the
     controller's diagnostics (the internal ones too) and the state's rate if the torque
@@ -446,8 +450,10 @@ def _simulate(plant, controller, reference, e0, state0, divergence_threshold, lo
     args = (plant, controller, reference, loop)
 
     def observe(t, y):
-        # The observation alone: without the linearisation of the surfaces' terms.
-        return _evaluate(jnp.asarray(t, dtype=float), y[0], y[1], y[2], *args)[1]
+        # The observation alone: without the linearisation of the surfaces' terms.  With
+        # the phase given, as the loop's stages give it: the loop's trace serves.
+        t = jnp.asarray(t, dtype=float)
+        return _evaluate(t, y[0], y[1], y[2], *args, reference.phase(t))[1]
 
     if loop.sampled:
         if integrator.adaptive:
@@ -609,6 +615,12 @@ class _Memory(eqx.Module):
     diagnostics: dict  # this period's diagnostics (observed between periods; the next period's previous)
 
 
+@eqx.filter_jit
+def _plant_acceleration(plant, t, q, qdot, tau):
+    # Jitted, as _evaluate is: the sampled loop's stages share one trace of the plant.
+    return plant.at(t).forward_dynamics(q, qdot, tau)
+
+
 def _sampled(y0, args, key, n_samples, per_save, marks, integ):
     """The sampled-data loop (:class:`arfbl_jax.Loop`): the controller once per period
     from measurements, its torque held while the plant takes fixed steps.
@@ -658,7 +670,7 @@ def _sampled(y0, args, key, n_samples, per_save, marks, integ):
 
     def advance(k, y, mem):
         obs, tau, state_next, mem = control(k, y, mem)
-        field = lambda t, x: ((x[1], plant.at(t).forward_dynamics(x[0], x[1], tau)), None)
+        field = lambda t, x: ((x[1], _plant_acceleration(plant, t, x[0], x[1], tau)), None)
         t0 = k.astype(float) * tick
 
         def step(j, x):
