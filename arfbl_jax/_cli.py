@@ -114,9 +114,10 @@ def _fused_loops() -> None:
 def _sweep(args):
     from jax._src import xla_bridge
 
+    from .core._process import cores as core_count
     from .experiments._sweep import LapackError, SweepSpec, run_sweep
 
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    cores = core_count()
     # No flags at the command line: the fastest safe setting for this machine
     # (docs/benchmarks.md, Cores and devices).  Not for main() called from Python, whose
     # process goes on with the devices it has.

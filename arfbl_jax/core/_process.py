@@ -12,6 +12,11 @@ import jax
 from ._cache import enable_compilation_cache
 
 
+def cores() -> int:
+    """The CPU cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def die_with_parent() -> None:
     """Have the kernel kill this process when its parent dies (Linux): a child left
     running would go on writing (into a store its parent's locks no longer hold)."""

@@ -3,7 +3,6 @@ figures like the paper's and the claims (:mod:`arfbl_jax.experiments._claims`) d
 numbers."""
 
 import json
-import os
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -13,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..core._files import check_writable, new_figure, save_figure, write_text
-from ..core._process import Background
+from ..core._process import Background, cores
 from ..core._style import TWO_COLUMNS, look, styled
 from ..plants._gp import fit_diagnostics, model_quality
 from ..sim._io import metrics_dict
@@ -469,7 +468,7 @@ def reproduce(out_dir: str | Path = "results", *, jobs: int | None = None, progr
     Panda's experiments in a second process while this one runs the planar arm's;
     the numbers are the same as with ``jobs = 1``."""
     if jobs is None:
-        jobs = 2 if len(os.sched_getaffinity(0)) >= 2 else 1
+        jobs = 2 if cores() >= 2 else 1
     if jobs not in (1, 2):
         raise ConfigError(f"--jobs: 1 or 2 (the Panda's experiments in a second process), got {jobs}")
     out = check_writable(out_dir, folder=True)
