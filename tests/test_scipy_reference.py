@@ -99,8 +99,9 @@ def test_smoothed_law_converges_to_scipy_hard_law(plant, gains, case):
 
 @pytest.fixture(scope="module")
 def draw_p100(plant):
-    """A Monte-Carlo draw of experiment 1 under p = 100: rho grows only in ON windows
-    shorter than a 1 ms step (1.7 ms of growth in all over 1 s); the SciPy solution."""
+    """A Monte-Carlo draw of experiment 1 under p = 100: rho grows for 1.2 ms, slides for
+    12 ms, then grows in one excursion outside the layer of 0.39 ms, shorter than a 1 ms
+    step; the SciPy solution."""
     gains = aj.Gains.default(p=100.0)
     model, ref, _ = _cases(plant, None)["draw"]
     law = HardARFBL(
@@ -133,8 +134,9 @@ def test_the_hard_law_converges_to_scipy_as_the_step_shrinks(plant, draw_p100):
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="the sliding treatment misses growth in ON windows shorter than a step: at 1 ms, 5.2e-4 rad and "
-    "rho(T) 9.7 % low (6.3 % at 62.5 us); issue 51 asks for 2e-4 rad and 1 %",
+    reason="the treatment lands softly on the face ||z|| = eps, which the exact solution crosses: it gets "
+    "+0.23 of the last excursion's +0.39 in rho; at 1 ms 5.2e-4 rad and rho(T) 9.7 % low (6.3 % at 62.5 us); "
+    "issue 51 asks for 2e-4 rad and 1 %",
 )
 def test_the_sliding_treatment_meets_the_sub_step_target(plant, draw_p100):
     gains, model, ref, x, rho = draw_p100
