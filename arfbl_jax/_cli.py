@@ -72,9 +72,10 @@ def _animate(args):
 
 
 def _reproduce(args):
+    from .core._process import cores
     from .experiments._reproduce import reproduce
 
-    reproduce(args.out, jobs=args.jobs)
+    reproduce(args.out, jobs=(2 if cores() >= 2 else 1) if args.jobs is None else args.jobs)
     return 0
 
 

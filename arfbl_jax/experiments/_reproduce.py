@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..core._files import check_writable, new_figure, save_figure, write_text
-from ..core._process import Background, cores
+from ..core._process import Background
 from ..core._style import TWO_COLUMNS, look, styled
 from ..plants._gp import fit_diagnostics, model_quality
 from ..sim._io import metrics_dict
@@ -460,15 +460,14 @@ def _panda_experiments() -> tuple[dict, dict]:
     return experiment3(), experiment4(exp=Experiment.from_dict(PANDA_PAYLOAD), smc=False)
 
 
-def reproduce(out_dir: str | Path = "results", *, jobs: int | None = None, progress=print) -> list[dict]:
+def reproduce(out_dir: str | Path = "results", *, jobs: int = 1, progress=print) -> list[dict]:
     """Run the paper's experiments and write figures, ``claims.md`` and ``claims.json``
     to ``out_dir``.  Every file is written atomically.
 
-    ``jobs = 2`` (default where the machine has two cores or more, else 1) runs the
-    Panda's experiments in a second process while this one runs the planar arm's;
-    the numbers are the same as with ``jobs = 1``."""
-    if jobs is None:
-        jobs = 2 if cores() >= 2 else 1
+    ``jobs = 2`` (the command line's default where the machine has two cores or more)
+    runs the Panda's experiments in a second, spawned process while this one runs the
+    planar arm's; the numbers are the same as with ``jobs = 1``.  A script that asks
+    for it calls it under ``if __name__ == "__main__":``, as spawning requires."""
     if jobs not in (1, 2):
         raise ConfigError(f"--jobs: 1 or 2 (the Panda's experiments in a second process), got {jobs}")
     out = check_writable(out_dir, folder=True)
