@@ -20,6 +20,15 @@ def _params(arm):
     return {**{k: float(getattr(arm, k)) for k in names}, "g": float(arm.gravity)}
 
 
+def _scipy(plant, model, ref, gains, e0=0.0):
+    """The SciPy solution of the hard law at TS: (states, rho, segments)."""
+    law = HardARFBL(
+        _params(plant), _params(model), ref.omega, float(ref.amplitude), 100.0, 20.0, gains.Q(), 1000.0, 0.5, 0.0
+    )
+    qd0, vd0, _ = law.ref(0.0)
+    return law.simulate(np.concatenate([qd0 + e0, vd0]), T1, TS)
+
+
 def _cases(plant, reference):
     # Model masses and inertias halved: rho grows to ~66 through growing and sliding
     # phases on both faces.  The nominal model with e0 = 0.1: rho grows for 0.65 ms
@@ -35,11 +44,7 @@ def _cases(plant, reference):
 @pytest.fixture(scope="module", params=["halved", "nominal-e0", "draw"])
 def case(request, plant, reference, gains):
     model, ref, e0 = _cases(plant, reference)[request.param]
-    law = HardARFBL(
-        _params(plant), _params(model), ref.omega, float(ref.amplitude), 100.0, 20.0, gains.Q(), 1000.0, 0.5, 0.0
-    )
-    qd0, vd0, _ = law.ref(0.0)
-    x, rho, segments = law.simulate(np.concatenate([qd0 + e0, vd0]), T1, TS)
+    x, rho, segments = _scipy(plant, model, ref, gains, e0)
     return model, ref, e0, x, rho, segments, request.param
 
 
@@ -104,11 +109,7 @@ def draw_p100(plant):
     step; the SciPy solution."""
     gains = aj.Gains.default(p=100.0)
     model, ref, _ = _cases(plant, None)["draw"]
-    law = HardARFBL(
-        _params(plant), _params(model), ref.omega, float(ref.amplitude), 100.0, 20.0, gains.Q(), 1000.0, 0.5, 0.0
-    )
-    qd0, vd0, _ = law.ref(0.0)
-    x, rho, _ = law.simulate(np.concatenate([qd0, vd0]), T1, TS)
+    x, rho, _ = _scipy(plant, model, ref, gains)
     return gains, model, ref, x, rho
 
 
@@ -153,11 +154,7 @@ def monte_carlo(request, plant):
     for seed in range(100, 112):
         k_model, k_ref = jax.random.split(jax.random.key(seed))
         model, ref = aj.random_perturbation(k_model, plant, 0.2), aj.SinusoidReference.random(k_ref)
-        law = HardARFBL(
-            _params(plant), _params(model), ref.omega, float(ref.amplitude), 100.0, 20.0, gains.Q(), 1000.0, 0.5, 0.0
-        )
-        qd0, vd0, _ = law.ref(0.0)
-        x, rho, _ = law.simulate(np.concatenate([qd0, vd0]), T1, TS)
+        x, rho, _ = _scipy(plant, model, ref, gains)
         draws.append((seed, model, ref, x, rho))
     return gains, draws
 
