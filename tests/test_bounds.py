@@ -64,10 +64,11 @@ def test_rfbl_refuses_alpha_at_least_one(plant, reference, gains):
 def test_the_search_compiles_once(plant, model, reference):
     grid = aj.BoundsGrid(q=31, q_coarse=9, qdot=3)
     aj.robust_bounds(plant, model, reference, grid=grid)
-    before = _search._cached._cache_size()
+    size = lambda: len(_search.programs) + _search.jitted._cached._cache_size()
+    before = size()
     other = aj.SinusoidReference.random(jax.random.key(5))
     aj.robust_bounds(plant, plant.scaled(m1=1.2, I2=0.9), other, grid=grid, velocity_factor=2.0)
-    assert _search._cached._cache_size() == before  # new values, no new program
+    assert size() == before  # new values, no new program
 
 
 def test_infeasible_bounds_under_jit_give_a_status(plant, reference, gains):

@@ -1,14 +1,19 @@
 """The persistent compilation cache: a second process loads what the first compiled
-and computes the same bits; a broken cache is a warning, never a failure."""
+(and, for the package's own programs, what it traced) and computes the same bits; a
+broken cache is a warning, never a failure."""
 
 import os
 import subprocess
 import sys
 import warnings
 
+import equinox as eqx
+import jax
+import jax.numpy as jnp
 import pytest
 
 import arfbl_jax as aj
+from arfbl_jax.core._programs import persistent_jit
 
 PROGRAM = """
 import jax, arfbl_jax as aj
@@ -21,6 +26,12 @@ ref = aj.SinusoidReference.random(jax.random.key(0))
 hits.clear()  # the closed loop's program alone
 ss = jax.jit(lambda r: aj.simulate(plant, ctrl, r, t1=0.2).metrics.ss_rms)(ref)
 print("hits", len(hits), "ss_rms", float(ss).hex())
+import arfbl_jax.sim._simulate as S
+traces, simulate = [], S.simulate
+S.simulate = lambda *a, **k: traces.append(1) or simulate(*a, **k)  # runs only while tracing
+refs = jax.vmap(aj.SinusoidReference.random)(jax.random.split(jax.random.key(1), 2))
+batch = aj.simulate_batch(plant, ctrl, refs, t1=0.2).metrics.ss_rms
+print("traces", len(traces), "batch", float(batch.sum()).hex())
 """
 
 
@@ -30,21 +41,50 @@ def _run(folder):
     assert done.returncode == 0, done.stderr
     lines = dict(line.split(" ", 1) for line in done.stdout.splitlines())
     hits, _, ss = lines["hits"].partition(" ss_rms ")
-    return lines["folder"], int(hits), ss, done.stderr
+    traces, _, batch = lines["traces"].partition(" batch ")
+    return lines["folder"], int(hits), ss, int(traces), batch, done.stderr
 
 
 def test_a_second_process_loads_the_first_ones_programs(tmp_path):
     folder = tmp_path / "cache"
-    where, hits, ss, _ = _run(folder)
-    assert where == str(folder) and hits == 0 and any(folder.iterdir())
-    _, hits_again, ss_again, _ = _run(folder)
+    where, hits, ss, traces, batch, _ = _run(folder)
+    assert where == str(folder) and hits == 0 and traces == 1 and len(list((folder / "programs").iterdir())) == 1
+    _, hits_again, ss_again, traces_again, batch_again, _ = _run(folder)
     assert hits_again == 1 and ss_again == ss  # bit for bit
-    for entry in folder.iterdir():  # damaged entries: compiled again, with JAX's warning
+    assert traces_again == 0 and batch_again == batch  # the kept program, not a new trace
+    for entry in folder.rglob("*"):  # damaged entries: compiled and traced again, with a warning
         if entry.is_file():
             entry.write_bytes(b"not a compiled program")
-    _, hits_damaged, ss_damaged, stderr = _run(folder)
-    assert hits_damaged == 0 and ss_damaged == ss
+    _, hits_damaged, ss_damaged, traces_damaged, batch_damaged, stderr = _run(folder)
+    assert hits_damaged == 0 and ss_damaged == ss and traces_damaged == 1 and batch_damaged == batch
     assert "Error reading persistent compilation cache entry" in stderr
+    assert "program cache entry" in stderr and "unreadable" in stderr
+
+
+def test_programs_are_kept_only_where_every_class_is_the_packages(tmp_path):
+    class Mine(eqx.Module):  # a user's class: its code may change without the key knowing
+        x: jax.Array
+
+    traced = []
+
+    def double(tree):
+        traced.append(1)
+        return jax.tree.map(lambda a: 2 * a, tree)
+
+    gains = aj.Gains.default()
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        aj.enable_compilation_cache(tmp_path)
+        first = persistent_jit(double)(gains)
+        again = persistent_jit(double)(gains)  # a new wrapper loads it, as a new process would
+        assert len(traced) == 1 and eqx.tree_equal(first, again)
+        assert len(list((tmp_path / "programs").iterdir())) == 1
+        for _ in range(2):
+            assert persistent_jit(double)(Mine(jnp.ones(2))).x.tolist() == [2.0, 2.0]
+        jax.grad(lambda k: persistent_jit(double)(eqx.tree_at(lambda g: g.kp, gains, k)).kp.sum())(gains.kp)
+        assert len(list((tmp_path / "programs").iterdir())) == 1  # neither kept
+    finally:
+        aj.enable_compilation_cache(before or "off")
 
 
 def test_an_unusable_folder_is_a_warning(tmp_path, monkeypatch):

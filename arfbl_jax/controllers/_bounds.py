@@ -9,6 +9,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ..core._misc import concrete, safe_norm, solve
+from ..core._programs import persistent_jit
 from ..core._references import AbstractReference
 from ..plants._dynamics import AbstractModel, RRArm
 
@@ -159,7 +160,7 @@ def robust_bounds(
     return bounds
 
 
-@eqx.filter_jit
+@persistent_jit
 def _search(plant, model, reference, t1, velocity_factor, grid) -> RobustBounds:
     ts = jnp.linspace(0.0, t1, int(round(t1 / 1e-3)) + 1)
     _, qdot_des, qdd_des = jax.vmap(reference)(ts)

@@ -36,6 +36,7 @@ from ..controllers._registry import (
 )
 from ..controllers._residual import ResidualPolicy, WithResidual, load_policy
 from ..core._misc import known_zero
+from ..core._programs import persistent_jit
 from ..core._references import AbstractReference, MinJerkReference, SampledReference, SinusoidReference
 from ..plants import robots
 from ..plants._dynamics import FACTOR_NAMES, AbstractModel, RRArm
@@ -1136,9 +1137,9 @@ def _replaced(section, values: dict):
 
 
 # Compiled once per horizon and integrator: e0, the threshold and the loop's noise are traced.
-_simulate = eqx.filter_jit(simulate)
+_simulate = persistent_jit(simulate)
 
 
-@eqx.filter_jit
+@persistent_jit
 def _fit_gp(data, key, n_restarts, max_iters, gtol):
     return fit_gp(data, key=key, n_restarts=n_restarts, max_iters=max_iters, gtol=gtol)

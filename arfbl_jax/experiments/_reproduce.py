@@ -481,24 +481,46 @@ def reproduce(out_dir: str | Path = "results", *, jobs: int = 1, progress=print)
 
 
 def _reproduce(out: Path, start: float, panda: Background | None, progress) -> list[dict]:
+    # The planar arm's experiments first: with ``panda`` the Panda's run meanwhile in
+    # its process, and are collected last.
     progress("experiment 1: perturbed nominal model (ARFBL, RFBL, FBL, ARFBL eq. 18)")
     exp1 = experiment1()
-    claims = claims_experiment1(exp1)
-    tables = {"Experiment 1 runs": {k: metrics_dict(s) for k, s in exp1["runs"].items()}}
     b = exp1["bounds"]
     progress(
         "  RFBL bounds: " + ", ".join(f"{k} = {float(getattr(b, k)):.4g}" for k in ("alpha", "M_max", "Phi", "Q_M"))
     )
-
     progress("experiment 2: GP model from 50 samples (FBL, ARFBL with k_rho = 500)")
     exp2 = experiment2()
-    claims += claims_experiment2(exp2)
-    tables["Experiment 2 runs (GP model)"] = {k: metrics_dict(s) for k, s in exp2["runs"].items()}
     fit = exp2["fit"]
     progress(
         f"  GP fit: NMLL per joint = {np.asarray(fit.nmll).round(3).tolist()}; "
         f"held-out torque RMSE = {np.round(exp2['quality']['torque_rmse'], 4).tolist()} N m"
     )
+    progress(
+        "experiment 4: a payload picked up and released (ARFBL: the paper's law, leakage, decay in the layer; "
+        "SMC, Slotine-Li; with the GP: ARFBL, the GP-variance term, both)"
+    )
+    exp4 = experiment4(exp2["model"])
+    progress(
+        "experiment 5: experiments 1 and 2 in a 1 kHz loop with noise, filtered velocities, torque limits "
+        "and friction (ARFBL, RFBL, FBL, ARFBL eq. 18; FBL and ARFBL with the GP)"
+    )
+    exp5 = experiment5(exp2["model"])
+    progress("experiment 3: the Panda, unknown 0.1 kg payload and inertial errors (ARFBL, RFBL, FBL, ARFBL eq. 18)")
+    progress("experiment 4 on the Panda: 2 kg held from 1 to 2.5 s (ARFBL: the three laws; Slotine-Li)")
+    exp3, exp4_panda = _panda_experiments() if panda is None else panda.result()
+    b = exp3["bounds"]
+    progress(
+        "  RFBL bound estimates: "
+        + ", ".join(f"{k} = {float(getattr(b, k)):.4g}" for k in ("alpha", "M_max", "Phi", "Q_M"))
+    )
+
+    claims = claims_experiment1(exp1) + claims_experiment2(exp2)
+    tables = {
+        "Experiment 1 runs": {k: metrics_dict(s) for k, s in exp1["runs"].items()},
+        "Experiment 2 runs (GP model)": {k: metrics_dict(s) for k, s in exp2["runs"].items()},
+        "Experiment 3 runs (Panda)": {k: metrics_dict(s) for k, s in exp3["runs"].items()},
+    }
     figures = {
         "fig2_arfbl_vs_rfbl.png": _figure_tracking(
             exp1["runs"], ["ARFBL", "RFBL"], "Experiment 1: ARFBL vs RFBL (perturbed model)"
@@ -508,24 +530,12 @@ def _reproduce(out: Path, start: float, panda: Background | None, progress) -> l
             exp2["runs"], ["FBL", "ARFBL"], "Experiment 2: FBL vs ARFBL with the GP model"
         ),
         "fig5_gp_rho.png": _figure_rho(exp2["runs"], ["ARFBL"], "Experiment 2: rho of ARFBL with the GP model"),
+        "fig6_panda_arfbl_vs_rfbl.png": _figure_tracking(
+            exp3["runs"], ["ARFBL", "RFBL", "FBL"], "Experiment 3: the Panda with an unknown payload"
+        ),
+        "fig7_panda_rho.png": _figure_rho(exp3["runs"], ["ARFBL", "RFBL"], "Experiment 3: rho on the Panda"),
     }
-    progress("experiment 3: the Panda, unknown 0.1 kg payload and inertial errors (ARFBL, RFBL, FBL, ARFBL eq. 18)")
-    exp3, exp4_panda = _panda_experiments() if panda is None else panda.result()
     panda_claims = claims_experiment3(exp3)
-    tables["Experiment 3 runs (Panda)"] = {k: metrics_dict(s) for k, s in exp3["runs"].items()}
-    b = exp3["bounds"]
-    progress(
-        "  RFBL bound estimates: "
-        + ", ".join(f"{k} = {float(getattr(b, k)):.4g}" for k in ("alpha", "M_max", "Phi", "Q_M"))
-    )
-    figures["fig6_panda_arfbl_vs_rfbl.png"] = _figure_tracking(
-        exp3["runs"], ["ARFBL", "RFBL", "FBL"], "Experiment 3: the Panda with an unknown payload"
-    )
-    figures["fig7_panda_rho.png"] = _figure_rho(exp3["runs"], ["ARFBL", "RFBL"], "Experiment 3: rho on the Panda")
-    progress(
-        "experiment 4: a payload picked up and released (ARFBL: the paper's law, leakage, decay in the layer; "
-        "SMC, Slotine-Li; with the GP: ARFBL, the GP-variance term, both)"
-    )
     payload_claims = []
 
     def payload(exp4, suffix, figure, title):  # claims, table and figure of one arm's experiment 4
@@ -533,14 +543,8 @@ def _reproduce(out: Path, start: float, panda: Background | None, progress) -> l
         tables[f"Experiment 4 runs: {title}"] = {k: metrics_dict(s) for k, s in exp4["runs"].items()}
         figures[figure] = _figure_payload(exp4, title)
 
-    payload(experiment4(exp2["model"]), "", "fig10_payload.png", "a 2 kg payload held from 2 to 5 s")
-    progress("experiment 4 on the Panda: 2 kg held from 1 to 2.5 s (ARFBL: the three laws; Slotine-Li)")
+    payload(exp4, "", "fig10_payload.png", "a 2 kg payload held from 2 to 5 s")
     payload(exp4_panda, "-panda", "fig11_panda_payload.png", "the Panda, 2 kg held from 1 to 2.5 s")
-    progress(
-        "experiment 5: experiments 1 and 2 in a 1 kHz loop with noise, filtered velocities, torque limits "
-        "and friction (ARFBL, RFBL, FBL, ARFBL eq. 18; FBL and ARFBL with the GP)"
-    )
-    exp5 = experiment5(exp2["model"])
     loop_claims = claims_experiment5(exp5)
     tables["Experiment 5 runs (the real-robot loop)"] = {k: metrics_dict(s) for k, s in exp5["runs"].items()}
     tables["Experiment 5: ARFBL over eps (the real-robot loop)"] = {

@@ -24,6 +24,7 @@ from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from ..core._files import atomic_write
 from ..core._misc import pairwise_sum, solve, sum_terms
+from ..core._programs import persistent_jit
 from ..core._references import SinusoidReference
 from ._dynamics import AbstractModel
 
@@ -419,7 +420,7 @@ class GPModel(AbstractModel):
 
 # Jitted: GPJax's conditioning and the model's factors, run eagerly, are hundreds of
 # small programs; as one program they take a fraction of that, compile included.
-@eqx.filter_jit
+@persistent_jit
 def _posterior_mean(cls, data: GPData, fit: GPFit) -> "GPModel":
     from gpjax import Dataset
 
@@ -462,6 +463,15 @@ def model_quality(
     n_terms, omega_min, omega_max): torque RMSE per joint, relative errors of
     ``M_hat``, ``n_hat``, ``g_hat``, and the fraction of states where ``M_hat`` is
     symmetric positive definite."""
+    q = _quality(model, plant, key, n_refs, t1, dt, reference)
+    per_joint, whole = ("torque_rmse", "torque_rms"), ("M_rel_error", "n_rel_error", "g_rel_error")
+    fractions = ("M_symmetric_fraction", "M_positive_definite_fraction", "M_hat_min_eigenvalue")
+    out = {k: [float(x) for x in q[k]] for k in per_joint} | {k: float(q[k]) for k in whole + fractions}
+    return out | {"n_states": q["n_states"]}
+
+
+@persistent_jit  # one program: run eagerly, each of the dynamics' operations compiles on its own
+def _quality(model, plant, key, n_refs, t1, dt, reference) -> dict:
     n = plant.n_joints
     keys = jax.random.split(key, n_refs)
     refs = jax.vmap(lambda k: SinusoidReference.random(k, n_joints=n, **reference))(keys)
@@ -473,20 +483,20 @@ def model_quality(
     M, M_hat = jax.vmap(plant.M)(q), jax.vmap(model.M)(q)
     n, n_hat = jax.vmap(plant.n)(q, qdot), jax.vmap(model.n)(q, qdot)
     g, g_hat = jax.vmap(plant.g)(q), jax.vmap(model.g)(q)
-    rel = lambda a, b: float(
+    rel = lambda a, b: (
         jnp.sqrt(jnp.mean(jnp.sum((a - b) ** 2, axis=tuple(range(1, a.ndim)))))
         / jnp.sqrt(jnp.mean(jnp.sum(b**2, axis=tuple(range(1, b.ndim)))))
     )
     sym = jnp.max(jnp.abs(M_hat - jnp.swapaxes(M_hat, 1, 2)), (1, 2)) <= 1e-6 * jnp.abs(M_hat).max()
     eig_min = jnp.linalg.eigvalsh(0.5 * (M_hat + jnp.swapaxes(M_hat, 1, 2)))[:, 0]
     return {
-        "torque_rmse": [float(x) for x in jnp.sqrt(jnp.mean((tau_hat - tau) ** 2, 0))],
-        "torque_rms": [float(x) for x in jnp.sqrt(jnp.mean(tau**2, 0))],
+        "torque_rmse": jnp.sqrt(jnp.mean((tau_hat - tau) ** 2, 0)),
+        "torque_rms": jnp.sqrt(jnp.mean(tau**2, 0)),
         "M_rel_error": rel(M_hat, M),
         "n_rel_error": rel(n_hat, n),
         "g_rel_error": rel(g_hat, g),
-        "M_symmetric_fraction": float(jnp.mean(sym)),
-        "M_positive_definite_fraction": float(jnp.mean(eig_min > 0)),
-        "M_hat_min_eigenvalue": float(eig_min.min()),
-        "n_states": int(q.shape[0]),
+        "M_symmetric_fraction": jnp.mean(sym),
+        "M_positive_definite_fraction": jnp.mean(eig_min > 0),
+        "M_hat_min_eigenvalue": eig_min.min(),
+        "n_states": q.shape[0],
     }

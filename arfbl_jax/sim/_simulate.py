@@ -13,6 +13,7 @@ from jaxtyping import Array, Float, Int, PRNGKeyArray, PyTree
 
 from ..controllers._controllers import AbstractController, Response, Signals, Slopes
 from ..core._misc import dot, materialised, sum_terms
+from ..core._programs import persistent_jit
 from ..core._references import AbstractReference
 from ..plants._dynamics import AbstractModel
 from ..plants._payload import TimedPayload
@@ -407,7 +408,9 @@ def simulate_batch(
     """:func:`simulate` over a batch, as one compiled program that is kept: a later
     call with arguments of the same structure (the same classes, static fields and
     array shapes; new gains, references, perturbations, ``e0``) runs it again without
-    tracing or compiling anything.
+    tracing or compiling anything.  With the compilation cache on
+    (:func:`arfbl_jax.enable_compilation_cache`), a later process does not trace or
+    compile it either, unless it holds a class of your own.
 
     ``batched`` names the arguments that carry a leading batch axis, any of
     ``"plant"``, ``"controller"``, ``"reference"``, ``"e0"`` and ``"key"`` (a batch
@@ -428,7 +431,7 @@ def simulate_batch(
     return _batch(values, options, axes=axes, throw=throw)
 
 
-@eqx.filter_jit
+@persistent_jit
 def _batch(values, options, *, axes, throw):
     one = lambda plant, controller, reference, e0, key: simulate(
         plant, controller, reference, e0=e0, key=key, throw=throw, **options
