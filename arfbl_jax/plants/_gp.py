@@ -464,10 +464,20 @@ def model_quality(
     ``M_hat``, ``n_hat``, ``g_hat``, and the fraction of states where ``M_hat`` is
     symmetric positive definite."""
     q = _quality(model, plant, key, n_refs, t1, dt, reference)
-    per_joint, whole = ("torque_rmse", "torque_rms"), ("M_rel_error", "n_rel_error", "g_rel_error")
-    fractions = ("M_symmetric_fraction", "M_positive_definite_fraction", "M_hat_min_eigenvalue")
-    out = {k: [float(x) for x in q[k]] for k in per_joint} | {k: float(q[k]) for k in whole + fractions}
-    return out | {"n_states": q["n_states"]}
+    return {k: np.asarray(q[k]).tolist() for k in _QUALITY}  # in this order (a pytree's dict is sorted)
+
+
+_QUALITY = (
+    "torque_rmse",
+    "torque_rms",
+    "M_rel_error",
+    "n_rel_error",
+    "g_rel_error",
+    "M_symmetric_fraction",
+    "M_positive_definite_fraction",
+    "M_hat_min_eigenvalue",
+    "n_states",
+)
 
 
 @persistent_jit  # one program: run eagerly, each of the dynamics' operations compiles on its own
