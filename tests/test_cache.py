@@ -10,6 +10,7 @@ import warnings
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 import arfbl_jax as aj
@@ -103,3 +104,56 @@ def test_an_unusable_folder_is_a_warning(tmp_path, monkeypatch):
         monkeypatch.delenv("ARFBL_JAX_CACHE_DIR")
         aj.enable_compilation_cache(os.environ.get("JAX_COMPILATION_CACHE_DIR") or "off")
     assert before == tmp_path / "ok"
+
+
+def test_a_file_that_a_static_string_names_enters_the_key(tmp_path):
+    """A program that reads a file while it is traced (a URDF, a policy) is not loaded
+    again once the file has changed."""
+    traced = []
+
+    def scaled(path, x):
+        traced.append(1)
+        return x * float(open(path).read())
+
+    data = tmp_path / "scale.txt"
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        aj.enable_compilation_cache(tmp_path / "cache")
+        data.write_text("2")
+        assert [persistent_jit(scaled)(str(data), jnp.ones(1)).tolist() for _ in range(2)] == [[2.0]] * 2
+        assert len(traced) == 1  # the second wrapper loaded the program
+        data.write_text("3")
+        assert persistent_jit(scaled)(str(data), jnp.ones(1)).tolist() == [3.0] and len(traced) == 2
+    finally:
+        aj.enable_compilation_cache(before or "off")
+
+
+def test_a_sweeps_chunks_are_kept_unless_a_user_registered_the_controller(tmp_path, monkeypatch):
+    """A sweep's chunk program is kept: a new wrapper (a new process) loads it and
+    writes the same store, bit for bit; one of a controller registered by the user is
+    traced as usual, since its factory runs inside the trace."""
+    from helpers import SPEC, _records, _spec
+
+    from arfbl_jax.experiments import _sweep
+
+    text = SPEC.replace("trajectories = 12", "trajectories = 4").replace("t1 = 0.3", "t1 = 0.05")
+    aj.register_controller("fbl_of_mine", lambda model, gains, p: aj.FBL(model, gains))
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        aj.enable_compilation_cache(tmp_path / "cache")
+        programs = tmp_path / "cache" / "programs"
+        first = aj.run_sweep(aj.SweepSpec.load(_spec(tmp_path, text)), tmp_path / "a", progress=False)
+        kept = len(list(programs.iterdir()))
+        assert first["simulated"] == 4 and kept >= 2  # a chunk program per controller
+        fresh = _sweep.persistent_jit(_sweep._run_chunk.__wrapped__, keep=_sweep._packaged)
+        monkeypatch.setattr(_sweep, "_run_chunk", fresh)
+        aj.run_sweep(aj.SweepSpec.load(_spec(tmp_path, text)), tmp_path / "b", progress=False)
+        assert len(list(programs.iterdir())) == kept and all(p is not None for p in fresh.programs.values())
+        for k, v in _records(aj.open_sweep(tmp_path / "a")).items():
+            np.testing.assert_array_equal(aj.open_sweep(tmp_path / "b")[k].values, v, err_msg=k)
+        mine = _spec(tmp_path, text.replace('["arfbl", "fbl"]', '["fbl_of_mine"]'), "mine.toml")
+        aj.run_sweep(aj.SweepSpec.load(mine), tmp_path / "c", progress=False)
+        assert len(list(programs.iterdir())) == kept and None in fresh.programs.values()
+    finally:
+        aj.unregister_controller("fbl_of_mine")
+        aj.enable_compilation_cache(before or "off")

@@ -13,18 +13,23 @@ both run the same program, so the numbers are the same bits.
 A program is kept only when everything the trace reads is the package's: every class
 in the arguments comes from ``arfbl_jax`` (a user's own class may change between
 processes without the key knowing, so it is traced as usual), every static value is a
-number, a string, ``None`` or a class of the package's, and no array is a tracer
-(under ``grad`` or ``vmap`` the call is an ordinary ``filter_jit``), on one device.  A
+number, a string, ``None``, a class of the package's or one of its frozen settings, no
+array is a tracer (under ``grad`` or ``vmap`` the call is an ordinary ``filter_jit``),
+there is one device, and the caller's ``keep`` agrees (a sweep's chunk builds its
+controller inside the trace: a user's registered one is traced as usual).  A file that
+a static string names (a URDF, a GP model, a policy) enters the key by its content.  A
 program that cannot be exported (a host callback, from ``throw=True``'s checks) is
 traced each time, as is one that fails to load.  An entry is a pickle, as trusted as
 the folder (JAX's entries beside it are machine code).
 """
 
+import dataclasses
 import functools
 import hashlib
 import importlib.metadata
 import os
 import pickle
+import re
 import warnings
 from pathlib import Path
 
@@ -48,7 +53,8 @@ _UNEXPORTABLE = ".unexportable"
 @functools.cache
 def _source_hash() -> str:
     digest = hashlib.sha256()
-    for path in sorted(_PACKAGE.rglob("*.py")):
+    # Every file: the robots' URDFs are read while a sweep's chunk is traced.
+    for path in sorted(p for p in _PACKAGE.rglob("*") if p.is_file() and "__pycache__" not in p.parts):
         digest.update(path.relative_to(_PACKAGE).as_posix().encode() + b"\0" + path.read_bytes())
     for name in _LIBRARIES:
         try:
@@ -62,6 +68,25 @@ def _ours(cls: type) -> bool:
     return cls.__module__ in ("builtins", "collections") or cls.__module__.split(".")[0] == "arfbl_jax"
 
 
+def _static_ok(x) -> bool:
+    if type(x) in _STATIC or (isinstance(x, type) and _ours(x)):
+        return True
+    frozen = dataclasses.is_dataclass(x) and type(x).__dataclass_params__.frozen
+    return frozen and _ours(type(x))
+
+
+def _files_named(text: str) -> str:
+    """The content digest of each file that a quoted string of ``text`` names."""
+    digest = hashlib.sha256()
+    for name in sorted(set(re.findall(r"'([^'\\]+)'", text))):
+        if os.path.isfile(name):
+            try:
+                digest.update(name.encode() + b"\0" + Path(name).read_bytes())
+            except OSError:
+                digest.update(name.encode() + b"\0unreadable")
+    return digest.hexdigest()
+
+
 def _node_types_are_ours(treedef) -> bool:
     data = treedef.node_data()
     if data is not None and not _ours(data[0]):
@@ -72,8 +97,9 @@ def _node_types_are_ours(treedef) -> bool:
 def _key(fn, dynamic_def, leaves, static_def, static_leaves) -> str | None:
     """The program's key, or ``None`` where the trace may read something it cannot
     name (a class, a function or a container that is not the package's)."""
-    text = f"{dynamic_def}\n{static_def}"
-    if " at 0x" in text or "..." in text:  # an object's address, a summarised array
+    statics = repr([(type(x).__name__, x) for x in static_leaves])
+    text = f"{dynamic_def}\n{static_def}\n{statics}"
+    if " at 0x" in text or "..." in text or "array(" in text:  # an address, an array's rounded repr
         return None
     if not (_node_types_are_ours(dynamic_def) and _node_types_are_ours(static_def)):
         return None
@@ -83,7 +109,7 @@ def _key(fn, dynamic_def, leaves, static_def, static_leaves) -> str | None:
         jax.default_backend(),
         *(str(getattr(jax.config, name, None)) for name in _SETTINGS),
         text,
-        repr([(type(x).__name__, x) for x in static_leaves]),
+        _files_named(text),
         ";".join(str(jax.typeof(x)) for x in leaves),
     ]
     return hashlib.sha256("\n".join(parts).encode()).hexdigest()
@@ -116,35 +142,50 @@ def _store(path: Path, data: bytes) -> None:
         warnings.warn(f"program cache {path.parent}: {err}; the program is not kept", stacklevel=3)
 
 
-def persistent_jit(fn):
+def persistent_jit(fn, keep=None):
     """:func:`equinox.filter_jit` of ``fn`` (a function of this package), whose traced
-    program is kept in the compilation cache's folder for later processes."""
+    program is kept in the compilation cache's folder for later processes; ``keep(*args,
+    **kwargs)``, if given, says whether a call's program may be (once per structure).
+    ``call.text(*args, **kwargs)`` is the StableHLO of the program a call runs."""
     jitted = eqx.filter_jit(fn)
     programs = {}  # the arguments' structure -> the program, or None: traced each call
 
-    @functools.wraps(fn)
-    def call(*args, **kwargs):
+    def find(args, kwargs):
+        """The kept program of a call and its array leaves, or ``None``."""
         folder = _folder()
-        if folder is None or jax.device_count() != 1:
-            return jitted(*args, **kwargs)
+        if folder is None or jax.device_count() != 1:  # sharded, an exported program compiles far slower
+            return None
         dynamic, static = eqx.partition((args, kwargs), eqx.is_array)
         leaves, dynamic_def = jax.tree.flatten(dynamic)
         if any(isinstance(x, jax.core.Tracer) for x in leaves):
-            return jitted(*args, **kwargs)
+            return None
         static_leaves, static_def = jax.tree.flatten(static)
-        if not all(type(x) in _STATIC or (isinstance(x, type) and _ours(x)) for x in static_leaves):
-            return jitted(*args, **kwargs)
+        if not all(map(_static_ok, static_leaves)):
+            return None
         settings = tuple(getattr(jax.config, name, None) for name in _SETTINGS)
         types = (*map(jax.typeof, leaves), *((type(x), x) for x in static_leaves))
         signature = (folder, settings, dynamic_def, static_def, *types)
-        if signature not in programs:
+        try:
+            known = signature in programs
+        except TypeError:  # a static value that cannot be hashed (a setting holding a dict)
+            return None
+        if not known:
             key = _key(fn, dynamic_def, leaves, static_def, static_leaves)
+            if keep is not None and not keep(*args, **kwargs):
+                key = None
             programs[signature] = None if key is None else _program(fn, key, folder, dynamic_def, leaves, static)
-        if programs[signature] is None:
-            return jitted(*args, **kwargs)
-        return programs[signature](leaves)
+        return None if programs[signature] is None else (programs[signature], leaves)
 
-    call.programs, call.jitted = programs, jitted  # what a test counts
+    @functools.wraps(fn)
+    def call(*args, **kwargs):
+        found = find(args, kwargs)
+        return jitted(*args, **kwargs) if found is None else found[0](found[1])
+
+    def text(*args, **kwargs):
+        found = find(args, kwargs)
+        return jitted.lower(*args, **kwargs).as_text() if found is None else found[0].text()
+
+    call.programs, call.jitted, call.text = programs, jitted, text  # what a test counts
     return call
 
 
@@ -181,5 +222,11 @@ def _program(fn, key, folder, dynamic_def, leaves, static):
 
 
 def _runner(blob, out_def, others):
-    program = jax.jit(export.deserialize(bytearray(blob)).call)
-    return lambda leaves: eqx.combine(jax.tree.unflatten(out_def, program(*leaves)), others)
+    exported = export.deserialize(bytearray(blob))
+    program = jax.jit(exported.call)
+
+    def run(leaves):
+        return eqx.combine(jax.tree.unflatten(out_def, program(*leaves)), others)
+
+    run.text = exported.mlir_module
+    return run

@@ -29,6 +29,7 @@ import bisect
 import contextlib
 import dataclasses
 import fcntl
+import functools
 import hashlib
 import json
 import math
@@ -54,6 +55,7 @@ from tqdm import tqdm
 from ..controllers._registry import controller_entry, load_plugins, spec_folder
 from ..core._files import atomic_write, check_writable, to_netcdf
 from ..core._process import die_with_parent
+from ..core._programs import persistent_jit
 from ..core._references import AbstractReference
 from ..plants._dynamics import AbstractModel
 from ..plants._gp import MIN_SAMPLES, GPModel, fit_gp
@@ -443,12 +445,12 @@ class Sampler(eqx.Module):
         return rec
 
 
-def _refuse_lapack(lowered) -> None:
+def _refuse_lapack(program: str) -> None:
     """Several CPU devices in one process (``--devices``, ``JAX_NUM_CPU_DEVICES``) share XLA's thread
     pool, and its batched LAPACK kernels (LU, Cholesky, triangular solves) wait on that
     pool from inside it: with every thread in such a kernel, the program deadlocks.  A
     chunk program that calls one is refused before it runs."""
-    calls = sorted(set(re.findall(r"lapack_\w+", lowered.as_text())))
+    calls = sorted(set(re.findall(r"lapack_\w+", program)))
     if calls:
         raise LapackError(
             f"this sweep's program calls LAPACK ({', '.join(calls)}: RFBL's bounds on arms of more than "
@@ -457,13 +459,19 @@ def _refuse_lapack(lowered) -> None:
         )
 
 
-@eqx.filter_jit
+@persistent_jit
 def _fit_chunk(sampler: Sampler, n_samples: int, idx):
     # One draw after another: vmapped L-BFGS loops hang XLA's CPU runtime (_gp._fit_one).
     return jax.lax.map(lambda i: sampler.gp(i, n_samples), idx)
 
 
-@eqx.filter_jit
+def _packaged(sampler: Sampler, variant: tuple, *args) -> bool:
+    # The chunk builds its controller inside the trace: a user's factory may change
+    # between processes without the program's key knowing.
+    return controller_entry(variant[0]).factory.__module__.split(".")[0] == "arfbl_jax"
+
+
+@functools.partial(persistent_jit, keep=_packaged)
 def _run_chunk(sampler: Sampler, variant: tuple, exp: Experiment, idx, gp=None):
     """Records of trajectories ``idx`` of ``variant`` under ``exp`` (the base experiment
     with their static axes' values); ``gp = (models, nmll)``: their GP models, one per
@@ -508,7 +516,7 @@ def _run(sampler: Sampler, indices: np.ndarray) -> dict:
             rows = jax.tree.map(lambda x: pad(np.asarray(x)[b : b + size]), extra)
             batch = (*args, jax.device_put(jnp.asarray(pad(part)), sharding), *([] if extra is None else [rows]))
             if several_cpus and not out:
-                _refuse_lapack(program.lower(*batch))
+                _refuse_lapack(program.text(*batch))
             res = program(*batch)
             out.append(jax.tree.map(lambda x: np.asarray(x)[: part.size], res))
         return jax.tree.map(lambda *x: np.concatenate(x), *out)
