@@ -63,6 +63,16 @@ def pytest_configure(config):
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 
 
+# xdist hands the files to its two workers in collection order (--no-loadscope-reorder
+# in pyproject.toml): the longest go first, so that the workers end together.
+LONGEST_FIRST = ("test_sweep_processes.py", "test_gp.py", "test_loop.py", "test_simulate.py", "test_sweep.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file's order kept
+
+
 def pytest_unconfigure(config):
     cache = getattr(config, "_arfbl_cache", None)
     if cache is not None:

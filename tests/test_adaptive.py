@@ -1,6 +1,7 @@
 """Slotine-Li adaptive computed torque: the regressor from automatic differentiation on
-every shipped arm, the Christoffel Coriolis matrix, the Lyapunov identity the stability
-proof rests on, and the reductions to computed torque."""
+the planar arm (closed form and URDF) and a seven-joint chain, the Christoffel
+Coriolis matrix, the Lyapunov identity the stability proof rests on, and the
+reductions to computed torque."""
 
 import jax
 import jax.numpy as jnp
@@ -14,8 +15,7 @@ ARMS = {
     "rr": aj.RRArm(viscous=jnp.array([0.3, 0.2]), coulomb=jnp.array([0.5, 0.1])),
     "rr_urdf": aj.robots.load("rr"),
     "panda": aj.robots.load("panda", viscous=jnp.linspace(0.1, 0.7, 7), coulomb=jnp.full(7, 0.2)),
-    "iiwa14": aj.robots.load("iiwa14"),
-}
+}  # the iiwa14, another seven-joint chain of the same code, is checked against Pinocchio
 
 
 def _states(n, count=3, seed=0):
