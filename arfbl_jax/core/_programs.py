@@ -185,7 +185,8 @@ def persistent_jit(fn, keep=None):
         found = find(args, kwargs)
         return jitted.lower(*args, **kwargs).as_text() if found is None else found[0].text()
 
-    call.programs, call.jitted, call.text = programs, jitted, text  # what a test counts
+    call.text = text
+    call.programs, call.jitted = programs, jitted  # what a test counts
     return call
 
 
