@@ -15,12 +15,13 @@ in the arguments comes from ``arfbl_jax`` (a user's own class may change between
 processes without the key knowing, so it is traced as usual), every static value is a
 number, a string, ``None``, a class of the package's or one of its frozen settings, no
 array is a tracer (under ``grad`` or ``vmap`` the call is an ordinary ``filter_jit``),
-there is one device, and the caller's ``keep`` agrees (a sweep's chunk builds its
-controller inside the trace: a user's registered one is traced as usual).  A file that
-a static string names (a URDF, a GP model, a policy) enters the key by its content.  A
-program that cannot be exported (a host callback, from ``throw=True``'s checks) is
-traced each time, as is one that fails to load.  An entry is a pickle, as trusted as
-the folder (JAX's entries beside it are machine code).
+and the caller's ``keep`` agrees (a sweep's chunk builds its controller inside the
+trace: a user's registered one is traced as usual).  A file that a static string names
+(a URDF, a GP model, a policy) enters the key by its content.  The program is exported
+for any number of devices and runs sharded as its arguments are.  A program that
+cannot be exported (a host callback, from ``throw=True``'s checks) is traced each time,
+as is one that fails to load.  An entry is a pickle, as trusted as the folder (JAX's
+entries beside it are machine code).
 """
 
 import dataclasses
@@ -153,7 +154,7 @@ def persistent_jit(fn, keep=None):
     def find(args, kwargs):
         """The kept program of a call and its array leaves, or ``None``."""
         folder = _folder()
-        if folder is None or jax.device_count() != 1:  # sharded, an exported program compiles far slower
+        if folder is None:
             return None
         dynamic, static = eqx.partition((args, kwargs), eqx.is_array)
         leaves, dynamic_def = jax.tree.flatten(dynamic)
@@ -206,7 +207,11 @@ def _program(fn, key, folder, dynamic_def, leaves, static):
         return arrays
 
     try:
-        blob = export.export(jax.jit(flat))(*leaves).serialize()
+        # Shapes without shardings: a program for any number of devices.  Exported with
+        # its arguments' shardings, the Panda's sweep chunk compiled 1.4x slower.
+        avals = [jax.typeof(x) for x in leaves]
+        abstract = [jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type) for a in avals]
+        blob = export.export(jax.jit(flat))(*abstract).serialize()
     except NotImplementedError:  # a host callback (throw=True's checks): traced in every process
         _store(folder / (key + _UNEXPORTABLE), b"")
         return None
