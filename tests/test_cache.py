@@ -62,7 +62,17 @@ def test_a_second_process_loads_the_first_ones_programs(tmp_path):
     assert "program cache entry" in stderr and "unreadable" in stderr
 
 
-def test_programs_are_kept_only_where_every_class_is_the_packages(tmp_path):
+@pytest.fixture
+def programs(tmp_path):
+    """A compilation cache of the test's own (the run's restored after): its
+    ``programs/`` folder."""
+    before = jax.config.jax_compilation_cache_dir
+    aj.enable_compilation_cache(tmp_path / "cache")
+    yield tmp_path / "cache" / "programs"
+    aj.enable_compilation_cache(before or "off")
+
+
+def test_programs_are_kept_only_where_every_class_is_the_packages(programs):
     class Mine(eqx.Module):  # a user's class: its code may change without the key knowing
         x: jax.Array
 
@@ -73,19 +83,14 @@ def test_programs_are_kept_only_where_every_class_is_the_packages(tmp_path):
         return jax.tree.map(lambda a: 2 * a, tree)
 
     gains = aj.Gains.default()
-    before = jax.config.jax_compilation_cache_dir
-    try:
-        aj.enable_compilation_cache(tmp_path)
-        first = persistent_jit(double)(gains)
-        again = persistent_jit(double)(gains)  # a new wrapper loads it, as a new process would
-        assert len(traced) == 1 and eqx.tree_equal(first, again)
-        assert len(list((tmp_path / "programs").iterdir())) == 1
-        for _ in range(2):
-            assert persistent_jit(double)(Mine(jnp.ones(2))).x.tolist() == [2.0, 2.0]
-        jax.grad(lambda k: persistent_jit(double)(eqx.tree_at(lambda g: g.kp, gains, k)).kp.sum())(gains.kp)
-        assert len(list((tmp_path / "programs").iterdir())) == 1  # neither kept
-    finally:
-        aj.enable_compilation_cache(before or "off")
+    first = persistent_jit(double)(gains)
+    again = persistent_jit(double)(gains)  # a new wrapper loads it, as a new process would
+    assert len(traced) == 1 and eqx.tree_equal(first, again)
+    assert len(list(programs.iterdir())) == 1
+    for _ in range(2):
+        assert persistent_jit(double)(Mine(jnp.ones(2))).x.tolist() == [2.0, 2.0]
+    jax.grad(lambda k: persistent_jit(double)(eqx.tree_at(lambda g: g.kp, gains, k)).kp.sum())(gains.kp)
+    assert len(list(programs.iterdir())) == 1  # neither kept
 
 
 def test_an_unusable_folder_is_a_warning(tmp_path, monkeypatch):
@@ -106,7 +111,7 @@ def test_an_unusable_folder_is_a_warning(tmp_path, monkeypatch):
     assert before == tmp_path / "ok"
 
 
-def test_a_file_that_a_static_string_names_enters_the_key(tmp_path):
+def test_a_file_that_a_static_string_names_enters_the_key(tmp_path, programs):
     """A program that reads a file while it is traced (a URDF, a policy) is not loaded
     again once the file has changed."""
     traced = []
@@ -116,19 +121,14 @@ def test_a_file_that_a_static_string_names_enters_the_key(tmp_path):
         return x * float(open(path).read())
 
     data = tmp_path / "scale.txt"
-    before = jax.config.jax_compilation_cache_dir
-    try:
-        aj.enable_compilation_cache(tmp_path / "cache")
-        data.write_text("2")
-        assert [persistent_jit(scaled)(str(data), jnp.ones(1)).tolist() for _ in range(2)] == [[2.0]] * 2
-        assert len(traced) == 1  # the second wrapper loaded the program
-        data.write_text("3")
-        assert persistent_jit(scaled)(str(data), jnp.ones(1)).tolist() == [3.0] and len(traced) == 2
-    finally:
-        aj.enable_compilation_cache(before or "off")
+    data.write_text("2")
+    assert [persistent_jit(scaled)(str(data), jnp.ones(1)).tolist() for _ in range(2)] == [[2.0]] * 2
+    assert len(traced) == 1  # the second wrapper loaded the program
+    data.write_text("3")
+    assert persistent_jit(scaled)(str(data), jnp.ones(1)).tolist() == [3.0] and len(traced) == 2
 
 
-def test_a_sweeps_chunks_are_kept_unless_a_user_registered_the_controller(tmp_path, monkeypatch):
+def test_a_sweeps_chunks_are_kept_unless_a_user_registered_the_controller(tmp_path, programs, monkeypatch):
     """A sweep's chunk program is kept: a new wrapper (a new process) loads it and
     writes the same store, bit for bit; one of a controller registered by the user is
     traced as usual, since its factory runs inside the trace."""
@@ -138,10 +138,7 @@ def test_a_sweeps_chunks_are_kept_unless_a_user_registered_the_controller(tmp_pa
 
     text = SPEC.replace("trajectories = 12", "trajectories = 4").replace("t1 = 0.3", "t1 = 0.05")
     aj.register_controller("fbl_of_mine", lambda model, gains, p: aj.FBL(model, gains))
-    before = jax.config.jax_compilation_cache_dir
     try:
-        aj.enable_compilation_cache(tmp_path / "cache")
-        programs = tmp_path / "cache" / "programs"
         first = aj.run_sweep(aj.SweepSpec.load(_spec(tmp_path, text)), tmp_path / "a", progress=False)
         kept = len(list(programs.iterdir()))
         assert first["simulated"] == 4 and kept >= 2  # a chunk program per controller
@@ -156,4 +153,3 @@ def test_a_sweeps_chunks_are_kept_unless_a_user_registered_the_controller(tmp_pa
         assert len(list(programs.iterdir())) == kept and None in fresh.programs.values()
     finally:
         aj.unregister_controller("fbl_of_mine")
-        aj.enable_compilation_cache(before or "off")

@@ -171,9 +171,8 @@ def persistent_jit(fn, keep=None):
         except TypeError:  # a static value that cannot be hashed (a setting holding a dict)
             return None
         if not known:
-            key = _key(fn, dynamic_def, leaves, static_def, static_leaves)
-            if keep is not None and not keep(*args, **kwargs):
-                key = None
+            kept = keep is None or keep(*args, **kwargs)
+            key = _key(fn, dynamic_def, leaves, static_def, static_leaves) if kept else None
             programs[signature] = None if key is None else _program(fn, key, folder, dynamic_def, leaves, static)
         return None if programs[signature] is None else (programs[signature], leaves)
 

@@ -480,15 +480,16 @@ def reproduce(out_dir: str | Path = "results", *, jobs: int = 1, progress=print)
             panda.stop()
 
 
+def _bounds_line(b) -> str:
+    return ", ".join(f"{k} = {float(getattr(b, k)):.4g}" for k in ("alpha", "M_max", "Phi", "Q_M"))
+
+
 def _reproduce(out: Path, start: float, panda: Background | None, progress) -> list[dict]:
     # The planar arm's experiments first: with ``panda`` the Panda's run meanwhile in
     # its process, and are collected last.
     progress("experiment 1: perturbed nominal model (ARFBL, RFBL, FBL, ARFBL eq. 18)")
     exp1 = experiment1()
-    b = exp1["bounds"]
-    progress(
-        "  RFBL bounds: " + ", ".join(f"{k} = {float(getattr(b, k)):.4g}" for k in ("alpha", "M_max", "Phi", "Q_M"))
-    )
+    progress("  RFBL bounds: " + _bounds_line(exp1["bounds"]))
     progress("experiment 2: GP model from 50 samples (FBL, ARFBL with k_rho = 500)")
     exp2 = experiment2()
     fit = exp2["fit"]
@@ -509,11 +510,7 @@ def _reproduce(out: Path, start: float, panda: Background | None, progress) -> l
     progress("experiment 3: the Panda, unknown 0.1 kg payload and inertial errors (ARFBL, RFBL, FBL, ARFBL eq. 18)")
     progress("experiment 4 on the Panda: 2 kg held from 1 to 2.5 s (ARFBL: the three laws; Slotine-Li)")
     exp3, exp4_panda = _panda_experiments() if panda is None else panda.result()
-    b = exp3["bounds"]
-    progress(
-        "  RFBL bound estimates: "
-        + ", ".join(f"{k} = {float(getattr(b, k)):.4g}" for k in ("alpha", "M_max", "Phi", "Q_M"))
-    )
+    progress("  RFBL bound estimates: " + _bounds_line(exp3["bounds"]))
 
     claims = claims_experiment1(exp1) + claims_experiment2(exp2)
     tables = {
