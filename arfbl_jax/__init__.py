@@ -25,6 +25,7 @@ from .controllers._controllers import Response as Response
 from .controllers._controllers import Signals as Signals
 from .controllers._controllers import SlidingMode as SlidingMode
 from .controllers._controllers import Slopes as Slopes
+from .controllers._controllers import StepPlan as StepPlan
 from .controllers._controllers import Surfaces as Surfaces
 from .controllers._controllers import Switching as Switching
 from .controllers._controllers import rfbl_rho_limit as rfbl_rho_limit

@@ -27,11 +27,14 @@ def _arm_terms(p, q, v):
 
 
 class HardARFBL:
-    def __init__(self, plant, model, omega, A, kp, kd, Q, k_rho, eps, eps1):
+    def __init__(self, plant, model, omega, A, kp, kd, Q, k_rho, eps, eps1, max_step=np.inf):
+        """``max_step`` [s]: the solver's largest step; a switch there and back within
+        one step (an excursion out of the layer shorter than it, a bounce) is missed."""
         self.plant, self.model = plant, model
         self.omega, self.A = np.asarray(omega), A
         self.kp, self.kd, self.Q = kp, kd, np.asarray(Q)
         self.k_rho, self.eps, self.eps1 = k_rho, eps, eps1
+        self.max_step = max_step
 
     def ref(self, t):
         w, A = self.omega, self.A
@@ -104,6 +107,7 @@ class HardARFBL:
                 events=events,
                 t_eval=ts[mask],
                 dense_output=False,
+                max_step=self.max_step,
             )
             sol_t, sol_y = np.asarray(sol.t), np.asarray(sol.y).reshape(5, -1)
             idx = np.nonzero(mask)[0][: sol_t.size]
@@ -157,6 +161,8 @@ class HardARFBL:
     def _next_mode(self, mode, fired, t, x, rho):
         if mode == SLIDING and 2 in fired:
             return GROWING
+        if mode == SLIDING and 1 in fired:  # rho*'s rate fell through 0: rho stops (it may not fall)
+            return FROZEN
         if mode in (GROWING, SLIDING) and 0 in fired:
             return FROZEN
         return self._mode_at(t, x, rho)

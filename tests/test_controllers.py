@@ -156,6 +156,53 @@ def test_equivalent_rate_follows_the_sliding_faces(model, gains):
     assert not aj.ARFBL(model, gains, switching=aj.Switching("smooth")).uses_slopes
 
 
+def _time_outside_by_steps(span, y0, v0, inner, outer, n=20_000):
+    """The time above 0 of ``y'' = outer`` (``y > 0``), ``inner`` (else), and the
+    number of crossings of 0, by small semi-implicit Euler steps, for arrays of cases."""
+    h = span / n
+    y, v = y0.copy(), v0.copy()
+    above, crossings = np.zeros_like(y0), np.zeros_like(y0)
+    for _ in range(n):
+        v = v + h * np.where(y > 0, outer, inner)
+        y_next = y + h * v
+        crossed = (y > 0) != (y_next > 0)
+        # the fraction of this step above 0, the crossing located linearly
+        frac = np.where(crossed, np.where(y > 0, y, y_next) / (np.abs(y) + np.abs(y_next)), (y > 0) * 1.0)
+        above, crossings, y = above + h * frac, crossings + crossed, y_next
+    return above, crossings
+
+
+def test_time_outside_solves_the_switched_parabola():
+    """The hard law's z face within a step: ``||z||^2 - eps^2`` accelerates by
+    ``outer`` outside the layer (where rho grows) and ``inner`` inside.  Up to the end
+    of the first full bounce after the first crossing (the third crossing) the closed
+    form gives the time spent outside over a 1 ms span, against small steps, for
+    single crossings and excursions out and back; later bounces count at their mean
+    fraction ``inner / (inner - outer)``, so that the result is off by less than one
+    excursion (their phase is not resolved)."""
+    from arfbl_jax.controllers._controllers import _time_outside
+
+    rng = np.random.default_rng(0)
+    n = 300
+    y0 = rng.uniform(-1e-3, 1e-3, n) * rng.choice([1.0, 1e-3], n)
+    v0 = rng.uniform(-2.0, 2.0, n) * rng.choice([1.0, 1e-2], n)
+    inner, outer = rng.uniform(-3e3, 3e3, n), rng.uniform(-3e3, 3e3, n)
+    exact = np.asarray(jax.vmap(lambda *a: _time_outside(1e-3, *a))(*map(jnp.asarray, (y0, v0, inner, outer))))
+    stepped, crossings = _time_outside_by_steps(1e-3, y0, v0, inner, outer)
+    resolved = crossings <= 2
+    # 0.5 % of the span: the steps locate a crossing to O(h)
+    np.testing.assert_allclose(exact[resolved], stepped[resolved], atol=5e-6)
+    assert np.all((exact >= 0) & (exact <= 1e-3))
+    middle = (exact > 1e-5) & (exact < 0.99e-3)
+    assert np.sum(resolved & middle & (crossings == 2)) > 10 and np.sum(~resolved) > 10  # both regimes seen
+    # Many bounces: within one excursion out of the layer, 2 |v| / |outer| at the speed
+    # of the first crossing (at most |v0| + |inner or outer| * span).
+    excursion = 2 * (np.abs(v0) + 3e3 * 1e-3) / np.abs(outer)
+    assert np.all(np.abs(exact - stepped)[~resolved] < excursion[~resolved] + 5e-6)
+    fraction = float(_time_outside(1.0, jnp.asarray(1e-9), jnp.asarray(0.0), jnp.asarray(2e3), jnp.asarray(-6e3)))
+    assert fraction == pytest.approx(0.25, rel=1e-3)
+
+
 def test_decreasing_laws_pointwise(model, gains):
     """The laws' right-hand sides, case by case (hard law): growth outside the layer
     while V_dot >= -eps1; the layer law's decay only inside gamma eps with V falling,

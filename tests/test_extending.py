@@ -50,6 +50,60 @@ class IntegralPD(aj.AbstractController):
         return {"integral_norm": jnp.sqrt(jnp.sum(integral**2))}
 
 
+class KinkedPD(aj.AbstractController):
+    """PD plus ``20 x``, with a state ``x = c (t - t_k)^+`` (a kink at ``t_k``): its
+    rate is ``c`` after ``t_k``.  ``mode``: ``"planned"``, the state planned over each
+    step in closed form; ``"sampled"``, the integrator's stages sample the rate;
+    ``"clock"``, ``x`` read from the time (the state unused): a torque with a kink in
+    time, which small steps integrate to O(h^2)."""
+
+    gains: aj.Gains
+    c: jax.Array = eqx.field(converter=jnp.asarray)
+    mode: str = eqx.field(default="sampled", static=True)
+    t_k: float = 0.1234567
+
+    def init_state(self, n_joints):
+        return jnp.zeros(n_joints)
+
+    def torque(self, x, s):
+        if self.mode == "clock":
+            x = self.c * jnp.maximum(s.t - self.t_k, 0.0)
+        tau = self.gains.kp * s.e + self.gains.kd * s.edot + 20.0 * x
+        return tau, jnp.where(s.t > self.t_k, self.c, 0.0)
+
+    def diagnostics(self, x, s, tau, response):
+        return {"_t": s.t}
+
+    @property
+    def plans_steps(self):
+        return self.mode == "planned"
+
+    def plan_step(self, x, diagnostics, slopes, dt, offsets):
+        a = self.t_k - diagnostics["_t"]  # the kink's time after the step's start
+        g = lambda u: jnp.maximum(u - a, 0.0)  # (tau - a)^+, with antiderivatives g^2/2, g^3/6
+        at = lambda tau: x + self.c * (g(tau) - g(0.0))
+        times = jnp.append(offsets, dt)
+        integral = self.c * ((g(dt) ** 2 - g(0.0) ** 2) / 2 - dt * g(0.0))
+        moment = self.c * ((g(dt) ** 3 - g(0.0) ** 3) / 6 - dt * g(0.0) ** 2 / 2 - dt**2 / 2 * g(0.0))
+        states = jax.vmap(at)(times)
+        return aj.StepPlan(states[:-1], states[-1], integral, moment)
+
+
+def test_a_planned_state_is_integrated_through_its_kinks(plant, gains, reference):
+    """A user's state with a kink inside a 1 ms step, against the kink read from the
+    clock at 10 us: planned in closed form, the 1 ms run is 1.7e-7 rad off, closer
+    than RK4 at 1 ms integrates the same kink read from the clock (8.3e-7); sampling
+    the rate at the stages is 4.9e-4 rad off.  The plan's vector state takes the
+    loop's general path."""
+    c = jnp.array([40.0, -25.0])
+    run = lambda ctrl, dt: aj.simulate(plant, ctrl, reference, t1=0.2, integrator=aj.Integrator(dt=dt, save_dt=1e-2))
+    fine = run(KinkedPD(gains, c, "clock"), 1e-5)
+    err = lambda mode: float(jnp.max(jnp.abs(run(KinkedPD(gains, c, mode), 1e-3).obs.q - fine.obs.q)))
+    planned, sampled, clock = err("planned"), err("sampled"), err("clock")
+    print("q error at 1 ms: planned", planned, "sampled", sampled, "clock", clock)
+    assert planned < clock / 2 and sampled > 1000 * planned
+
+
 # A module of the user's, next to their spec: it registers the controller defined above
 # (tests/ is on sys.path).
 PLUGIN = """

@@ -20,10 +20,20 @@ def _params(arm):
     return {**{k: float(getattr(arm, k)) for k in names}, "g": float(arm.gravity)}
 
 
-def _scipy(plant, model, ref, gains, e0=0.0):
+def _scipy(plant, model, ref, gains, e0=0.0, max_step=np.inf):
     """The SciPy solution of the hard law at TS: (states, rho, segments)."""
     law = HardARFBL(
-        _params(plant), _params(model), ref.omega, float(ref.amplitude), 100.0, 20.0, gains.Q(), 1000.0, 0.5, 0.0
+        _params(plant),
+        _params(model),
+        ref.omega,
+        float(ref.amplitude),
+        100.0,
+        20.0,
+        gains.Q(),
+        1000.0,
+        0.5,
+        0.0,
+        max_step=max_step,
     )
     qd0, vd0, _ = law.ref(0.0)
     return law.simulate(np.concatenate([qd0 + e0, vd0]), T1, TS)
@@ -66,10 +76,12 @@ def test_fixed_step_hard_law_matches_scipy(plant, gains, case):
     assert segments >= 3 and np.all(np.isfinite(x))  # grows, then stops: at least 3 segments
     assert rho[-1] > 0.5  # the adaptation really happened
     equivalent = _errors(plant, aj.ARFBL(model, gains), case)
+    switched = _errors(plant, aj.ARFBL(model, gains, sliding="switched"), case)
     pointwise = _errors(plant, aj.ARFBL(model, gains, sliding="pointwise"), case)
-    print("q error, rho(T) relative error: equivalent", equivalent, "pointwise", pointwise)
-    # The sliding treatment at 1 ms: within 2e-4 rad and 1 % of rho(T).
+    print("q error, rho(T) relative error: equivalent", equivalent, "switched", switched, "pointwise", pointwise)
+    # The sliding treatments at 1 ms: within 2e-4 rad and 1 % of rho(T).
     assert equivalent[0] < 2e-4 and equivalent[1] < 0.01
+    assert switched[0] < 2e-4 and switched[1] < 0.01
     # The pointwise law stays within 1e-3 rad; its rho(T) is off by 4-53 % here.
     assert pointwise[0] < 1e-3
     assert equivalent[1] < pointwise[1]
@@ -102,6 +114,12 @@ def test_smoothed_law_converges_to_scipy_hard_law(plant, gains, case):
     assert q_err[-1] < 1e-3
 
 
+# The solver's largest step for the Monte-Carlo draws: an excursion out of the layer or
+# a bounce on its face shorter than a step would be missed (1e-4 and 2.5e-5 s give the
+# same rho(T) to 1e-5 on a draw of 3e4 switches; without it, that draw misses 0.5 %).
+FINE = 1e-4
+
+
 @pytest.fixture(scope="module")
 def draw_p100(plant):
     """A Monte-Carlo draw of experiment 1 under p = 100: rho grows for 1.2 ms, slides for
@@ -109,7 +127,7 @@ def draw_p100(plant):
     step; the SciPy solution."""
     gains = aj.Gains.default(p=100.0)
     model, ref, _ = _cases(plant, None)["draw"]
-    x, rho, _ = _scipy(plant, model, ref, gains)
+    x, rho, _ = _scipy(plant, model, ref, gains, max_step=FINE)
     return gains, model, ref, x, rho
 
 
@@ -133,16 +151,17 @@ def test_the_hard_law_converges_to_scipy_as_the_step_shrinks(plant, draw_p100):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="the treatment lands softly on the face ||z|| = eps, which the exact solution crosses: it gets "
-    "+0.23 of the last excursion's +0.39 in rho; at 1 ms 5.2e-4 rad and rho(T) 9.7 % low (6.3 % at 62.5 us); "
-    "issue 51 asks for 2e-4 rad and 1 %",
-)
-def test_the_sliding_treatment_meets_the_sub_step_target(plant, draw_p100):
+def test_the_switched_treatment_plans_a_sub_step_excursion(plant, draw_p100):
+    """The last excursion out of the layer (0.39 ms) is shorter than a step: the
+    switched treatment plans it within the step; the equivalent treatment's reaching
+    law lands softly on the face ``||z|| = eps`` that the exact solution crosses, and
+    gets +0.23 of the excursion's +0.39 in rho."""
     gains, model, ref, x, rho = draw_p100
-    q_err, rho_err = _errors_at(plant, aj.ARFBL(model, gains), ref, x, rho, 1e-3)
-    assert q_err < 2e-4 and rho_err < 0.01
+    switched = _errors_at(plant, aj.ARFBL(model, gains, sliding="switched"), ref, x, rho, 1e-3)
+    equivalent = _errors_at(plant, aj.ARFBL(model, gains), ref, x, rho, 1e-3)
+    print("q error, rho(T) relative error: switched", switched, "equivalent", equivalent)
+    assert switched[0] < 2e-4 and switched[1] < 0.01
+    assert equivalent[1] > 0.05
 
 
 @pytest.fixture(scope="module", params=[1000.0, 100.0], ids=["p1000", "p100"])
@@ -154,22 +173,34 @@ def monte_carlo(request, plant):
     for seed in range(100, 112):
         k_model, k_ref = jax.random.split(jax.random.key(seed))
         model, ref = aj.random_perturbation(k_model, plant, 0.2), aj.SinusoidReference.random(k_ref)
-        x, rho, _ = _scipy(plant, model, ref, gains)
+        x, rho, _ = _scipy(plant, model, ref, gains, max_step=FINE)
         draws.append((seed, model, ref, x, rho))
     return gains, draws
+
+
+def _draw_errors(plant, gains, draws, sliding):
+    return {
+        seed: _errors(plant, aj.ARFBL(model, gains, sliding=sliding), (model, ref, 0.0, x, rho))
+        for seed, model, ref, x, rho in draws
+    }
+
+
+@pytest.mark.slow
+def test_the_switched_treatment_meets_the_target_on_monte_carlo_draws(plant, monte_carlo):
+    gains, draws = monte_carlo
+    errors = _draw_errors(plant, gains, draws, "switched")
+    print("q error, rho(T) relative error by seed:", errors)
+    assert all(q < 2e-4 and r < 0.01 for q, r in errors.values()), errors
 
 
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="the sliding treatment of the face ||z|| = eps lands softly on it, where the exact solution "
-    "crosses it: at p = 1000 one draw of 12 is 1.1e-3 rad off; at p = 100, 9 of 12 miss (rho(T) up to 39 % "
-    "low); issue 51 asks for 2e-4 rad and 1 % on every draw",
+    reason="the equivalent treatment lands softly on the face ||z|| = eps, where the exact solution "
+    "crosses it: with p = 100 it misses sub-step excursions on most draws",
 )
-def test_the_sliding_treatment_meets_the_target_on_monte_carlo_draws(plant, monte_carlo):
+def test_the_equivalent_treatment_meets_the_target_on_monte_carlo_draws(plant, monte_carlo):
     gains, draws = monte_carlo
-    errors = {
-        seed: _errors(plant, aj.ARFBL(model, gains), (model, ref, 0.0, x, rho)) for seed, model, ref, x, rho in draws
-    }
+    errors = _draw_errors(plant, gains, draws, "equivalent")
     print("q error, rho(T) relative error by seed:", errors)
     assert all(q < 2e-4 and r < 0.01 for q, r in errors.values()), errors

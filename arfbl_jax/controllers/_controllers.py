@@ -163,6 +163,21 @@ class Slopes(NamedTuple):
     state: dict
 
 
+class StepPlan(NamedTuple):
+    """A controller's state over one fixed step, planned by the controller
+    (:meth:`AbstractController.plan_step`) from the closed loop at the step's start.
+    Each is a pytree with the state's structure: ``stages``, the state at the times the
+    integrator's later stages evaluate (stacked on a leading axis); ``end``, at the
+    step's end; ``integral`` and ``moment``, ``int_0^dt (x(t + s) - x(t)) ds`` and
+    ``int_0^dt (dt - s) (x(t + s) - x(t)) ds`` (the loop corrects the step's velocity
+    and position by what its stages' quadrature misses of them)."""
+
+    stages: PyTree
+    end: PyTree
+    integral: PyTree
+    moment: PyTree
+
+
 class AbstractController(eqx.Module):
     """A trajectory-tracking controller: what :func:`arfbl_jax.simulate`, sweeps,
     tuning and the report run.  A controller of one's own subclasses it (an
@@ -213,6 +228,19 @@ class AbstractController(eqx.Module):
     def uses_slopes(self) -> bool:
         """Whether :meth:`response_rate` needs the :class:`Slopes` of the diagnostics."""
         return False
+
+    @property
+    def plans_steps(self) -> bool:
+        """Whether, at a fixed step, the controller plans its state over each step
+        (:meth:`plan_step`) instead of the integrator's stages following
+        :meth:`response_rate`."""
+        return False
+
+    def plan_step(self, state: PyTree, diagnostics: dict, slopes: Slopes, dt, offsets) -> StepPlan:
+        """The state over the step ``[t, t + dt]`` from ``t``'s :meth:`diagnostics` and
+        their :class:`Slopes`; ``offsets`` [s]: the later stages' times after ``t``.
+        Called where :attr:`plans_steps` is true."""
+        raise NotImplementedError(f"{type(self).__name__} plans no steps")
 
     def feasible(self) -> Bool[Array, ""]:
         """Whether the law is defined (RFBL's eq. 11 needs ``alpha < 1``); a run of an
@@ -458,6 +486,44 @@ class GPRFBL(AbstractRobustFBL):
         return False
 
 
+_NEVER = 1e30  # [s]: a time that no step reaches (float32 holds it)
+
+
+def _first_root(y0, v0, a):
+    """The first ``s > 0`` with ``y0 + v0 s + a s^2 / 2 = 0``; :data:`_NEVER` if none."""
+    disc = v0 * v0 - 2 * a * y0
+    real = disc >= 0
+    root = jnp.sqrt(jnp.where(real, disc, 0.0))
+    half = -(v0 + jnp.where(v0 >= 0, root, -root)) / 2  # the two roots are half / (a/2) and y0 / half
+    safe = lambda x: jnp.where(x == 0, 1.0, x)
+    r1 = jnp.where((a != 0) & (half != 0), 2 * half / safe(a), _NEVER)
+    r2 = jnp.where(half != 0, y0 / safe(half), _NEVER)
+    first = jnp.minimum(jnp.where(r1 > 0, r1, _NEVER), jnp.where(r2 > 0, r2, _NEVER))
+    return jnp.where(real, first, _NEVER)
+
+
+def _time_outside(span, y0, v0, inner, outer):
+    """The time in ``[0, span]`` that ``y`` spends above 0, where ``y(0) = y0``,
+    ``y'(0) = v0`` and ``y'' = outer`` above 0, ``inner`` below (``y = ||z|| - eps``
+    in the hard law: rho enters its acceleration, so the face is crossed, not slid on).
+    After the first crossing the motion is periodic: excursions of ``2 |v| / |outer|``
+    above, ``2 |v| / inner`` below, with ``v`` the crossing's speed."""
+    above = (y0 > 0) | ((y0 == 0) & (v0 > 0))
+    a = jnp.where(above, outer, inner)
+    t1 = _first_root(y0, v0, a)
+    speed = jnp.maximum(jnp.abs(v0 + a * jnp.where(t1 < _NEVER, t1, 0.0)), 1e-30)
+    up = jnp.where(outer < 0, 2 * speed / jnp.where(outer < 0, -outer, 1.0), _NEVER)
+    down = jnp.where(inner > 0, 2 * speed / jnp.where(inner > 0, inner, 1.0), _NEVER)
+    rest = jnp.maximum(span - t1, 0.0)
+    cycle = up + down
+    first = jnp.minimum(rest, cycle)
+    exact = jnp.where(above, jnp.clip(first - down, 0.0, up), jnp.minimum(first, up))
+    # Later cycles at their mean fraction: their phase would hang on the bounces'
+    # amplitude, which a step cannot hold to rounding (the plan would amplify it).
+    mean = jnp.maximum(rest - cycle, 0.0) * (up / cycle)
+    return jnp.where(above, jnp.minimum(span, t1), 0.0) + exact + mean
+
+
 class ARFBL(AbstractRobustFBL):
     """Adaptive robust feedback linearisation: eq. 14 with ``w`` of eq. 12 and
 
@@ -468,8 +534,9 @@ class ARFBL(AbstractRobustFBL):
     With the hard law this right-hand side is discontinuous, and its (Filippov)
     solution slides: rho grows no faster than ``k_rho`` and no more than it must to
     keep the state out of the growth region ``{||z|| > eps, V_dot > -eps1}``, on the
-    face ``V_dot = -eps1`` or on the face ``||z|| = eps``.  ``sliding`` says how a
-    fixed step treats this:
+    face ``V_dot = -eps1``; rho enters ``d||z||/dt``, not ``||z||``, so the face
+    ``||z|| = eps`` is crossed, in single excursions or in bounces of which rho's rate
+    averages to the equivalent one.  ``sliding`` says how a fixed step treats this:
 
     - ``"equivalent"`` (default): each face has a residual, affine in rho
       (:class:`Surfaces`): ``r_V = V_dot + eps1`` and ``r_z = d||z||/dt + (||z|| - eps)
@@ -487,7 +554,23 @@ class ARFBL(AbstractRobustFBL):
       ``None``: half the integrator's step, set by :func:`arfbl_jax.simulate`) is best
       at half the step: the treatment then converges to the sliding solution as the
       step shrinks.  It costs one linearisation of
-      the closed loop per evaluation, about twice the pointwise law's time.
+      the closed loop per evaluation, about twice the pointwise law's time, and
+      lands softly on the face ``||z|| = eps``, where the exact solution crosses it.
+    - ``"switched"``: rho is planned over each step (:meth:`plan_step`)
+      from the closed loop linearised at the step's start, as the exact solution of a
+      local model: ``V_dot`` and ``d||z||/dt`` affine in rho and in time, so that the
+      times within the step at which the state enters and leaves the growth region
+      (and how long it spends outside the layer over any bounces) are solved for.  The
+      later stages evaluate the plant at the planned rho, and the step's velocity and
+      position are corrected for the planned rho's kinks, which the stages' quadrature
+      does not see.  A decreasing law's decay is planned from its rate at the step's
+      start.  Under an adaptive integrator this is ``"equivalent"``.  It meets an exact
+      switched solution where the equivalent treatment misses a sub-step excursion
+      (docs/conventions.md), at the equivalent treatment's run time and a longer
+      compile.  Where the state bounces on the face in periods near a step, the phase
+      of the bounces at a step's end is as sensitive as the step's rounding: two
+      programs that round differently (a batch and a single run) agree to within the
+      bounces' ripple in rho (about 1 % of it), not to rounding.
     - ``"pointwise"``: the indicators evaluated at every stage, as a naive
       implementation (and a sampled-data controller) does; at a 1 ms step rho then grows
       in quanta of ``k_rho dt / 6`` and overshoots the sliding solution.
@@ -519,7 +602,7 @@ class ARFBL(AbstractRobustFBL):
     eps: Float[Array, ""] = eqx.field(default=0.5, converter=jnp.asarray)
     eps1: Float[Array, ""] = eqx.field(default=0.0, converter=jnp.asarray)
     switching: Switching = eqx.field(default_factory=Switching)
-    sliding: Literal["equivalent", "pointwise"] = eqx.field(default="equivalent", static=True)
+    sliding: Literal["equivalent", "switched", "pointwise"] = eqx.field(default="equivalent", static=True)
     relaxation: Float[Array, ""] | None = eqx.field(
         default=None, converter=lambda x: x if x is None else jnp.asarray(x)
     )
@@ -540,8 +623,8 @@ class ARFBL(AbstractRobustFBL):
         check_range("eps1", self.eps1, lambda v: v >= 0, ">= 0")
         if self.relaxation is not None:
             check_range("relaxation", self.relaxation, lambda v: v > 0, "> 0")
-        if self.sliding not in ("equivalent", "pointwise"):
-            raise ValueError(f"sliding must be 'equivalent' or 'pointwise', got {self.sliding!r}")
+        if self.sliding not in ("equivalent", "switched", "pointwise"):
+            raise ValueError(f"sliding must be 'equivalent', 'switched' or 'pointwise', got {self.sliding!r}")
         if not isinstance(self.decrease, bool):
             raise ValueError(f"decrease must be True or False, got {self.decrease!r}")
         check_range("sigma", self.sigma, lambda v: v >= 0, ">= 0")
@@ -571,15 +654,59 @@ class ARFBL(AbstractRobustFBL):
 
     @property
     def uses_slopes(self) -> bool:
-        return self.switching.law == "hard" and self.sliding == "equivalent"
+        return self.switching.law == "hard" and self.sliding != "pointwise"
+
+    @property
+    def plans_steps(self) -> bool:
+        return self.switching.law == "hard" and self.sliding == "switched"
 
     def response_rate(self, state, diagnostics, slopes):
         d = diagnostics
-        surfaces = None
-        if slopes is not None:
-            f, r = slopes.flow, slopes.state
-            surfaces = Surfaces(r["V_dot"], d["_z_rate"], r["_z_rate"], f["V_dot"], f["_z_rate"])
+        surfaces = None if slopes is None else _surfaces(d, slopes)
         return self.rho_dot(state, d["V_dot"], d["z_norm"], surfaces)
+
+    def plan_step(self, state, diagnostics, slopes, dt, offsets):
+        d, f = diagnostics, _surfaces(diagnostics, slopes)
+        k = self.k_rho
+        # The V face alone: rho grows at k_rho until V_dot reaches -eps1, then slides
+        # on it at the rate that holds it there (none if the flow leaves it);
+        # from below, rho waits for the flow to reach the face.
+        residual = d["V_dot"] + self.eps1
+        falls = f.vdot_slope < 0
+        slide = jnp.where(
+            falls, f.vdot_rate / jnp.where(falls, -f.vdot_slope, 1.0), jnp.where(f.vdot_rate >= 0, k, 0.0)
+        )
+        slide = jnp.clip(slide, 0.0, k)
+        closing = f.vdot_rate + f.vdot_slope * k
+        reach = jnp.where(closing < 0, residual / jnp.where(closing < 0, -closing, 1.0), _NEVER)
+        enter = jnp.where(f.vdot_rate > 0, -residual / jnp.where(f.vdot_rate > 0, f.vdot_rate, 1.0), _NEVER)
+
+        def grown(time):  # rho's growth after ``time`` of growing (outside the layer)
+            above = k * jnp.minimum(time, reach) + slide * jnp.maximum(time - reach, 0.0)
+            return jnp.where(residual >= 0, above, slide * jnp.maximum(time - enter, 0.0))
+
+        # The z face, as ||z||^2 - eps^2 (smooth where z = 0, unlike ||z||): its second
+        # derivative grows by 2 ||z|| z_rate_slope per unit rate of rho while rho grows
+        # outside the layer, at its mean rate over the time outside that growth at k_rho
+        # would give (k_rho if the layer is re-entered before the V face is reached).
+        z_norm, z_rate = d["z_norm"], f.z_rate
+        gap, gap_rate = (z_norm - self.eps) * (z_norm + self.eps), 2 * z_norm * z_rate
+        inner = 2 * (z_rate * z_rate + z_norm * f.z_rate_rate)
+        per_rate = 2 * z_norm * f.z_rate_slope
+        out = _time_outside(dt, gap, gap_rate, inner, inner + per_rate * k)
+        mean = jnp.where(out > 0, grown(out) / jnp.where(out > 0, out, 1.0), k)
+        outer = inner + per_rate * mean
+        # At the stages, the step's end, and the midpoints of four quarters (for the
+        # integrals: a kink costs O((dt / 4)^2)), in one vector of times.
+        mid = (jnp.arange(4, dtype=offsets.dtype) + 0.5) * dt / 4
+        times = jnp.concatenate([offsets, jnp.full(1, dt, offsets.dtype), mid])
+        delta = grown(_time_outside(times, gap, gap_rate, inner, outer))
+        if self.decrease:  # the decay, at its rate at the step's start
+            decay = self._decay_coefficient(d["V_dot"], d["z_norm"])
+            delta = delta + (state - self.rho_min) * jnp.expm1(-decay * times)
+        n = offsets.shape[0]
+        stages, end, quarters = state + delta[:n], state + delta[n], delta[n + 1 :]
+        return StepPlan(stages, end, jnp.sum(quarters) * dt / 4, jnp.sum((dt - mid) * quarters) * dt / 4)
 
     def rho_dot(self, rho_state, V_dot, z_norm, surfaces: Surfaces | None = None) -> Float[Array, ""]:
         """The adaptive law's rate; ``surfaces`` given: the equivalent-control treatment
@@ -589,10 +716,13 @@ class ARFBL(AbstractRobustFBL):
     def _decay(self, rho_state, V_dot, z_norm):
         if not self.decrease:
             return 0.0
+        return self._decay_coefficient(V_dot, z_norm) * (rho_state - self.rho_min)
+
+    def _decay_coefficient(self, V_dot, z_norm):
         s = self.switching
         inside = s.indicator(self.gamma * self.eps - z_norm, self.eps)
         falling = s.indicator(-V_dot - self.eps1, s.vdot_scale)
-        return (self.sigma + self.k_dec * inside * falling) * (rho_state - self.rho_min)
+        return self.sigma + self.k_dec * inside * falling
 
     def _growth(self, V_dot, z_norm, surfaces):
         s = self.switching
@@ -615,6 +745,11 @@ class ARFBL(AbstractRobustFBL):
         reach_rate = surfaces.z_rate_rate + surfaces.z_rate / (4 * tau)
         rate_z = jnp.where(outside > 0, rate_to(reach, reach_rate, surfaces.z_rate_slope, outside), 0.0)
         return jnp.clip(jnp.minimum(rate_v, rate_z), 0.0, self.k_rho)
+
+
+def _surfaces(d, slopes: Slopes) -> Surfaces:
+    f, r = slopes.flow, slopes.state
+    return Surfaces(r["V_dot"], d["_z_rate"], r["_z_rate"], f["V_dot"], f["_z_rate"])
 
 
 # The package's controllers, registered as a user's are (arfbl_jax.register_controller).

@@ -40,7 +40,7 @@ EXPERIMENT_PARAMS = (
 # registration's `needs` says which it takes (passed as keywords).
 CONTEXT = {
     "switching": "the `arfbl_jax.Switching` of [switching] (its temperature traced)",
-    "sliding": "[switching] sliding: `equivalent` or `pointwise`",
+    "sliding": "[switching] sliding: `equivalent`, `switched` or `pointwise`",
     "relaxation": "[switching] relaxation, or integrator.dt / 2 [s]",
     "rho0": "[run] rho0: the initial rho [rad/s^2]",
     "home": "the reference's home pose (zeros for the RR arm) [rad]",

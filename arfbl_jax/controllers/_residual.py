@@ -11,7 +11,7 @@ from jaxtyping import Array, Float, PRNGKeyArray, PyTree
 
 from ..core._files import atomic_write
 from ..plants._dynamics import AbstractModel
-from ._controllers import AbstractController, Response, Signals, Slopes
+from ._controllers import AbstractController, Response, Signals, Slopes, StepPlan
 
 
 class ResidualPolicy(eqx.Module):
@@ -94,6 +94,13 @@ class WithResidual(AbstractController):
     def uses_slopes(self) -> bool:
         return self.base.uses_slopes
 
+    @property
+    def plans_steps(self) -> bool:
+        return self.base.plans_steps
+
+    def plan_step(self, state, diagnostics: dict, slopes: Slopes, dt, offsets) -> StepPlan:
+        return self.base.plan_step(state, diagnostics, slopes, dt, offsets)
+
     def feasible(self):
         return self.base.feasible()
 
@@ -131,6 +138,13 @@ class SurrogateGradient(AbstractController):
     @property
     def uses_slopes(self) -> bool:
         return self.base.uses_slopes
+
+    @property
+    def plans_steps(self) -> bool:
+        return self.base.plans_steps
+
+    def plan_step(self, state, diagnostics: dict, slopes: Slopes, dt, offsets) -> StepPlan:
+        return jax.lax.stop_gradient(self.base.plan_step(state, diagnostics, slopes, dt, offsets))
 
     def feasible(self):
         return self.base.feasible()

@@ -461,13 +461,17 @@ class SwitchingSettings(Section):
     temperature: float = setting(0.1, "smoothing width relative to the compared quantity's scale", **POSITIVE)
     vdot_scale: float = setting(1.0, "scale of V_dot for its switch's width", **POSITIVE)
     kernel: Literal["sigmoid", "smoothstep"] = setting("sigmoid", "shape of the smoothed indicators")
-    sliding: Literal["equivalent", "pointwise"] = setting(
+    sliding: Literal["equivalent", "switched", "pointwise"] = setting(
         "equivalent",
-        "ARFBL's hard law at a fixed step: rho follows its sliding surfaces (`equivalent`), or the "
-        "indicators are evaluated at every stage (`pointwise`)",
+        "ARFBL's hard law at a fixed step: rho following its sliding surfaces at every stage "
+        "(`equivalent`), planned over each step with its switching times (`switched`), or the "
+        "indicators evaluated at every stage (`pointwise`)",
     )
     relaxation: float | None = setting(
-        None, "`equivalent`: rho's time constant toward a surface [s]; not given: integrator.dt / 2", **POSITIVE
+        None,
+        "`equivalent` (and `switched` under an adaptive integrator): rho's time constant toward a "
+        "surface [s]; not given: integrator.dt / 2",
+        **POSITIVE,
     )
 
 

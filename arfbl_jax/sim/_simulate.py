@@ -536,6 +536,54 @@ def _erk_step(tableau, field, t, y, dt, extras=None, f0=None):
     return combine(tableau.b_sol, ks), aux
 
 
+def _planned_step(tableau, t, y, dt, args, phase, rotations):
+    """One fixed step of a controller that plans its state over the step
+    (:attr:`~arfbl_jax.AbstractController.plans_steps`): the closed loop linearised at
+    the step's start gives the plan; the later stages evaluate the plant at the planned
+    states; the velocity and position are then corrected, to first order in the
+    state, for what the stages' quadrature misses of the planned state (its kinks)."""
+    plant, controller, reference, loop = args
+    q, qdot, state = y
+    t = jnp.asarray(t, dtype=float)
+    phase0 = phase(jax.tree.map(lambda x: x[0], rotations))
+    field = lambda t, q, qdot, x: _evaluate(t, q, qdot, x, plant, controller, reference, loop, phase0)[:3]
+    (qdd, obs, diagnostics), flow = jax.linearize(lambda *x: field(*x, state), t, q, qdot)
+    _, _, f_diagnostics = flow(jnp.ones_like(t), qdot, qdd)
+    # The state direction as closed_loop takes it: a JVP whose primal XLA shares.
+    along = lambda v: jax.jvp(lambda x: field(t, q, qdot, x), (state,), (v,))[1]
+    ones = jax.tree.map(jnp.ones_like, state)
+    qdd_ones, _, d_diagnostics = along(ones)
+    dtype = jnp.result_type(*jax.tree.leaves(y))
+    c = jnp.asarray(tableau.c, dtype)
+    plan = controller.plan_step(state, diagnostics, Slopes(f_diagnostics, d_diagnostics), dt, c * dt)
+
+    def stage_field(t, y, extra):
+        r, x = extra
+        qdd, obs, _, _ = _evaluate(t, y[0], y[1], x, plant, controller, reference, loop, phase(r))
+        return (y[1], qdd, jax.tree.map(jnp.zeros_like, x)), obs
+
+    zeros = jax.tree.map(jnp.zeros_like, state)
+    later = (jax.tree.map(lambda x: x[1:], rotations), plan.stages)
+    (q1, qdot1, _), obs = _erk_step(tableau, stage_field, t, y, dt, later, f0=((qdot, qdd, zeros), obs))
+    # What the stages' quadrature makes of the planned state's deviation: b^T D dt for
+    # the velocity, (b^T A) D dt^2 for the position (D: the stages' deviations).
+    b = np.asarray(tableau.b_sol)
+    a = np.zeros((len(b), len(b)))
+    for i, row in enumerate(tableau.a_lower):
+        a[i + 1, : len(row)] = row
+    weights = lambda w: jax.tree.map(
+        lambda x0, x: jnp.tensordot(jnp.asarray(w[1:], dtype), x - x0, 1), state, plan.stages
+    )
+    missed = lambda exact, w, scale: jax.tree.map(lambda e, r: e - scale * r, exact, weights(w))
+    dv, dq = missed(plan.integral, b, dt), missed(plan.moment, b @ a, dt * dt)
+    leaves = jax.tree.leaves(state)
+    if len(leaves) == 1 and leaves[0].shape == ():  # one scalar (ARFBL's rho): the response scales
+        dv, dq = (qdd_ones * jax.tree.leaves(x)[0] for x in (dv, dq))
+    else:
+        dv, dq = (along(x)[0] for x in (dv, dq))
+    return (q1 + dq, qdot1 + dv, plan.end), obs
+
+
 def _zeros(shapes):
     return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
 
@@ -562,8 +610,11 @@ def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
         # evaluation: all stages' phasors formed at once would be two more fusions
         # over (B, stage, K, joint) per step, and slower.  The observation at (t, y)
         # is the first stage's: one evaluation serves both.
-        stage_field = lambda t, y, r=None: closed_loop(t, y, *args, phase=reference.shift(p, r))
-        y, obs = _erk_step(tableau, stage_field, t, y, integ.dt, stage_rotations)
+        if args[1].plans_steps:
+            y, obs = _planned_step(tableau, t, y, integ.dt, args, lambda r: reference.shift(p, r), stage_rotations)
+        else:
+            stage_field = lambda t, y, r=None: closed_loop(t, y, *args, phase=reference.shift(p, r))
+            y, obs = _erk_step(tableau, stage_field, t, y, integ.dt, stage_rotations)
         # Materialised together: two fusions, one for each of the sines and cosines,
         # would each read the step's phasor and rotation again.
         return y, _stage_state(reference.shift(p, step_rotation)), obs
