@@ -203,6 +203,28 @@ def test_time_outside_solves_the_switched_parabola():
     assert fraction == pytest.approx(0.25, rel=1e-3)
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("kw", [dict(sigma=2.0), dict(k_dec=5.0, gamma=0.5)], ids=["leakage", "layer"])
+def test_switched_decreasing_laws_follow_the_fine_step(plant, gains, reference, kw):
+    """The laws in which rho decreases, with the switched treatment (the decay planned
+    from its rate at each step's start): at 1 ms rho(T) within 0.2 % and q within 5e-4
+    rad of the pointwise law at 0.1 ms, as the equivalent treatment is (a halved model,
+    rho grows to about 55)."""
+    model = plant.scaled(m1=0.5, m2=0.5, I1=0.5, I2=0.5)
+    run = lambda sliding, dt: aj.simulate(
+        plant,
+        aj.ARFBL(model, gains, decrease=True, sliding=sliding, **kw),
+        reference,
+        t1=2.0,
+        integrator=aj.Integrator(dt=dt, sample_dt=1e-3, save_dt=1e-2),
+    )
+    fine = run("pointwise", 1e-4)
+    for sliding in ("switched", "equivalent"):
+        sol = run(sliding, 1e-3)
+        assert float(sol.obs.rho[-1]) == pytest.approx(float(fine.obs.rho[-1]), rel=2e-3)
+        assert float(jnp.max(jnp.abs(sol.obs.q - fine.obs.q))) < 5e-4
+
+
 def test_decreasing_laws_pointwise(model, gains):
     """The laws' right-hand sides, case by case (hard law): growth outside the layer
     while V_dot >= -eps1; the layer law's decay only inside gamma eps with V falling,

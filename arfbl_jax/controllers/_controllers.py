@@ -504,10 +504,11 @@ def _first_root(y0, v0, a):
 
 def _time_outside(span, y0, v0, inner, outer):
     """The time in ``[0, span]`` that ``y`` spends above 0, where ``y(0) = y0``,
-    ``y'(0) = v0`` and ``y'' = outer`` above 0, ``inner`` below (``y = ||z|| - eps``
+    ``y'(0) = v0`` and ``y'' = outer`` above 0, ``inner`` below (``y = ||z||^2 - eps^2``
     in the hard law: rho enters its acceleration, so the face is crossed, not slid on).
     After the first crossing the motion is periodic: excursions of ``2 |v| / |outer|``
-    above, ``2 |v| / inner`` below, with ``v`` the crossing's speed."""
+    above, ``2 |v| / inner`` below, with ``v`` the crossing's speed; the first full
+    cycle is counted exactly, later ones at their mean fraction."""
     above = (y0 > 0) | ((y0 == 0) & (v0 > 0))
     a = jnp.where(above, outer, inner)
     t1 = _first_root(y0, v0, a)
@@ -556,21 +557,22 @@ class ARFBL(AbstractRobustFBL):
       step shrinks.  It costs one linearisation of
       the closed loop per evaluation, about twice the pointwise law's time, and
       lands softly on the face ``||z|| = eps``, where the exact solution crosses it.
-    - ``"switched"``: rho is planned over each step (:meth:`plan_step`)
-      from the closed loop linearised at the step's start, as the exact solution of a
-      local model: ``V_dot`` and ``d||z||/dt`` affine in rho and in time, so that the
-      times within the step at which the state enters and leaves the growth region
-      (and how long it spends outside the layer over any bounces) are solved for.  The
-      later stages evaluate the plant at the planned rho, and the step's velocity and
-      position are corrected for the planned rho's kinks, which the stages' quadrature
-      does not see.  A decreasing law's decay is planned from its rate at the step's
-      start.  Under an adaptive integrator this is ``"equivalent"``.  It meets an exact
-      switched solution where the equivalent treatment misses a sub-step excursion
-      (docs/conventions.md), at the equivalent treatment's run time and a longer
-      compile.  Where the state bounces on the face in periods near a step, the phase
-      of the bounces at a step's end is as sensitive as the step's rounding: two
-      programs that round differently (a batch and a single run) agree to within the
-      bounces' ripple in rho (about 1 % of it), not to rounding.
+    - ``"switched"``: rho is planned over each step (:meth:`plan_step`) from the
+      closed loop linearised at the step's start, as the exact solution of a local
+      model (``V_dot`` and ``||z||^2 - eps^2`` with rates affine in time and in rho's
+      rate), so that the times within the step at which the state enters and leaves
+      the growth region (and how long it spends outside the layer over any bounces)
+      are solved for.  The later stages evaluate the plant at the planned rho, and the
+      step's velocity and position are corrected for the planned rho's kinks, which the
+      stages' quadrature does not see.  A decreasing law's decay is planned from its
+      rate at the step's start.  Under an adaptive integrator this is
+      ``"equivalent"``.  It meets an exact switched solution where the equivalent
+      treatment misses a sub-step excursion (docs/conventions.md); it runs about as
+      fast as the equivalent treatment and compiles in up to twice its time.  Where
+      the state bounces on the face in periods near a step, the phase of the bounces at
+      a step's end is as sensitive as the step's rounding: two programs that round
+      differently (a batch and a single run) agree to within the bounces' ripple in
+      rho (about 1 % of it), not to rounding.
     - ``"pointwise"``: the indicators evaluated at every stage, as a naive
       implementation (and a sampled-data controller) does; at a 1 ms step rho then grows
       in quanta of ``k_rho dt / 6`` and overshoots the sliding solution.
