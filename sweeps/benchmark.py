@@ -12,7 +12,9 @@ of the same equations run in the same process:
   the first 0.01 s (the hard law's chattering takes it over 10^5 steps per second).
 
 ``arfbl_jax_sliding`` is the package's default treatment of the hard law (rho follows
-its sliding faces, one linearisation per evaluation), timed beside them, and
+its sliding faces, one linearisation per evaluation), timed beside them,
+``arfbl_jax_switched`` the treatment that plans rho over each step (one linearisation
+per step), and
 ``arfbl_jax_zoh`` the real-robot mode: the controller sampled at 1 kHz, its torque held
 over 4 plant steps of 0.25 ms (``arfbl_jax.Loop``), ``arfbl_jax_f32`` the same loop as
 ``arfbl_jax`` with ``Integrator(precision="float32")``, ``arfbl_jax_1core`` the same
@@ -347,6 +349,7 @@ def main():
     gains = aj.Gains.default()
     ctrl = aj.ARFBL(model, gains, k_rho=K_RHO, eps=EPS, sliding="pointwise")
     sliding = aj.ARFBL(model, gains, k_rho=K_RHO, eps=EPS)
+    switched = aj.ARFBL(model, gains, k_rho=K_RHO, eps=EPS, sliding="switched")
     Q = np.asarray(gains.Q())
     P, Ph = _params(plant), _params(model)
     n_steps = round(T1 / DT)
@@ -356,6 +359,7 @@ def main():
 
     sim = jax.jit(jax.vmap(lambda r: aj.simulate(plant, ctrl, r, t1=T1)))
     sim_sliding = jax.jit(jax.vmap(lambda r: aj.simulate(plant, sliding, r, t1=T1).metrics))
+    sim_switched = jax.jit(jax.vmap(lambda r: aj.simulate(plant, switched, r, t1=T1).metrics))
     zoh = dict(integrator=aj.Integrator(dt=DT / 4), loop=aj.Loop(control_dt=DT))
     sim_zoh = jax.jit(jax.vmap(lambda r: aj.simulate(plant, ctrl, r, t1=T1, **zoh).metrics))
     f32 = aj.Integrator(precision="float32")
@@ -400,15 +404,18 @@ def main():
         sol, c_sim, t_sim = _timed(sim, refs)
         y_scan, c_scan, t_scan = _timed(scan, *scan_args)
         _, c_sl, t_sl = _timed(sim_sliding, refs)
+        _, c_sw, t_sw = _timed(sim_switched, refs)
         _, c_zoh, t_zoh = _timed(sim_zoh, refs)
         sol32, c_32, t_32 = _timed(sim_f32, refs)
-        calls = [(sim, (refs,)), (scan, scan_args), (sim_sliding, (refs,)), (sim_zoh, (refs,)), (sim_f32, (refs,))]
+        calls = [(sim, (refs,)), (scan, scan_args), (sim_sliding, (refs,)), (sim_switched, (refs,))]
+        calls += [(sim_zoh, (refs,)), (sim_f32, (refs,))]
         more = _best_interleaved(calls, args.repeat - 1)
-        firsts = (t_sim, t_scan, t_sl, t_zoh, t_32)
-        t_sim, t_scan, t_sl, t_zoh, t_32 = (min(a, b) for a, b in zip(firsts, more))
+        firsts = (t_sim, t_scan, t_sl, t_sw, t_zoh, t_32)
+        t_sim, t_scan, t_sl, t_sw, t_zoh, t_32 = (min(a, b) for a, b in zip(firsts, more))
         row["arfbl_jax"] = (c_sim, t_sim)
         row["jax_scan"] = (c_scan, t_scan)
         row["arfbl_jax_sliding"] = (c_sl, t_sl)
+        row["arfbl_jax_switched"] = (c_sw, t_sw)
         row["arfbl_jax_zoh"] = (c_zoh, t_zoh)
         row["arfbl_jax_f32"] = (c_32, t_32)
         gap = float(np.max(np.abs(np.asarray(sol.obs.q[:, -1, 0]) - np.asarray(y_scan[0]))))
@@ -507,6 +514,9 @@ def main():
     # The first call's whole cost (tracing, lowering and XLA's compile) less one run.
     summary["compile_s_arfbl_jax"] = compiles[(B, "arfbl_jax")]
     summary["compile_s_arfbl_jax_sliding"] = compiles[(B, "arfbl_jax_sliding")]
+    summary["arfbl_jax_switched"] = results[(B, "arfbl_jax_switched")]
+    summary["compile_s_arfbl_jax_switched"] = compiles[(B, "arfbl_jax_switched")]
+    summary["switched_vs_sliding"] = summary["arfbl_jax_switched"] / summary["arfbl_jax_sliding"]
     summary["arfbl_jax_zoh"] = results[(B, "arfbl_jax_zoh")]
     summary["zoh_vs_continuous"] = summary["arfbl_jax_zoh"] / summary["arfbl_jax"]
     summary["arfbl_jax_f32"] = results[(B, "arfbl_jax_f32")]

@@ -11,6 +11,7 @@ process:
 - ``panda_pinocchio_loop``: Pinocchio's C++ RNEA (controller) and ABA (plant) called
   per trajectory and stage from a Python RK4 loop.
 
+``panda_arfbl_jax_switched`` plans rho over each step (``sliding = "switched"``).
 ``panda_arfbl_jax_sliding`` is the package's default treatment of the hard law, and
 ``panda_arfbl_jax_sliding_plain_jvp`` the same with the arm's forward dynamics
 differentiated by JAX through the CRBA and the Cholesky factorisation instead of the
@@ -276,6 +277,7 @@ def main():
         "panda_arfbl_jax": (arm, known, "pointwise"),
         "panda_arfbl_jax_sliding": (arm, known, "equivalent"),
         "panda_arfbl_jax_sliding_plain_jvp": (PlainJVPArm(arm), PlainJVPArm(known), "equivalent"),
+        "panda_arfbl_jax_switched": (arm, known, "switched"),
         "panda_naive": (NaiveArm(arm), NaiveArm(known), "pointwise"),
         "panda_frax": (frax_plant, None, "pointwise"),
     }
@@ -320,6 +322,8 @@ def main():
     summary["compile_s_panda_arfbl_jax_sliding_plain_jvp"] = compile_s["panda_arfbl_jax_sliding_plain_jvp"]
     summary["sliding_vs_pointwise"] = summary["panda_arfbl_jax_sliding"] / summary["panda_arfbl_jax"]
     summary["sliding_vs_plain_jvp"] = summary["panda_arfbl_jax_sliding"] / summary["panda_arfbl_jax_sliding_plain_jvp"]
+    summary["compile_s_panda_arfbl_jax_switched"] = compile_s["panda_arfbl_jax_switched"]
+    summary["switched_vs_sliding"] = summary["panda_arfbl_jax_switched"] / summary["panda_arfbl_jax_sliding"]
     print(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in summary.items()}))
 
 
