@@ -3,6 +3,8 @@ from docs/conventions.md and SciPy ``solve_ivp`` integrating the closed loop as 
 system it is (rho frozen / growing / sliding on V_dot = -eps1), with switching times
 found by events.  Nothing here reuses the package's vector field."""
 
+import math
+
 import numpy as np
 from scipy.integrate import solve_ivp
 
@@ -10,7 +12,8 @@ FROZEN, GROWING, SLIDING = "frozen", "growing", "sliding"
 
 
 def _arm_terms(p, q, v):
-    c2, s2 = np.cos(q[1]), np.sin(q[1])
+    """``M(q)`` as ``(M11, M12, M22)`` and ``n(q, v) = C(q, v) v + g(q)``, in floats."""
+    c2, s2 = math.cos(q[1]), math.sin(q[1])
     M11 = (
         p["I1"]
         + p["m1"] * p["lc1"] ** 2
@@ -20,10 +23,16 @@ def _arm_terms(p, q, v):
     M12 = p["I2"] + p["m2"] * (p["lc2"] ** 2 + p["l1"] * p["lc2"] * c2)
     M22 = p["I2"] + p["m2"] * p["lc2"] ** 2
     h = -p["m2"] * p["l1"] * p["lc2"] * s2
-    C = np.array([[h * v[1], h * (v[0] + v[1])], [-h * v[0], 0.0]])
-    g2 = p["m2"] * p["lc2"] * p["g"] * np.cos(q[0] + q[1])
-    g1 = (p["m1"] * p["lc1"] + p["m2"] * p["l1"]) * p["g"] * np.cos(q[0]) + g2
-    return np.array([[M11, M12], [M12, M22]]), C @ v + np.array([g1, g2])
+    g2 = p["m2"] * p["lc2"] * p["g"] * math.cos(q[0] + q[1])
+    g1 = (p["m1"] * p["lc1"] + p["m2"] * p["l1"]) * p["g"] * math.cos(q[0]) + g2
+    # C = [[h v2, h (v1 + v2)], [-h v1, 0]]
+    return (M11, M12, M22), (h * v[1] * v[0] + h * (v[0] + v[1]) * v[1] + g1, -h * v[0] * v[0] + g2)
+
+
+def arm_matrices(p, q, v):
+    """``M(q)`` and ``n(q, v)`` as NumPy arrays."""
+    (M11, M12, M22), n = _arm_terms(p, q, v)
+    return np.array([[M11, M12], [M12, M22]]), np.array(n)
 
 
 class HardARFBL:
@@ -31,31 +40,47 @@ class HardARFBL:
         """``max_step`` [s]: the solver's largest step; a switch there and back within
         one step (an excursion out of the layer shorter than it, a bounce) is missed."""
         self.plant, self.model = plant, model
-        self.omega, self.A = np.asarray(omega), A
-        self.kp, self.kd, self.Q = kp, kd, np.asarray(Q)
+        self.kp, self.kd = kp, kd
+        self._Q = np.asarray(Q, float).tolist()
+        self._Q_entries = [(i, j, Qij) for i, row in enumerate(self._Q) for j, Qij in enumerate(row) if Qij != 0.0]
+        self._omega = np.atleast_2d(omega).tolist()
+        self._A = np.broadcast_to(np.asarray(A, float), (len(self._omega),)).tolist()
         self.k_rho, self.eps, self.eps1 = k_rho, eps, eps1
         self.max_step = max_step
 
     def ref(self, t):
-        w, A = self.omega, self.A
-        s, c = np.sin(w * t), np.cos(w * t)
-        return A * s.sum(1), A * (w * c).sum(1), -A * (w**2 * s).sum(1)
+        """``(q^d, qdot^d, qddot^d)`` at ``t``, each a list of floats, a joint each."""
+        out = ([], [], [])
+        for A, omegas in zip(self._A, self._omega):
+            s = [math.sin(w * t) for w in omegas]
+            c = [math.cos(w * t) for w in omegas]
+            out[0].append(A * sum(s))
+            out[1].append(A * sum(w * ci for w, ci in zip(omegas, c)))
+            out[2].append(-A * sum(w * w * si for w, si in zip(omegas, s)))
+        return out
 
     def loop(self, t, x, rho):
-        """(xdot, ||z||, V_dot) with the robust term of size rho."""
-        q, v = x[:2], x[2:]
+        """(xdot, ||z||, V_dot) with the robust term of size rho (plain floats: the
+        solver calls this some 10^5 times per second simulated)."""
+        q, v = (float(x[0]), float(x[1])), (float(x[2]), float(x[3]))
         qd, vd, ad = self.ref(t)
-        e, ed = qd - q, vd - v
-        xi = np.concatenate([e, ed])
-        z = self.Q[2:] @ xi
-        zn = np.linalg.norm(z)
-        w = rho * z / max(zn, self.eps)
-        Mh, nh = _arm_terms(self.model, q, v)
-        tau = Mh @ (ad + self.kp * e + self.kd * ed + w) + nh
-        M, n = _arm_terms(self.plant, q, v)
-        qdd = np.linalg.solve(M, tau - n)
-        vdot = 2 * xi @ self.Q @ np.concatenate([ed, ad - qdd])
-        return np.concatenate([v, qdd]), zn, vdot
+        e = (qd[0] - q[0], qd[1] - q[1])
+        ed = (vd[0] - v[0], vd[1] - v[1])
+        xi = (*e, *ed)
+        Q = self._Q
+        z = tuple(sum(Q[2 + i][j] * xi[j] for j in range(4)) for i in range(2))
+        zn = math.hypot(*z)
+        scale = rho / max(zn, self.eps)
+        u = tuple(ad[i] + self.kp * e[i] + self.kd * ed[i] + scale * z[i] for i in range(2))
+        (m11, m12, m22), (nh1, nh2) = _arm_terms(self.model, q, v)
+        tau = (m11 * u[0] + m12 * u[1] + nh1, m12 * u[0] + m22 * u[1] + nh2)
+        (M11, M12, M22), (n1, n2) = _arm_terms(self.plant, q, v)
+        r1, r2 = tau[0] - n1, tau[1] - n2
+        det = M11 * M22 - M12 * M12
+        qdd = ((M22 * r1 - M12 * r2) / det, (M11 * r2 - M12 * r1) / det)
+        xi_dot = (*ed, ad[0] - qdd[0], ad[1] - qdd[1])
+        vdot = 2 * sum(xi[i] * Qij * xi_dot[j] for i, j, Qij in self._Q_entries)
+        return np.array([v[0], v[1], qdd[0], qdd[1]]), zn, vdot
 
     def rho_star(self, t, x):
         """The rho at which V_dot = -eps1 (V_dot is affine in rho)."""

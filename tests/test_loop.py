@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy_hard_law import _arm_terms
+from scipy_hard_law import arm_matrices
 
 import arfbl_jax as aj
 from arfbl_jax import Loop
@@ -37,7 +37,7 @@ def numpy_zoh(plant, model, ref, gains, Q, *, h, substeps, t1, delay=0, limit=No
         return A * s.sum(1), A * (omega * c).sum(1), -A * (omega**2 * s).sum(1)
 
     def accel(q, v, tau):
-        M, n = _arm_terms(P, q, v)
+        M, n = arm_matrices(P, q, v)
         if friction is not None:
             n = n + friction[0] * v + friction[1] * np.tanh(v / 1e-2)
         return np.linalg.solve(M, tau - n)
@@ -63,7 +63,7 @@ def numpy_zoh(plant, model, ref, gains, Q, *, h, substeps, t1, delay=0, limit=No
         z = Q[2:] @ xi
         zn = np.linalg.norm(z)
         w = rho * z / max(zn, EPS)
-        Mh, nh = _arm_terms(Ph, q, v_est)
+        Mh, nh = arm_matrices(Ph, q, v_est)
         tau = Mh @ (ad + kp * e + kd * ed + w) + nh
         if limit is not None:
             tau = np.clip(tau, -limit, limit)

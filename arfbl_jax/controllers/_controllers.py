@@ -569,10 +569,11 @@ class ARFBL(AbstractRobustFBL):
       ``"equivalent"``.  It meets an exact switched solution where the equivalent
       treatment misses a sub-step excursion (docs/conventions.md); it runs about as
       fast as the equivalent treatment and compiles in up to twice its time.  Where
-      the state bounces on the face in periods near a step, the phase of the bounces at
-      a step's end is as sensitive as the step's rounding: two programs that round
-      differently (a batch and a single run) agree to within the bounces' ripple in
-      rho (about 1 % of it), not to rounding.
+      the state bounces on the face, the plan's bounces (in cycles of a few steps,
+      where the exact solution's are far shorter than a step) amplify the step's
+      rounding: two programs that round differently (a batch and a single run) agree
+      to within their ripple in rho (about 1 % of it), not to rounding; there the
+      equivalent treatment is the closer to the exact solution.
     - ``"pointwise"``: the indicators evaluated at every stage, as a naive
       implementation (and a sampled-data controller) does; at a 1 ms step rho then grows
       in quanta of ``k_rho dt / 6`` and overshoots the sliding solution.
