@@ -163,18 +163,25 @@ def closed_loop(
         if rate is None:
             rate = controller.response_rate(state, diagnostics, None)
         return (qdot, qdd, rate), obs
-    one = jnp.ones_like(t)
-    # The flow direction linearised once; the state direction by its own JVP, which sees
-    # symbolic zeros for t, q and qdot, so it costs a linear solve, not a second pass
-    # through the dynamics' tangents (its primal is XLA's to share); one linearisation
-    # in all four arguments, applied twice, is slower (docs/benchmarks.md).
     field = lambda t, q, qdot, x: _evaluate(t, q, qdot, x, *args)[:3]
-    (qdd, obs, diagnostics), flow = jax.linearize(lambda *x: field(*x, state), t, q, qdot)
-    _, _, f_diagnostics = flow(one, qdot, qdd)
-    ones = jax.tree.map(jnp.ones_like, state)
-    _, (_, _, d_diagnostics) = jax.jvp(lambda x: field(t, q, qdot, x), (state,), (ones,))
-    slopes = Slopes(f_diagnostics, d_diagnostics)
+    qdd, obs, diagnostics, slopes, _, _ = _linearised(field, t, q, qdot, state)
     return (qdot, qdd, controller.response_rate(state, diagnostics, slopes)), obs
+
+
+def _linearised(field, t, q, qdot, state):
+    """``field(t, q, qdot, state) = (qdd, obs, diagnostics)`` at the point, the
+    :class:`~arfbl_jax.Slopes` of its diagnostics, its tangent along ``state = 1`` and
+    the map ``v -> tangent along v``.
+
+    The flow direction linearised once; the state direction by its own JVP, which sees
+    symbolic zeros for t, q and qdot, so it costs a linear solve, not a second pass
+    through the dynamics' tangents (its primal is XLA's to share); one linearisation
+    in all four arguments, applied twice, is slower (docs/benchmarks.md)."""
+    (qdd, obs, diagnostics), flow = jax.linearize(lambda *x: field(*x, state), t, q, qdot)
+    _, _, f_diagnostics = flow(jnp.ones_like(t), qdot, qdd)
+    along = lambda v: jax.jvp(lambda x: field(t, q, qdot, x), (state,), (v,))[1]
+    along_ones = along(jax.tree.map(jnp.ones_like, state))
+    return qdd, obs, diagnostics, Slopes(f_diagnostics, along_ones[2]), along_ones, along
 
 
 def _metric(doc: str, unit: str, per_joint: bool = False):
@@ -547,15 +554,10 @@ def _planned_step(tableau, t, y, dt, args, phase, rotations):
     t = jnp.asarray(t, dtype=float)
     phase0 = phase(jax.tree.map(lambda x: x[0], rotations))
     field = lambda t, q, qdot, x: _evaluate(t, q, qdot, x, plant, controller, reference, loop, phase0)[:3]
-    (qdd, obs, diagnostics), flow = jax.linearize(lambda *x: field(*x, state), t, q, qdot)
-    _, _, f_diagnostics = flow(jnp.ones_like(t), qdot, qdd)
-    # The state direction as closed_loop takes it: a JVP whose primal XLA shares.
-    along = lambda v: jax.jvp(lambda x: field(t, q, qdot, x), (state,), (v,))[1]
-    ones = jax.tree.map(jnp.ones_like, state)
-    qdd_ones, _, d_diagnostics = along(ones)
+    qdd, obs, diagnostics, slopes, (qdd_ones, _, _), along = _linearised(field, t, q, qdot, state)
     dtype = jnp.result_type(*jax.tree.leaves(y))
     c = jnp.asarray(tableau.c, dtype)
-    plan = controller.plan_step(state, diagnostics, Slopes(f_diagnostics, d_diagnostics), dt, c * dt)
+    plan = controller.plan_step(state, diagnostics, slopes, dt, c * dt)
 
     def stage_field(t, y, extra):
         r, x = extra
