@@ -13,8 +13,7 @@ of the same equations run in the same process:
 
 ``arfbl_jax_sliding`` is the package's default treatment of the hard law (rho follows
 its sliding faces, one linearisation per evaluation), timed beside them,
-``arfbl_jax_switched`` the treatment that plans rho over each step (one linearisation
-per step), and
+``arfbl_jax_switched`` the treatment that plans rho over each step, and
 ``arfbl_jax_zoh`` the real-robot mode: the controller sampled at 1 kHz, its torque held
 over 4 plant steps of 0.25 ms (``arfbl_jax.Loop``), ``arfbl_jax_f32`` the same loop as
 ``arfbl_jax`` with ``Integrator(precision="float32")``, ``arfbl_jax_1core`` the same

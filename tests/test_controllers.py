@@ -92,6 +92,7 @@ def test_smoothstep_kernel_has_compact_support():
         ({"gamma": 0.0}, "gamma"),
         ({"gamma": 1.5}, "gamma"),
         ({"rho_min": -1.0}, "rho_min"),
+        ({"bounce_steps": -1.0}, "bounce_steps"),
     ],
 )
 def test_arfbl_rejects_out_of_range(model, gains, kwargs, field):
@@ -201,6 +202,21 @@ def test_time_outside_solves_the_switched_parabola():
     assert np.all(np.abs(exact - stepped)[~resolved] < excursion[~resolved] + 5e-6)
     fraction = float(_time_outside(1.0, jnp.asarray(1e-9), jnp.asarray(0.0), jnp.asarray(2e3), jnp.asarray(-6e3)))
     assert fraction == pytest.approx(0.25, rel=1e-3)
+
+
+def test_a_fast_bounce_is_told_from_an_excursion():
+    """The switched treatment follows the equivalent rate where ``||z||^2 - eps^2``
+    bounces on 0 in cycles shorter than the span: ``2 v (1 / |outer| + 1 / inner)``
+    at the speed ``v`` with which it crosses, from the state's start inside or out."""
+    from arfbl_jax.controllers._controllers import _fast_bounce
+
+    fast = lambda y0, v0, inner, outer, span: bool(_fast_bounce(*map(jnp.asarray, (y0, v0, inner, outer, span))))
+    assert fast(0.0, 0.3, 2e3, -6e3, 1e-3)  # a cycle of 0.4 ms
+    assert not fast(0.0, 3.0, 2e3, -6e3, 1e-3)  # 4 ms
+    assert fast(-1e-4, 0.0, 2e3, -6e3, 1e-3) and not fast(-1e-4, 0.0, 2e3, -6e3, 5e-4)  # crosses at 0.63: 0.84 ms
+    assert fast(1e-4, 0.0, 2e3, -6e3, 2e-3) and not fast(1e-4, 0.0, 2e3, -6e3, 1e-3)  # crosses at 1.1: 1.46 ms
+    assert not fast(0.0, 1e-3, -2e3, -6e3, 1e-3)  # no drift outward: an excursion, not a bounce
+    assert not fast(0.0, 1e-3, 2e3, 6e3, 1e-3)  # growth does not push it back: no bounce
 
 
 @pytest.mark.slow

@@ -207,19 +207,17 @@ def test_the_equivalent_treatment_meets_the_target_on_monte_carlo_draws(plant, m
 
 
 @pytest.mark.slow
-def test_where_the_state_bounces_fast_the_equivalent_treatment_is_the_closer(plant, gains):
+def test_where_the_state_bounces_fast_both_treatments_follow_its_average(plant, gains):
     """The nominal model and the second reference of ``test_vmap_equals_loop``: the
     exact solution bounces on the face ``||z|| = eps`` in periods far shorter than a
-    step (about 15,000 switches in 1 s), where the equivalent treatment's rate is their
-    average (rho(T) 0.006 % off) and the switched treatment's plan bounces in cycles
-    of a few steps (0.1-0.3 %, as its rounding goes)."""
+    step (about 15,000 switches in 1 s); the equivalent treatment's rate is their
+    average, and the switched treatment follows it there (rho(T) about 0.01 % off for
+    both)."""
     model = aj.nominal_model(plant)
     ref = aj.SinusoidReference.random(jax.random.split(jax.random.key(7), 3)[1])
     x, rho, segments = _scipy(plant, model, ref, gains, max_step=FINE)
     assert segments > 5000
-    equivalent = _errors(plant, aj.ARFBL(model, gains), (model, ref, 0.0, x, rho))
-    switched = _errors(plant, aj.ARFBL(model, gains, sliding="switched"), (model, ref, 0.0, x, rho))
-    print("q error, rho(T) relative error: equivalent", equivalent, "switched", switched)
-    assert equivalent[0] < 2e-4 and equivalent[1] < 1e-3
-    assert switched[0] < 2e-4 and switched[1] < 0.01
-    assert equivalent[1] < switched[1]
+    for sliding in ("equivalent", "switched"):
+        q_err, rho_err = _errors(plant, aj.ARFBL(model, gains, sliding=sliding), (model, ref, 0.0, x, rho))
+        print(sliding, "q error", q_err, "rho(T) relative error", rho_err)
+        assert q_err < 2e-4 and rho_err < 1e-3

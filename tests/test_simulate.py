@@ -102,10 +102,14 @@ def test_metrics_match_definitions(plant, model, reference, gains):
     np.testing.assert_allclose(direct.V_dot, sol.obs.V_dot, rtol=1e-9, atol=1e-9)
 
 
-def test_vmap_equals_loop(plant, model, gains):
+@pytest.mark.parametrize("sliding", ["equivalent", "switched"])
+def test_vmap_equals_loop(plant, model, gains, sliding):
+    """A batch and single runs round differently; where the state bounces on the face
+    ``||z|| = eps`` (the second and third trajectories), a treatment that amplified the
+    difference would show it here."""
     refs = jax.vmap(aj.SinusoidReference.random)(jax.random.split(jax.random.key(7), 3))
     k_rho = jnp.array([500.0, 1000.0, 2000.0])
-    run = lambda r, k: aj.simulate(plant, aj.ARFBL(model, gains, k_rho=k), r, t1=1.0)
+    run = lambda r, k: aj.simulate(plant, aj.ARFBL(model, gains, k_rho=k, sliding=sliding), r, t1=1.0)
     batched = jax.jit(jax.vmap(run))(refs, k_rho)
     single = jax.jit(run)
     for i in range(3):

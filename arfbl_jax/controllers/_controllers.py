@@ -170,12 +170,18 @@ class StepPlan(NamedTuple):
     integrator's later stages evaluate (stacked on a leading axis); ``end``, at the
     step's end; ``integral`` and ``moment``, ``int_0^dt (x(t + s) - x(t)) ds`` and
     ``int_0^dt (dt - s) (x(t + s) - x(t)) ds`` (the loop corrects the step's velocity
-    and position by what its stages' quadrature misses of them)."""
+    and position by what its stages' quadrature misses of them); ``planned``, where the
+    plan holds (a boolean array: where it is false the step is integrated as without a
+    plan, its stages following :meth:`AbstractController.response_rate` with their
+    :class:`Slopes`, and the plan's other fields are unused).  ``planned = True`` (a
+    Python bool, the default) says that it always holds: the stages then skip the
+    linearisation."""
 
     stages: PyTree
     end: PyTree
     integral: PyTree
     moment: PyTree
+    planned: Bool[Array, ""] | bool = True
 
 
 class AbstractController(eqx.Module):
@@ -487,6 +493,9 @@ class GPRFBL(AbstractRobustFBL):
 
 
 _NEVER = 1e30  # [s]: a time that no step reaches (float32 holds it)
+# Fewer steps: the plan's own bounces amplify rounding; many more: isolated
+# excursions follow the equivalent rate, which misses them (docs/conventions.md).
+_BOUNCE_STEPS = 25.0
 
 
 def _first_root(y0, v0, a):
@@ -523,6 +532,15 @@ def _time_outside(span, y0, v0, inner, outer):
     # amplitude, which a step cannot hold to rounding (the plan would amplify it).
     mean = jnp.maximum(rest - cycle, 0.0) * (up / cycle)
     return jnp.where(above, jnp.minimum(span, t1), 0.0) + exact + mean
+
+
+def _fast_bounce(y0, v0, inner, outer, span):
+    """Whether ``y`` of :func:`_time_outside` bounces on 0 (``inner > 0 > outer``) in
+    cycles shorter than ``span``, the cycle's length from the speed at which it crosses."""
+    bounces = (inner > 0) & (outer < 0)
+    speed = jnp.sqrt(jnp.maximum(v0 * v0 - 2 * jnp.where(y0 > 0, outer, inner) * y0, 0.0))
+    cycle = 2 * speed * (1 / jnp.where(bounces, -outer, 1.0) + 1 / jnp.where(bounces, inner, 1.0))
+    return bounces & (cycle < span)
 
 
 class ARFBL(AbstractRobustFBL):
@@ -565,15 +583,18 @@ class ARFBL(AbstractRobustFBL):
       are solved for.  The later stages evaluate the plant at the planned rho, and the
       step's velocity and position are corrected for the planned rho's kinks, which the
       stages' quadrature does not see.  A decreasing law's decay is planned from its
-      rate at the step's start.  Under an adaptive integrator this is
-      ``"equivalent"``.  It meets an exact switched solution where the equivalent
-      treatment misses a sub-step excursion (docs/conventions.md); it runs about as
-      fast as the equivalent treatment and compiles in up to twice its time.  Where
-      the state bounces on the face, the plan's bounces (in cycles of a few steps,
-      where the exact solution's are far shorter than a step) amplify the step's
-      rounding: two programs that round differently (a batch and a single run) agree
-      to within their ripple in rho (about 1 % of it), not to rounding; there the
-      equivalent treatment is the closer to the exact solution.
+      rate at the step's start.  Where the state bounces on the face ``||z|| = eps``
+      in cycles shorter than ``bounce_steps`` steps (default 25; the cycle from the
+      speed at which the state crosses the face), the step follows the equivalent treatment's rate instead: the plan
+      cannot hold such bounces' phase to rounding (it would bounce in cycles of a few
+      steps where the exact solution's are far shorter than a step, and two programs
+      that round differently, a batch and a single run, would part by up to 1 % of
+      rho), while their average is the equivalent rate.  An isolated excursion, whose
+      cycle includes its return from deep inside the layer, is planned.  Under an
+      adaptive integrator this is ``"equivalent"``.  It meets an exact switched
+      solution where the equivalent treatment misses a sub-step excursion
+      (docs/conventions.md); it runs at about the equivalent treatment's rate and
+      compiles in up to twice its time.
     - ``"pointwise"``: the indicators evaluated at every stage, as a naive
       implementation (and a sampled-data controller) does; at a 1 ms step rho then grows
       in quanta of ``k_rho dt / 6`` and overshoots the sliding solution.
@@ -616,6 +637,7 @@ class ARFBL(AbstractRobustFBL):
     rho_min: Float[Array, ""] = eqx.field(default=0.0, converter=jnp.asarray)
     rho0: Float[Array, ""] = eqx.field(default=0.0, converter=jnp.asarray)
     beta: Float[Array, ""] | None = eqx.field(default=None, converter=lambda x: x if x is None else jnp.asarray(x))
+    bounce_steps: Float[Array, ""] = eqx.field(default=_BOUNCE_STEPS, converter=jnp.asarray)
 
     def __check_init__(self):
         if self.beta is not None:
@@ -635,6 +657,7 @@ class ARFBL(AbstractRobustFBL):
         check_range("gamma", self.gamma, lambda v: (v > 0) & (v <= 1), "in (0, 1]")
         check_range("rho_min", self.rho_min, lambda v: v >= 0, ">= 0")
         check_range("rho0", self.rho0, lambda v: v >= 0, ">= 0")
+        check_range("bounce_steps", self.bounce_steps, lambda v: v >= 0, ">= 0")
 
     def init_state(self, n_joints):
         return self.rho0
@@ -696,7 +719,8 @@ class ARFBL(AbstractRobustFBL):
         gap, gap_rate = (z_norm - self.eps) * (z_norm + self.eps), 2 * z_norm * z_rate
         inner = 2 * (z_rate * z_rate + z_norm * f.z_rate_rate)
         per_rate = 2 * z_norm * f.z_rate_slope
-        out = _time_outside(dt, gap, gap_rate, inner, inner + per_rate * k)
+        pushed = inner + per_rate * k  # outside, growing at k_rho
+        out = _time_outside(dt, gap, gap_rate, inner, pushed)
         mean = jnp.where(out > 0, grown(out) / jnp.where(out > 0, out, 1.0), k)
         outer = inner + per_rate * mean
         # At the stages, the step's end, and the midpoints of four quarters (for the
@@ -709,7 +733,10 @@ class ARFBL(AbstractRobustFBL):
             delta = delta + (state - self.rho_min) * jnp.expm1(-decay * times)
         n = offsets.shape[0]
         stages, end, quarters = state + delta[:n], state + delta[n], delta[n + 1 :]
-        return StepPlan(stages, end, jnp.sum(quarters) * dt / 4, jnp.sum((dt - mid) * quarters) * dt / 4)
+        integral, moment = jnp.sum(quarters) * dt / 4, jnp.sum((dt - mid) * quarters) * dt / 4
+        return StepPlan(
+            stages, end, integral, moment, ~_fast_bounce(gap, gap_rate, inner, pushed, self.bounce_steps * dt)
+        )
 
     def rho_dot(self, rho_state, V_dot, z_norm, surfaces: Surfaces | None = None) -> Float[Array, ""]:
         """The adaptive law's rate; ``surfaces`` given: the equivalent-control treatment
@@ -821,6 +848,7 @@ def _arfbl(model, gains, p, switching, sliding, relaxation, rho0):
         gamma=p["gamma"],
         rho_min=p["rho_min"],
         rho0=rho0,
+        bounce_steps=p["bounce_steps"],
         beta=None if known_zero(p["beta"]) else p["beta"],
     )
 
@@ -858,6 +886,12 @@ register_controller(
             0.5, "ARFBL, `layer`: the inner layer ||z|| < gamma eps (hysteresis)", low=0.0, high=1.0, low_open=True
         ),
         "rho_min": Option(0.0, "ARFBL, `leakage` and `layer`: the value rho decays toward", low=0.0),
+        "bounce_steps": Option(
+            _BOUNCE_STEPS,
+            "ARFBL, `switched`: bounces on ||z|| = eps in cycles shorter than this many steps follow the "
+            "equivalent treatment's rate (their average) instead of the plan",
+            low=0.0,
+        ),
     },
     needs=(*_SWITCHED, "sliding", "relaxation", "rho0"),
     doc="adaptive robust feedback linearisation (eqs. 14, 12 with eq. 15 or 18)",

@@ -548,7 +548,9 @@ def _planned_step(tableau, t, y, dt, args, phase, rotations):
     (:attr:`~arfbl_jax.AbstractController.plans_steps`): the closed loop linearised at
     the step's start gives the plan; the later stages evaluate the plant at the planned
     states; the velocity and position are then corrected, to first order in the
-    state, for what the stages' quadrature misses of the planned state (its kinks)."""
+    state, for what the stages' quadrature misses of the planned state (its kinks).
+    Where the plan does not hold (:class:`~arfbl_jax.StepPlan`'s ``planned``) the
+    stages follow the controller's response rate instead, as :func:`closed_loop`'s."""
     plant, controller, reference, loop = args
     q, qdot, state = y
     t = jnp.asarray(t, dtype=float)
@@ -558,15 +560,21 @@ def _planned_step(tableau, t, y, dt, args, phase, rotations):
     dtype = jnp.result_type(*jax.tree.leaves(y))
     c = jnp.asarray(tableau.c, dtype)
     plan = controller.plan_step(state, diagnostics, slopes, dt, c * dt)
+    always = plan.planned is True  # static: the stages need no linearisation
+    pick = lambda planned, free: jax.tree.map(lambda a, b: jnp.where(plan.planned, a, b), planned, free)
+    zeros = jax.tree.map(jnp.zeros_like, state)
 
     def stage_field(t, y, extra):
         r, x = extra
-        qdd, obs, _, _ = _evaluate(t, y[0], y[1], x, plant, controller, reference, loop, phase(r))
-        return (y[1], qdd, jax.tree.map(jnp.zeros_like, x)), obs
+        if always:
+            qdd, obs, _, _ = _evaluate(t, y[0], y[1], x, plant, controller, reference, loop, phase(r))
+            return (y[1], qdd, zeros), obs
+        (_, qdd, rate), obs = closed_loop(t, (y[0], y[1], pick(x, y[2])), *args, phase=phase(r))
+        return (y[1], qdd, pick(zeros, rate)), obs
 
-    zeros = jax.tree.map(jnp.zeros_like, state)
+    rate0 = zeros if always else pick(zeros, controller.response_rate(state, diagnostics, slopes))
     later = (jax.tree.map(lambda x: x[1:], rotations), plan.stages)
-    (q1, qdot1, _), obs = _erk_step(tableau, stage_field, t, y, dt, later, f0=((qdot, qdd, zeros), obs))
+    (q1, qdot1, free), obs = _erk_step(tableau, stage_field, t, y, dt, later, f0=((qdot, qdd, rate0), obs))
     # What the stages' quadrature makes of the planned state's deviation: b^T D dt for
     # the velocity, (b^T A) D dt^2 for the position (D: the stages' deviations).
     b = np.asarray(tableau.b_sol)
@@ -576,14 +584,14 @@ def _planned_step(tableau, t, y, dt, args, phase, rotations):
     weights = lambda w: jax.tree.map(
         lambda x0, x: jnp.tensordot(jnp.asarray(w[1:], dtype), x - x0, 1), state, plan.stages
     )
-    missed = lambda exact, w, scale: jax.tree.map(lambda e, r: e - scale * r, exact, weights(w))
+    missed = lambda exact, w, scale: pick(jax.tree.map(lambda e, r: e - scale * r, exact, weights(w)), zeros)
     dv, dq = missed(plan.integral, b, dt), missed(plan.moment, b @ a, dt * dt)
     leaves = jax.tree.leaves(state)
     if len(leaves) == 1 and leaves[0].shape == ():  # one scalar (ARFBL's rho): the response scales
         dv, dq = (qdd_ones * jax.tree.leaves(x)[0] for x in (dv, dq))
     else:
         dv, dq = (along(x)[0] for x in (dv, dq))
-    return (q1 + dq, qdot1 + dv, plan.end), obs
+    return (q1 + dq, qdot1 + dv, pick(plan.end, free)), obs
 
 
 def _zeros(shapes):
