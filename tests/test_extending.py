@@ -104,6 +104,18 @@ def test_a_planned_state_is_integrated_through_its_kinks(plant, gains, reference
     assert planned < clock / 2 and sampled > 1000 * planned
 
 
+class SetAside(KinkedPD):
+    def plan_step(self, x, diagnostics, slopes, dt, offsets):
+        return super().plan_step(x, diagnostics, slopes, dt, offsets)._replace(planned=jnp.asarray(True))
+
+
+def test_a_plan_set_aside_needs_slopes(plant, gains, reference):
+    """Where a plan does not hold, the stages follow the response rate with its Slopes:
+    a controller without them is told so, by name."""
+    with pytest.raises(ValueError, match="SetAside.*uses_slopes"):
+        aj.simulate(plant, SetAside(gains, jnp.zeros(2), "planned"), reference, t1=0.01)
+
+
 # A module of the user's, next to their spec: it registers the controller defined above
 # (tests/ is on sys.path).
 PLUGIN = """

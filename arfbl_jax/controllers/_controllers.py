@@ -170,11 +170,12 @@ class StepPlan(NamedTuple):
     integrator's later stages evaluate (stacked on a leading axis); ``end``, at the
     step's end; ``integral`` and ``moment``, ``int_0^dt (x(t + s) - x(t)) ds`` and
     ``int_0^dt (dt - s) (x(t + s) - x(t)) ds`` (the loop corrects the step's velocity
-    and position by what its stages' quadrature misses of them); ``planned``, where the
-    plan holds (a boolean array: where it is false the step is integrated as without a
-    plan, its stages following :meth:`AbstractController.response_rate` with their
-    :class:`Slopes`, and the plan's other fields are unused).  ``planned = True`` (a
-    Python bool, the default) says that it always holds: the stages then skip the
+    and position by what its stages' quadrature misses of them); ``planned``, whether the
+    plan holds.  A controller that :attr:`~AbstractController.uses_slopes` may give a
+    boolean scalar: where it is false the step is integrated as without a plan, its
+    stages following :meth:`AbstractController.response_rate` with their
+    :class:`Slopes` (all stages are then linearised), and the plan's other fields are
+    unused.  Any other leaves it ``True`` (the default): its later stages skip the
     linearisation."""
 
     stages: PyTree
@@ -593,8 +594,9 @@ class ARFBL(AbstractRobustFBL):
       cycle includes its return from deep inside the layer, is planned.  Under an
       adaptive integrator this is ``"equivalent"``.  It meets an exact switched
       solution where the equivalent treatment misses a sub-step excursion
-      (docs/conventions.md); it runs at about the equivalent treatment's rate and
-      compiles in up to twice its time.
+      (docs/conventions.md); it runs at 0.7-0.8x the equivalent treatment's rate on
+      the RR arm (the plan's scalar arithmetic is not small beside a 2-joint arm's
+      dynamics) and compiles in about 1.3 times its time.
     - ``"pointwise"``: the indicators evaluated at every stage, as a naive
       implementation (and a sampled-data controller) does; at a 1 ms step rho then grows
       in quanta of ``k_rho dt / 6`` and overshoots the sliding solution.

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int, PRNGKeyArray, PyTree
 
-from ..controllers._controllers import AbstractController, Response, Signals, Slopes
+from ..controllers._controllers import AbstractController, Response, Signals, Slopes, StepPlan
 from ..core._misc import dot, materialised, sum_terms
 from ..core._programs import persistent_jit
 from ..core._references import AbstractReference
@@ -498,7 +498,7 @@ def _stage_state(tree):
     return jax.tree.unflatten(treedef, materialised(*leaves)) if leaves else tree
 
 
-def _erk_step(tableau, field, t, y, dt, extras=None, f0=None):
+def _erk_step(tableau, field, t, y, dt, extras=None, f0=None, memo=None):
     """One step of the explicit Runge--Kutta method of a diffrax ``ButcherTableau``.
     ``field(t, y, *extra)`` gives the rate and what is observed there, ``(k, aux)``;
     the step returns the new state and the ``aux`` of its first stage, at ``(t, y)``.
@@ -506,8 +506,12 @@ def _erk_step(tableau, field, t, y, dt, extras=None, f0=None):
     are a loop, so that ``field`` is traced once; other tableaus are unrolled.  Given
     ``f0 = field(t, y)`` the loop starts at the second stage, else at the first.
     ``extras``, if given, holds one more argument of ``field`` for each stage the loop
-    evaluates (stacked on a leading axis)."""
+    evaluates (stacked on a leading axis).  Given ``memo``, a value handed from each
+    stage to the next, ``field(t, y, *extra, memo)`` gives ``(k, aux, memo)`` and the
+    step returns the last stage's ``memo`` too."""
     extra = lambda i: () if extras is None else (jax.tree.map(lambda x: x[i], extras),)
+    with_memo = memo is not None
+    call = field if with_memo else lambda *a: (*field(*a[:-1]), None)
 
     def combine(weights, ks):
         return jax.tree.map(lambda y0, *k: y0 + dt * sum(w * kk for w, kk in zip(weights, k) if w != 0), y, *ks)
@@ -521,26 +525,30 @@ def _erk_step(tableau, field, t, y, dt, extras=None, f0=None):
         b = jnp.asarray(tableau.b_sol if first else tableau.b_sol[1:], dtype)
 
         def stage(carry, i):
-            k, total = carry
+            k, total, m = carry
             y_i = _stage_state(jax.tree.map(lambda y0, kk: y0 + a[i] * dt * kk, y, k))
-            k, out = field(t + c[i] * dt, y_i, *extra(i))
-            return (k, jax.tree.map(lambda s, kk: s + b[i] * kk, total, k)), out
+            k, out, m = call(t + c[i] * dt, y_i, *extra(i), m)
+            return (k, jax.tree.map(lambda s, kk: s + b[i] * kk, total, k), m), out
 
         if first:
             zeros = jax.tree.map(jnp.zeros_like, y)
-            (_, total), out = jax.lax.scan(stage, (zeros, zeros), jnp.arange(len(b)))
+            (_, total, memo), out = jax.lax.scan(stage, (zeros, zeros, memo), jnp.arange(len(b)))
             aux = jax.tree.map(lambda x: x[0], out)
         else:
             total = jax.tree.map(lambda k: tableau.b_sol[0] * k, f0[0])
-            _, total = jax.lax.fori_loop(0, len(b), lambda i, carry: stage(carry, i)[0], (f0[0], total))
+            body = lambda i, carry: stage(carry, i)[0]
+            _, total, memo = jax.lax.fori_loop(0, len(b), body, (f0[0], total, memo))
             aux = f0[1]
-        return jax.tree.map(lambda y0, s: y0 + dt * s, y, total), aux
-    later = 0 if f0 is not None else 1  # the index in extras of the second stage
-    k0, aux = field(t, y, *extra(0)) if f0 is None else f0
-    ks = [k0]
-    for i, (c, a_row) in enumerate(zip(tableau.c, tableau.a_lower)):
-        ks.append(field(t + c * dt, _stage_state(combine(a_row, ks)), *extra(i + later))[0])
-    return combine(tableau.b_sol, ks), aux
+        y1 = jax.tree.map(lambda y0, s: y0 + dt * s, y, total)
+    else:
+        later = 0 if f0 is not None else 1  # the index in extras of the second stage
+        (k0, aux, memo) = call(t, y, *extra(0), memo) if f0 is None else (*f0, memo)
+        ks = [k0]
+        for i, (c, a_row) in enumerate(zip(tableau.c, tableau.a_lower)):
+            k, _, memo = call(t + c * dt, _stage_state(combine(a_row, ks)), *extra(i + later), memo)
+            ks.append(k)
+        y1 = combine(tableau.b_sol, ks)
+    return (y1, aux, memo) if with_memo else (y1, aux)
 
 
 def _planned_step(tableau, t, y, dt, args, phase, rotations):
@@ -549,32 +557,51 @@ def _planned_step(tableau, t, y, dt, args, phase, rotations):
     the step's start gives the plan; the later stages evaluate the plant at the planned
     states; the velocity and position are then corrected, to first order in the
     state, for what the stages' quadrature misses of the planned state (its kinks).
-    Where the plan does not hold (:class:`~arfbl_jax.StepPlan`'s ``planned``) the
-    stages follow the controller's response rate instead, as :func:`closed_loop`'s."""
+    A controller that :attr:`~arfbl_jax.AbstractController.uses_slopes` may set its
+    plan aside (:class:`~arfbl_jax.StepPlan`'s ``planned``): its stages are all
+    linearised, as :func:`closed_loop`'s, and follow its response rate where the plan
+    does not hold; the first stage makes the plan and hands it on."""
     plant, controller, reference, loop = args
     q, qdot, state = y
     t = jnp.asarray(t, dtype=float)
-    phase0 = phase(jax.tree.map(lambda x: x[0], rotations))
-    field = lambda t, q, qdot, x: _evaluate(t, q, qdot, x, plant, controller, reference, loop, phase0)[:3]
-    qdd, obs, diagnostics, slopes, (qdd_ones, _, _), along = _linearised(field, t, q, qdot, state)
     dtype = jnp.result_type(*jax.tree.leaves(y))
-    c = jnp.asarray(tableau.c, dtype)
-    plan = controller.plan_step(state, diagnostics, slopes, dt, c * dt)
-    always = plan.planned is True  # static: the stages need no linearisation
-    pick = lambda planned, free: jax.tree.map(lambda a, b: jnp.where(plan.planned, a, b), planned, free)
+    offsets = jnp.asarray(tableau.c, dtype) * dt
+    field = lambda t, q, qdot, x, r: _evaluate(t, q, qdot, x, plant, controller, reference, loop, phase(r))[:3]
     zeros = jax.tree.map(jnp.zeros_like, state)
+    pick = lambda plan, planned, free: jax.tree.map(lambda u, v: jnp.where(plan.planned, u, v), planned, free)
+    r0 = jax.tree.map(lambda x: x[0], rotations)
+    if controller.uses_slopes:
 
-    def stage_field(t, y, extra):
-        r, x = extra
-        if always:
-            qdd, obs, _, _ = _evaluate(t, y[0], y[1], x, plant, controller, reference, loop, phase(r))
+        def stage_field(t, y, extra, plan):
+            r, i = extra  # i: the stage; at the first, ``plan`` holds nothing (planned False)
+            x = pick(plan, jax.tree.map(lambda s: s[jnp.maximum(i - 1, 0)], plan.stages), y[2])
+            qdd, obs, diagnostics, slopes, (qdd_ones, _, _), _ = _linearised(lambda *a: field(*a, r), t, y[0], y[1], x)
+            made = lambda: controller.plan_step(state, diagnostics, slopes, dt, offsets)
+            plan = jax.lax.cond(i == 0, made, lambda: plan)
+            rate = pick(plan, zeros, controller.response_rate(x, diagnostics, slopes))
+            return (y[1], qdd, rate), (obs, qdd_ones), plan
+
+        n = len(tableau.c) + 1
+        stacked = jax.tree.map(lambda x: jnp.zeros((n - 1, *x.shape), x.dtype), state)
+        none = StepPlan(stacked, zeros, zeros, zeros, jnp.asarray(False))
+        stages = (rotations, jnp.arange(n))
+        (q1, qdot1, free), (obs, qdd_ones), plan = _erk_step(tableau, stage_field, t, y, dt, stages, memo=none)
+        along = lambda v: jax.jvp(lambda x: field(t, q, qdot, x, r0), (state,), (v,))[1]
+    else:  # the plan always holds: the later stages need no linearisation
+        qdd, obs, diagnostics, slopes, (qdd_ones, _, _), along = _linearised(
+            lambda *a: field(*a, r0), t, q, qdot, state
+        )
+        plan = controller.plan_step(state, diagnostics, slopes, dt, offsets)
+        if plan.planned is not True:
+            raise ValueError(f"{type(controller).__name__}: a plan set aside (planned) needs uses_slopes")
+
+        def stage_field(t, y, extra):
+            r, x = extra
+            qdd, obs, _ = field(t, y[0], y[1], x, r)
             return (y[1], qdd, zeros), obs
-        (_, qdd, rate), obs = closed_loop(t, (y[0], y[1], pick(x, y[2])), *args, phase=phase(r))
-        return (y[1], qdd, pick(zeros, rate)), obs
 
-    rate0 = zeros if always else pick(zeros, controller.response_rate(state, diagnostics, slopes))
-    later = (jax.tree.map(lambda x: x[1:], rotations), plan.stages)
-    (q1, qdot1, free), obs = _erk_step(tableau, stage_field, t, y, dt, later, f0=((qdot, qdd, rate0), obs))
+        later = (jax.tree.map(lambda x: x[1:], rotations), plan.stages)
+        (q1, qdot1, free), obs = _erk_step(tableau, stage_field, t, y, dt, later, f0=((qdot, qdd, zeros), obs))
     # What the stages' quadrature makes of the planned state's deviation: b^T D dt for
     # the velocity, (b^T A) D dt^2 for the position (D: the stages' deviations).
     b = np.asarray(tableau.b_sol)
@@ -584,14 +611,14 @@ def _planned_step(tableau, t, y, dt, args, phase, rotations):
     weights = lambda w: jax.tree.map(
         lambda x0, x: jnp.tensordot(jnp.asarray(w[1:], dtype), x - x0, 1), state, plan.stages
     )
-    missed = lambda exact, w, scale: pick(jax.tree.map(lambda e, r: e - scale * r, exact, weights(w)), zeros)
+    missed = lambda exact, w, scale: pick(plan, jax.tree.map(lambda e, r: e - scale * r, exact, weights(w)), zeros)
     dv, dq = missed(plan.integral, b, dt), missed(plan.moment, b @ a, dt * dt)
     leaves = jax.tree.leaves(state)
     if len(leaves) == 1 and leaves[0].shape == ():  # one scalar (ARFBL's rho): the response scales
         dv, dq = (qdd_ones * jax.tree.leaves(x)[0] for x in (dv, dq))
     else:
         dv, dq = (along(x)[0] for x in (dv, dq))
-    return (q1 + dq, qdot1 + dv, pick(plan.end, free)), obs
+    return (q1 + dq, qdot1 + dv, pick(plan, plan.end, free)), obs
 
 
 def _zeros(shapes):
