@@ -586,11 +586,12 @@ class ARFBL(AbstractRobustFBL):
       stages' quadrature does not see.  A decreasing law's decay is planned from its
       rate at the step's start.  Where the state bounces on the face ``||z|| = eps``
       in cycles shorter than ``bounce_steps`` steps (default 25; the cycle from the
-      speed at which the state crosses the face), the step follows the equivalent treatment's rate instead: the plan
-      cannot hold such bounces' phase to rounding (it would bounce in cycles of a few
-      steps where the exact solution's are far shorter than a step, and two programs
-      that round differently, a batch and a single run, would part by up to 1 % of
-      rho), while their average is the equivalent rate.  An isolated excursion, whose
+      speed at which the state crosses the face), the step follows the equivalent
+      treatment's rate instead: the plan cannot hold such bounces' phase to rounding
+      (it would bounce in cycles of a few steps where the exact solution's are far
+      shorter than a step, and two programs that round differently, a batch and a
+      single run, would part by up to 1 % of rho), while their average is the
+      equivalent rate.  An isolated excursion, whose
       cycle includes its return from deep inside the layer, is planned.  Under an
       adaptive integrator this is ``"equivalent"``.  It meets an exact switched
       solution where the equivalent treatment misses a sub-step excursion
