@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, PyTree
 
-from ..core._misc import check_range, dot, known_zero, matvec, safe_norm, solve
+from ..core._misc import check_range, dot, known_zero, materialised, matvec, safe_norm, solve
 from ..plants._dynamics import AbstractModel
 from ._bounds import RobustBounds
 from ._registry import Option, Param, register_controller
@@ -525,6 +525,9 @@ def _time_outside(span, y0, v0, inner, outer):
     speed = jnp.maximum(jnp.abs(v0 + a * jnp.where(t1 < _NEVER, t1, 0.0)), 1e-30)
     up = jnp.where(outer < 0, 2 * speed / jnp.where(outer < 0, -outer, 1.0), _NEVER)
     down = jnp.where(inner > 0, 2 * speed / jnp.where(inner > 0, inner, 1.0), _NEVER)
+    # Materialised: XLA's CPU fusion would recompute them (a square root, divisions)
+    # for each of the times a plan asks for.
+    t1, up, down = materialised(t1, up, down)
     rest = jnp.maximum(span - t1, 0.0)
     cycle = up + down
     first = jnp.minimum(rest, cycle)
