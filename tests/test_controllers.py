@@ -181,8 +181,9 @@ def test_time_outside_solves_the_switched_parabola():
     single crossings and excursions out and back; later bounces count at their mean
     fraction ``inner / (inner - outer)``, so that the result is off by less than one
     excursion (their phase is not resolved)."""
-    from arfbl_jax.controllers._controllers import _time_outside
+    from arfbl_jax.controllers._controllers import _Excursions
 
+    _time_outside = lambda span, *a: _Excursions.of(*a).time_above(span)
     rng = np.random.default_rng(0)
     n = 300
     y0 = rng.uniform(-1e-3, 1e-3, n) * rng.choice([1.0, 1e-3], n)
@@ -208,9 +209,11 @@ def test_a_fast_bounce_is_told_from_an_excursion():
     """The switched treatment follows the equivalent rate where ``||z||^2 - eps^2``
     bounces on 0 in cycles shorter than the span: ``2 v (1 / |outer| + 1 / inner)``
     at the speed ``v`` with which it crosses, from the state's start inside or out."""
-    from arfbl_jax.controllers._controllers import _fast_bounce
+    from arfbl_jax.controllers._controllers import _Excursions
 
-    fast = lambda y0, v0, inner, outer, span: bool(_fast_bounce(*map(jnp.asarray, (y0, v0, inner, outer, span))))
+    fast = lambda y0, v0, inner, outer, span: bool(
+        _Excursions.of(*map(jnp.asarray, (y0, v0, inner, outer))).bounces_within(span)
+    )
     assert fast(0.0, 0.3, 2e3, -6e3, 1e-3)  # a cycle of 0.4 ms
     assert not fast(0.0, 3.0, 2e3, -6e3, 1e-3)  # 4 ms
     assert fast(-1e-4, 0.0, 2e3, -6e3, 1e-3) and not fast(-1e-4, 0.0, 2e3, -6e3, 5e-4)  # crosses at 0.63: 0.84 ms

@@ -512,39 +512,47 @@ def _first_root(y0, v0, a):
     return jnp.where(real, first, _NEVER)
 
 
-def _time_outside(span, y0, v0, inner, outer):
-    """The time in ``[0, span]`` that ``y`` spends above 0, where ``y(0) = y0``,
-    ``y'(0) = v0`` and ``y'' = outer`` above 0, ``inner`` below (``y = ||z||^2 - eps^2``
-    in the hard law: rho enters its acceleration, so the face is crossed, not slid on).
-    After the first crossing the motion is periodic: excursions of ``2 |v| / |outer|``
-    above, ``2 |v| / inner`` below, with ``v`` the crossing's speed; the first full
-    cycle is counted exactly, later ones at their mean fraction."""
-    above = (y0 > 0) | ((y0 == 0) & (v0 > 0))
-    a = jnp.where(above, outer, inner)
-    t1 = _first_root(y0, v0, a)
-    speed = jnp.maximum(jnp.abs(v0 + a * jnp.where(t1 < _NEVER, t1, 0.0)), 1e-30)
-    up = jnp.where(outer < 0, 2 * speed / jnp.where(outer < 0, -outer, 1.0), _NEVER)
-    down = jnp.where(inner > 0, 2 * speed / jnp.where(inner > 0, inner, 1.0), _NEVER)
-    # Materialised: XLA's CPU fusion would recompute them (a square root, divisions)
-    # for each of the times a plan asks for.
-    t1, up, down = materialised(t1, up, down)
-    rest = jnp.maximum(span - t1, 0.0)
-    cycle = up + down
-    first = jnp.minimum(rest, cycle)
-    exact = jnp.where(above, jnp.clip(first - down, 0.0, up), jnp.minimum(first, up))
-    # Later cycles at their mean fraction: their phase would hang on the bounces'
-    # amplitude, which a step cannot hold to rounding (the plan would amplify it).
-    mean = jnp.maximum(rest - cycle, 0.0) * (up / cycle)
-    return jnp.where(above, jnp.minimum(span, t1), 0.0) + exact + mean
+class _Excursions(NamedTuple):
+    """The motion of ``y`` with ``y(0) = y0``, ``y'(0) = v0`` and ``y'' = outer``
+    above 0, ``inner`` below (``y = ||z||^2 - eps^2`` in the hard law: rho enters its
+    acceleration, so the face is crossed, not slid on).  After the first crossing, at
+    ``t1``, it is periodic: excursions of ``up = 2 |v| / |outer|`` above and ``down =
+    2 |v| / inner`` below, with ``v`` the crossing's speed (:data:`_NEVER` where
+    there is no return)."""
 
+    above: Bool[Array, ""]
+    t1: Float[Array, ""]
+    up: Float[Array, ""]
+    down: Float[Array, ""]
 
-def _fast_bounce(y0, v0, inner, outer, span):
-    """Whether ``y`` of :func:`_time_outside` bounces on 0 (``inner > 0 > outer``) in
-    cycles shorter than ``span``, the cycle's length from the speed at which it crosses."""
-    bounces = (inner > 0) & (outer < 0)
-    speed = jnp.sqrt(jnp.maximum(v0 * v0 - 2 * jnp.where(y0 > 0, outer, inner) * y0, 0.0))
-    cycle = 2 * speed * (1 / jnp.where(bounces, -outer, 1.0) + 1 / jnp.where(bounces, inner, 1.0))
-    return bounces & (cycle < span)
+    @classmethod
+    def of(cls, y0, v0, inner, outer) -> "_Excursions":
+        above = (y0 > 0) | ((y0 == 0) & (v0 > 0))
+        a = jnp.where(above, outer, inner)
+        t1 = _first_root(y0, v0, a)
+        speed = jnp.maximum(jnp.abs(v0 + a * jnp.where(t1 < _NEVER, t1, 0.0)), 1e-30)
+        up = jnp.where(outer < 0, 2 * speed / jnp.where(outer < 0, -outer, 1.0), _NEVER)
+        down = jnp.where(inner > 0, 2 * speed / jnp.where(inner > 0, inner, 1.0), _NEVER)
+        # Materialised: XLA's CPU fusion would recompute them (a square root, divisions)
+        # for each of the times a plan asks for.
+        return cls(above, *materialised(t1, up, down))
+
+    def time_above(self, span):
+        """The time in ``[0, span]`` spent above 0: the first full cycle after the
+        first crossing exactly, later ones at their mean fraction."""
+        above, t1, up, down = self
+        rest = jnp.maximum(span - t1, 0.0)
+        cycle = up + down
+        first = jnp.minimum(rest, cycle)
+        exact = jnp.where(above, jnp.clip(first - down, 0.0, up), jnp.minimum(first, up))
+        # Later cycles at their mean fraction: their phase would hang on the bounces'
+        # amplitude, which a step cannot hold to rounding (the plan would amplify it).
+        mean = jnp.maximum(rest - cycle, 0.0) * (up / cycle)
+        return jnp.where(above, jnp.minimum(span, t1), 0.0) + exact + mean
+
+    def bounces_within(self, span) -> Bool[Array, ""]:
+        """Whether ``y`` bounces on 0 (``inner > 0 > outer``) in cycles shorter than ``span``."""
+        return self.up + self.down < span
 
 
 class ARFBL(AbstractRobustFBL):
@@ -726,23 +734,22 @@ class ARFBL(AbstractRobustFBL):
         inner = 2 * (z_rate * z_rate + z_norm * f.z_rate_rate)
         per_rate = 2 * z_norm * f.z_rate_slope
         pushed = inner + per_rate * k  # outside, growing at k_rho
-        out = _time_outside(dt, gap, gap_rate, inner, pushed)
+        pushed_out = _Excursions.of(gap, gap_rate, inner, pushed)
+        out = pushed_out.time_above(dt)
         mean = jnp.where(out > 0, grown(out) / jnp.where(out > 0, out, 1.0), k)
         outer = inner + per_rate * mean
         # At the stages, the step's end, and the midpoints of four quarters (for the
         # integrals: a kink costs O((dt / 4)^2)), in one vector of times.
         mid = (jnp.arange(4, dtype=offsets.dtype) + 0.5) * dt / 4
         times = jnp.concatenate([offsets, jnp.full(1, dt, offsets.dtype), mid])
-        delta = grown(_time_outside(times, gap, gap_rate, inner, outer))
+        delta = grown(_Excursions.of(gap, gap_rate, inner, outer).time_above(times))
         if self.decrease:  # the decay, at its rate at the step's start
             decay = self._decay_coefficient(d["V_dot"], d["z_norm"])
             delta = delta + (state - self.rho_min) * jnp.expm1(-decay * times)
         n = offsets.shape[0]
         stages, end, quarters = state + delta[:n], state + delta[n], delta[n + 1 :]
         integral, moment = jnp.sum(quarters) * dt / 4, jnp.sum((dt - mid) * quarters) * dt / 4
-        return StepPlan(
-            stages, end, integral, moment, ~_fast_bounce(gap, gap_rate, inner, pushed, self.bounce_steps * dt)
-        )
+        return StepPlan(stages, end, integral, moment, ~pushed_out.bounces_within(self.bounce_steps * dt))
 
     def rho_dot(self, rho_state, V_dot, z_norm, surfaces: Surfaces | None = None) -> Float[Array, ""]:
         """The adaptive law's rate; ``surfaces`` given: the equivalent-control treatment

@@ -489,11 +489,9 @@ def _simulate(plant, controller, reference, e0, state0, divergence_threshold, lo
     return Solution(ts, obs, metrics, status)
 
 
-def _stage_state(tree):
-    # The state a later RK stage evaluates the closed loop at, y + dt sum_j a_ij k_j,
-    # materialised: XLA's CPU fusion would otherwise recompute it (its coefficient
-    # picked by the stage index) inside every fusion that reads it, about 30 per
-    # evaluation on the Panda.
+def _materialised_tree(tree):
+    # A tree's leaves behind one barrier (core._misc.materialised): where its values
+    # are read by many fusions, XLA's CPU fusion would recompute them in each.
     leaves, treedef = jax.tree.flatten(tree)
     return jax.tree.unflatten(treedef, materialised(*leaves)) if leaves else tree
 
@@ -526,7 +524,9 @@ def _erk_step(tableau, field, t, y, dt, extras=None, f0=None, memo=None):
 
         def stage(carry, i):
             k, total, m = carry
-            y_i = _stage_state(jax.tree.map(lambda y0, kk: y0 + a[i] * dt * kk, y, k))
+            # Materialised: a later stage's state, y + dt sum_j a_ij k_j (its coefficient
+            # picked by the stage index), is read by about 30 fusions on the Panda.
+            y_i = _materialised_tree(jax.tree.map(lambda y0, kk: y0 + a[i] * dt * kk, y, k))
             k, out, m = call(t + c[i] * dt, y_i, *extra(i), m)
             return (k, jax.tree.map(lambda s, kk: s + b[i] * kk, total, k), m), out
 
@@ -545,7 +545,7 @@ def _erk_step(tableau, field, t, y, dt, extras=None, f0=None, memo=None):
         (k0, aux, memo) = call(t, y, *extra(0), memo) if f0 is None else (*f0, memo)
         ks = [k0]
         for i, (c, a_row) in enumerate(zip(tableau.c, tableau.a_lower)):
-            k, _, memo = call(t + c * dt, _stage_state(combine(a_row, ks)), *extra(i + later), memo)
+            k, _, memo = call(t + c * dt, _materialised_tree(combine(a_row, ks)), *extra(i + later), memo)
             ks.append(k)
         y1 = combine(tableau.b_sol, ks)
     return (y1, aux, memo) if with_memo else (y1, aux)
@@ -576,7 +576,8 @@ def _planned_step(tableau, t, y, dt, args, phase, rotations):
             r, i = extra  # i: the stage; at the first, ``plan`` holds nothing (planned False)
             x = pick(plan, jax.tree.map(lambda s: s[jnp.maximum(i - 1, 0)], plan.stages), y[2])
             qdd, obs, diagnostics, slopes, (qdd_ones, _, _), _ = _linearised(lambda *a: field(*a, r), t, y[0], y[1], x)
-            made = lambda: controller.plan_step(state, diagnostics, slopes, dt, offsets)
+            # Materialised: the plan reads the linearisation's diagnostics in many fusions.
+            made = lambda: controller.plan_step(state, *_materialised_tree((diagnostics, slopes)), dt, offsets)
             plan = jax.lax.cond(i == 0, made, lambda: plan)
             rate = pick(plan, zeros, controller.response_rate(x, diagnostics, slopes))
             return (y[1], qdd, rate), (obs, qdd_ones), plan
@@ -654,7 +655,7 @@ def _fixed(observe, y0, args, n_samples, per_save, marks, integ):
             y, obs = _erk_step(tableau, stage_field, t, y, integ.dt, stage_rotations)
         # Materialised together: two fusions, one for each of the sines and cosines,
         # would each read the step's phasor and rotation again.
-        return y, _stage_state(reference.shift(p, step_rotation)), obs
+        return y, _materialised_tree(reference.shift(p, step_rotation)), obs
 
     def sample(carry):
         k, y, p, acc = carry
