@@ -569,27 +569,7 @@ class ARFBL(AbstractRobustFBL):
     ``||z|| = eps`` is crossed, in single excursions or in bounces of which rho's rate
     averages to the equivalent one.  ``sliding`` says how a fixed step treats this:
 
-    - ``"switched"`` (default): rho is planned over each step (:meth:`plan_step`) from the
-      closed loop linearised at the step's start, as the exact solution of a local
-      model (``V_dot`` and ``||z||^2 - eps^2`` with rates affine in time and in rho's
-      rate), so that the times within the step at which the state enters and leaves
-      the growth region (and how long it spends outside the layer over any bounces)
-      are solved for.  The later stages evaluate the plant at the planned rho, and the
-      step's velocity and position are corrected for the planned rho's kinks, which the
-      stages' quadrature does not see.  A decreasing law's decay is planned from its
-      rate at the step's start.  Where the state bounces on the face ``||z|| = eps``
-      in cycles shorter than ``bounce_steps`` steps (default 25; the cycle from the
-      speed at which the state crosses the face), the step follows the equivalent
-      treatment's rate instead: the plan cannot hold such bounces' phase to rounding
-      (it would bounce in cycles of a few steps where the exact solution's are far
-      shorter than a step, and two programs that round differently, a batch and a
-      single run, would part by up to 1 % of rho), while their average is the
-      equivalent rate.  An isolated excursion, whose
-      cycle includes its return from deep inside the layer, is planned.  Against an
-      exact switched solution it is within 2e-4 rad and 1 % of rho(T) at 1 ms on
-      every case tested (docs/conventions.md).  Under an adaptive integrator this
-      is ``"equivalent"``.
-    - ``"equivalent"``: each face has a residual, affine in rho
+    - ``"equivalent"`` (default): each face has a residual, affine in rho
       (:class:`Surfaces`): ``r_V = V_dot + eps1`` and ``r_z = d||z||/dt + (||z|| - eps)
       / (4 relaxation)`` (a reaching law onto ``||z|| = eps``, critically damped with
       rho's relaxation).  With slope ``s = dr/d rho < 0``, the rate
@@ -606,10 +586,29 @@ class ARFBL(AbstractRobustFBL):
       at half the step: the treatment then converges to the sliding solution as the
       step shrinks.  It costs one linearisation of
       the closed loop per evaluation, about twice the pointwise law's time, and
-      lands softly on the face ``||z|| = eps``, where the exact solution crosses it:
-      it misses sub-step excursions out of the layer (docs/conventions.md), which the
-      switched treatment plans, at 0.9-1.0x its rate and a first call about 1.4
-      times as long.
+      lands softly on the face ``||z|| = eps``, where the exact solution crosses it.
+    - ``"switched"``: rho is planned over each step (:meth:`plan_step`) from the
+      closed loop linearised at the step's start, as the exact solution of a local
+      model (``V_dot`` and ``||z||^2 - eps^2`` with rates affine in time and in rho's
+      rate), so that the times within the step at which the state enters and leaves
+      the growth region (and how long it spends outside the layer over any bounces)
+      are solved for.  The later stages evaluate the plant at the planned rho, and the
+      step's velocity and position are corrected for the planned rho's kinks, which the
+      stages' quadrature does not see.  A decreasing law's decay is planned from its
+      rate at the step's start.  Where the state bounces on the face ``||z|| = eps``
+      in cycles shorter than ``bounce_steps`` steps (default 25; the cycle from the
+      speed at which the state crosses the face), the step follows the equivalent
+      treatment's rate instead: the plan cannot hold such bounces' phase to rounding
+      (it would bounce in cycles of a few steps where the exact solution's are far
+      shorter than a step, and two programs that round differently, a batch and a
+      single run, would part by up to 1 % of rho), while their average is the
+      equivalent rate.  An isolated excursion, whose
+      cycle includes its return from deep inside the layer, is planned.  Under an
+      adaptive integrator this is ``"equivalent"``.  It meets an exact switched
+      solution where the equivalent treatment misses a sub-step excursion
+      (docs/conventions.md); it runs at 0.7-0.8x the equivalent treatment's rate on
+      the RR arm (the plan's scalar arithmetic is not small beside a 2-joint arm's
+      dynamics) and compiles in about 1.3 times its time.
     - ``"pointwise"``: the indicators evaluated at every stage, as a naive
       implementation (and a sampled-data controller) does; at a 1 ms step rho then grows
       in quanta of ``k_rho dt / 6`` and overshoots the sliding solution.
@@ -641,7 +640,7 @@ class ARFBL(AbstractRobustFBL):
     eps: Float[Array, ""] = eqx.field(default=0.5, converter=jnp.asarray)
     eps1: Float[Array, ""] = eqx.field(default=0.0, converter=jnp.asarray)
     switching: Switching = eqx.field(default_factory=Switching)
-    sliding: Literal["equivalent", "switched", "pointwise"] = eqx.field(default="switched", static=True)
+    sliding: Literal["equivalent", "switched", "pointwise"] = eqx.field(default="equivalent", static=True)
     relaxation: Float[Array, ""] | None = eqx.field(
         default=None, converter=lambda x: x if x is None else jnp.asarray(x)
     )
