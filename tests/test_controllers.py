@@ -93,6 +93,7 @@ def test_smoothstep_kernel_has_compact_support():
         ({"gamma": 1.5}, "gamma"),
         ({"rho_min": -1.0}, "rho_min"),
         ({"bounce_steps": -1.0}, "bounce_steps"),
+        ({"stiff_limit": -1.0}, "stiff_limit"),
     ],
 )
 def test_arfbl_rejects_out_of_range(model, gains, kwargs, field):
@@ -220,6 +221,28 @@ def test_a_fast_bounce_is_told_from_an_excursion():
     assert fast(1e-4, 0.0, 2e3, -6e3, 2e-3) and not fast(1e-4, 0.0, 2e3, -6e3, 1e-3)  # crosses at 1.1: 1.46 ms
     assert not fast(0.0, 1e-3, -2e3, -6e3, 1e-3)  # no drift outward: an excursion, not a bounce
     assert not fast(0.0, 1e-3, 2e3, 6e3, 1e-3)  # growth does not push it back: no bounce
+
+
+@pytest.mark.slow
+def test_the_switched_plan_is_set_aside_where_the_layer_is_stiff(plant, model, gains, reference):
+    """An unmodelled 2 kg payload drives rho to about 90, where the boundary layer's
+    feedback (rate rho Q_vv / eps, about 4.5 per 1 ms step) makes the fixed step chatter
+    on the face ||z|| = eps.  There the plan's local model, affine in time over the step,
+    does not hold: planned regardless (stiff_limit out of reach), rho runs away; set
+    aside, rho(1 s) is within 5 % of the 0.25 ms run (the 1 ms step's own error there)."""
+    run = lambda dt, **kw: (
+        aj.simulate(
+            plant.with_payload(2.0),
+            aj.ARFBL(model, gains, **kw),
+            reference,
+            t1=1.0,
+            integrator=aj.Integrator(dt=dt, save_dt=1.0),
+        ).metrics.final_rho
+    )
+    fine = float(run(2.5e-4))
+    assert fine * float(gains.Q()[2, 2]) / 0.5 * 1e-3 > 4  # the layer's rate, per 1 ms step
+    assert float(run(1e-3, sliding="switched")) == pytest.approx(fine, rel=0.05)
+    assert float(run(1e-3, sliding="switched", stiff_limit=1e9)) > 2 * fine
 
 
 @pytest.mark.slow

@@ -497,6 +497,8 @@ _NEVER = 1e30  # [s]: a time that no step reaches (float32 holds it)
 # Fewer steps: the plan's own bounces amplify rounding; many more: isolated
 # excursions follow the equivalent rate, which misses them (docs/conventions.md).
 _BOUNCE_STEPS = 25.0
+# Beyond about 1.5 the plan pumps rho up where the 1 ms loop chatters on the face.
+_STIFF_LIMIT = 1.0
 
 
 def _first_root(y0, v0, a):
@@ -603,12 +605,17 @@ class ARFBL(AbstractRobustFBL):
       shorter than a step, and two programs that round differently, a batch and a
       single run, would part by up to 1 % of rho), while their average is the
       equivalent rate.  An isolated excursion, whose
-      cycle includes its return from deep inside the layer, is planned.  Under an
+      cycle includes its return from deep inside the layer, is planned.  So is a step
+      only while it is no longer than ``stiff_limit`` (default 1) times the boundary
+      layer's time constant: the robust term feeds ``z`` back at the rate ``rho g /
+      max(||z||, eps)``, with ``g = -d(d||z||/dt)/d rho`` from the linearisation;
+      beyond it the local model, affine in time over the step, does not hold (the
+      fixed step chatters on the face and the plan would pump rho up), and the step
+      follows the equivalent rate.  Under an
       adaptive integrator this is ``"equivalent"``.  It meets an exact switched
       solution where the equivalent treatment misses a sub-step excursion
-      (docs/conventions.md); it runs at 0.7-0.8x the equivalent treatment's rate on
-      the RR arm (the plan's scalar arithmetic is not small beside a 2-joint arm's
-      dynamics) and compiles in about 1.3 times its time.
+      (docs/conventions.md); it runs at 0.9x the equivalent treatment's rate on the
+      RR arm and 1.0x on the Panda, and compiles in about 1.4 times its time.
     - ``"pointwise"``: the indicators evaluated at every stage, as a naive
       implementation (and a sampled-data controller) does; at a 1 ms step rho then grows
       in quanta of ``k_rho dt / 6`` and overshoots the sliding solution.
@@ -652,6 +659,7 @@ class ARFBL(AbstractRobustFBL):
     rho0: Float[Array, ""] = eqx.field(default=0.0, converter=jnp.asarray)
     beta: Float[Array, ""] | None = eqx.field(default=None, converter=lambda x: x if x is None else jnp.asarray(x))
     bounce_steps: Float[Array, ""] = eqx.field(default=_BOUNCE_STEPS, converter=jnp.asarray)
+    stiff_limit: Float[Array, ""] = eqx.field(default=_STIFF_LIMIT, converter=jnp.asarray)
 
     def __check_init__(self):
         if self.beta is not None:
@@ -672,6 +680,7 @@ class ARFBL(AbstractRobustFBL):
         check_range("rho_min", self.rho_min, lambda v: v >= 0, ">= 0")
         check_range("rho0", self.rho0, lambda v: v >= 0, ">= 0")
         check_range("bounce_steps", self.bounce_steps, lambda v: v >= 0, ">= 0")
+        check_range("stiff_limit", self.stiff_limit, lambda v: v >= 0, ">= 0")
 
     def init_state(self, n_joints):
         return self.rho0
@@ -749,7 +758,9 @@ class ARFBL(AbstractRobustFBL):
         n = offsets.shape[0]
         stages, end, quarters = state + delta[:n], state + delta[n], delta[n + 1 :]
         integral, moment = jnp.sum(quarters) * dt / 4, jnp.sum((dt - mid) * quarters) * dt / 4
-        return StepPlan(stages, end, integral, moment, ~pushed_out.bounces_within(self.bounce_steps * dt))
+        layer_rate = -d["rho"] * f.z_rate_slope / jnp.maximum(z_norm, self.eps)
+        planned = ~pushed_out.bounces_within(self.bounce_steps * dt) & (layer_rate * dt <= self.stiff_limit)
+        return StepPlan(stages, end, integral, moment, planned)
 
     def rho_dot(self, rho_state, V_dot, z_norm, surfaces: Surfaces | None = None) -> Float[Array, ""]:
         """The adaptive law's rate; ``surfaces`` given: the equivalent-control treatment
@@ -862,6 +873,7 @@ def _arfbl(model, gains, p, switching, sliding, relaxation, rho0):
         rho_min=p["rho_min"],
         rho0=rho0,
         bounce_steps=p["bounce_steps"],
+        stiff_limit=p["stiff_limit"],
         beta=None if known_zero(p["beta"]) else p["beta"],
     )
 
@@ -903,6 +915,12 @@ register_controller(
             _BOUNCE_STEPS,
             "ARFBL, `switched`: bounces on ||z|| = eps in cycles shorter than this many steps follow the "
             "equivalent treatment's rate (their average) instead of the plan",
+            low=0.0,
+        ),
+        "stiff_limit": Option(
+            _STIFF_LIMIT,
+            "ARFBL, `switched`: steps longer than this many time constants of the boundary layer's "
+            "feedback (rho g / max(||z||, eps)) follow the equivalent treatment's rate instead of the plan",
             low=0.0,
         ),
     },
