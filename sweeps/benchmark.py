@@ -11,9 +11,10 @@ of the same equations run in the same process:
 - ``scipy_loop``: SciPy ``solve_ivp`` (RK45, rtol 1e-6, atol 1e-9) per trajectory, over
   the first 0.01 s (the hard law's chattering takes it over 10^5 steps per second).
 
-``arfbl_jax_sliding`` is the package's default treatment of the hard law (rho follows
-its sliding faces, one linearisation per evaluation), timed beside them,
-``arfbl_jax_switched`` the treatment that plans rho over each step, and
+``arfbl_jax_switched`` is the package's default treatment of the hard law (rho planned
+over each step from the closed loop linearised at every stage), timed beside them,
+``arfbl_jax_sliding`` the equivalent treatment (rho follows its sliding faces, one
+linearisation per evaluation), and
 ``arfbl_jax_zoh`` the real-robot mode: the controller sampled at 1 kHz, its torque held
 over 4 plant steps of 0.25 ms (``arfbl_jax.Loop``), ``arfbl_jax_f32`` the same loop as
 ``arfbl_jax`` with ``Integrator(precision="float32")``, ``arfbl_jax_1core`` the same
@@ -347,8 +348,8 @@ def main():
     plant, model = aj.RRArm(), aj.nominal_model(aj.RRArm())
     gains = aj.Gains.default()
     ctrl = aj.ARFBL(model, gains, k_rho=K_RHO, eps=EPS, sliding="pointwise")
-    sliding = aj.ARFBL(model, gains, k_rho=K_RHO, eps=EPS)
-    switched = aj.ARFBL(model, gains, k_rho=K_RHO, eps=EPS, sliding="switched")
+    sliding = aj.ARFBL(model, gains, k_rho=K_RHO, eps=EPS, sliding="equivalent")
+    switched = aj.ARFBL(model, gains, k_rho=K_RHO, eps=EPS)
     Q = np.asarray(gains.Q())
     P, Ph = _params(plant), _params(model)
     n_steps = round(T1 / DT)

@@ -11,8 +11,9 @@ process:
 - ``panda_pinocchio_loop``: Pinocchio's C++ RNEA (controller) and ABA (plant) called
   per trajectory and stage from a Python RK4 loop.
 
-``panda_arfbl_jax_switched`` plans rho over each step (``sliding = "switched"``).
-``panda_arfbl_jax_sliding`` is the package's default treatment of the hard law, and
+``panda_arfbl_jax_switched`` is the package's default treatment of the hard law, which
+plans rho over each step (``sliding = "switched"``).
+``panda_arfbl_jax_sliding`` is the equivalent treatment (``sliding = "equivalent"``), and
 ``panda_arfbl_jax_sliding_plain_jvp`` the same with the arm's forward dynamics
 differentiated by JAX through the CRBA and the Cholesky factorisation instead of the
 package's rule.  A

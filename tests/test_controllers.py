@@ -112,11 +112,13 @@ def test_switching_rejects_bad_values():
 
 def test_relaxation_is_half_the_integrators_step_unless_given(plant, model, gains, reference):
     """ARFBL's relaxation left unset is half the step of the integrator that runs it:
-    at dt = 0.25 ms the run is that of relaxation = 0.125 ms, bit for bit."""
+    at dt = 0.25 ms the equivalent treatment's run is that of relaxation = 0.125 ms,
+    bit for bit."""
     integrator = aj.Integrator(dt=2.5e-4, save_dt=1e-2)
     run = jax.jit(lambda c: aj.simulate(plant, c, reference, t1=0.05, integrator=integrator).obs.rho)
-    np.testing.assert_array_equal(run(aj.ARFBL(model, gains)), run(aj.ARFBL(model, gains, relaxation=1.25e-4)))
-    assert not np.array_equal(run(aj.ARFBL(model, gains)), run(aj.ARFBL(model, gains, relaxation=5e-4)))
+    arfbl = lambda **kw: aj.ARFBL(model, gains, sliding="equivalent", **kw)
+    np.testing.assert_array_equal(run(arfbl()), run(arfbl(relaxation=1.25e-4)))
+    assert not np.array_equal(run(arfbl()), run(arfbl(relaxation=5e-4)))
     assert float(aj.ARFBL(model, gains).for_step(1e-3).relaxation) == 5e-4
 
 

@@ -71,11 +71,12 @@ def test_sincos_within_two_ulps(dtype, limit):
 def test_loop_with_rotated_phasors_equals_loop_with_sines(plant, model, gains):
     """The fixed-step loop advances the reference's phasor by rotations; a plain RK4
     over :func:`arfbl_jax.closed_loop` with the phasor from NumPy's sines at every
-    stage gives the same run.  ARFBL's default law, whose sliding surfaces use the
-    reference's time derivative too."""
+    stage gives the same run.  ARFBL's equivalent treatment of the hard law (the one
+    closed_loop evaluates at every stage), whose sliding surfaces use the reference's
+    time derivative too."""
     ref = aj.SinusoidReference.random(jax.random.key(5))
     dt = 1e-3
-    ctrl = aj.ARFBL(model, gains, k_rho=2000.0).for_step(dt)
+    ctrl = aj.ARFBL(model, gains, k_rho=2000.0, sliding="equivalent").for_step(dt)
     sol = jax.jit(lambda: aj.simulate(plant, ctrl, ref, e0=0.05, t1=1.0, integrator=aj.Integrator(save_dt=dt)))()
 
     def field(t, y):

@@ -571,25 +571,7 @@ class ARFBL(AbstractRobustFBL):
     ``||z|| = eps`` is crossed, in single excursions or in bounces of which rho's rate
     averages to the equivalent one.  ``sliding`` says how a fixed step treats this:
 
-    - ``"equivalent"`` (default): each face has a residual, affine in rho
-      (:class:`Surfaces`): ``r_V = V_dot + eps1`` and ``r_z = d||z||/dt + (||z|| - eps)
-      / (4 relaxation)`` (a reaching law onto ``||z|| = eps``, critically damped with
-      rho's relaxation).  With slope ``s = dr/d rho < 0``, the rate
-      ``-(dr/dt + r / relaxation) / s`` (``dr/dt`` along the flow at fixed rho)
-      drives the residual to 0 as ``exp(-t / relaxation)``; ``rho_dot = clip(min(rate_V,
-      rate_z), 0, k_rho)``, with ``rate_V = 0`` below the face ``V_dot = -eps1`` and
-      ``rate_z = 0`` inside the layer, as in eq. 15.  (Anticipating the V face from
-      below lets a fast-oscillating ``dV_dot/dt``, clipped at 0, pump rho up where the
-      1 ms loop is stiff.)  Below a face this is
-      ``k_rho``, above it 0, and on it the sliding rate, so rho follows the Filippov
-      solution without the stage quanta of the pointwise law.  A face whose slope is
-      not negative falls back to its indicator.  ``relaxation`` [s] (default
-      ``None``: half the integrator's step, set by :func:`arfbl_jax.simulate`) is best
-      at half the step: the treatment then converges to the sliding solution as the
-      step shrinks.  It costs one linearisation of
-      the closed loop per evaluation, about twice the pointwise law's time, and
-      lands softly on the face ``||z|| = eps``, where the exact solution crosses it.
-    - ``"switched"``: rho is planned over each step (:meth:`plan_step`) from the
+    - ``"switched"`` (default): rho is planned over each step (:meth:`plan_step`) from the
       closed loop linearised at the step's start, as the exact solution of a local
       model (``V_dot`` and ``||z||^2 - eps^2`` with rates affine in time and in rho's
       rate), so that the times within the step at which the state enters and leaves
@@ -611,11 +593,30 @@ class ARFBL(AbstractRobustFBL):
       max(||z||, eps)``, with ``g = -d(d||z||/dt)/d rho`` from the linearisation;
       beyond it the local model, affine in time over the step, does not hold (the
       fixed step chatters on the face and the plan would pump rho up), and the step
-      follows the equivalent rate.  Under an
-      adaptive integrator this is ``"equivalent"``.  It meets an exact switched
-      solution where the equivalent treatment misses a sub-step excursion
-      (docs/conventions.md); it runs at 0.9x the equivalent treatment's rate on the
-      RR arm and 1.0x on the Panda, and compiles in about 1.4 times its time.
+      follows the equivalent rate.  Against an exact switched solution it is within
+      2e-4 rad and 1 % of rho(T) at 1 ms on every case tested (docs/conventions.md).
+      Under an adaptive integrator this is ``"equivalent"``.
+    - ``"equivalent"``: each face has a residual, affine in rho
+      (:class:`Surfaces`): ``r_V = V_dot + eps1`` and ``r_z = d||z||/dt + (||z|| - eps)
+      / (4 relaxation)`` (a reaching law onto ``||z|| = eps``, critically damped with
+      rho's relaxation).  With slope ``s = dr/d rho < 0``, the rate
+      ``-(dr/dt + r / relaxation) / s`` (``dr/dt`` along the flow at fixed rho)
+      drives the residual to 0 as ``exp(-t / relaxation)``; ``rho_dot = clip(min(rate_V,
+      rate_z), 0, k_rho)``, with ``rate_V = 0`` below the face ``V_dot = -eps1`` and
+      ``rate_z = 0`` inside the layer, as in eq. 15.  (Anticipating the V face from
+      below lets a fast-oscillating ``dV_dot/dt``, clipped at 0, pump rho up where the
+      1 ms loop is stiff.)  Below a face this is
+      ``k_rho``, above it 0, and on it the sliding rate, so rho follows the Filippov
+      solution without the stage quanta of the pointwise law.  A face whose slope is
+      not negative falls back to its indicator.  ``relaxation`` [s] (default
+      ``None``: half the integrator's step, set by :func:`arfbl_jax.simulate`) is best
+      at half the step: the treatment then converges to the sliding solution as the
+      step shrinks.  It costs one linearisation of
+      the closed loop per evaluation, about twice the pointwise law's time, and
+      lands softly on the face ``||z|| = eps``, where the exact solution crosses it:
+      it misses sub-step excursions out of the layer (docs/conventions.md), which the
+      switched treatment plans, at 0.9x its rate on the RR arm (1.0x on the Panda)
+      and a first call about 1.4 times as long.
     - ``"pointwise"``: the indicators evaluated at every stage, as a naive
       implementation (and a sampled-data controller) does; at a 1 ms step rho then grows
       in quanta of ``k_rho dt / 6`` and overshoots the sliding solution.
@@ -647,7 +648,7 @@ class ARFBL(AbstractRobustFBL):
     eps: Float[Array, ""] = eqx.field(default=0.5, converter=jnp.asarray)
     eps1: Float[Array, ""] = eqx.field(default=0.0, converter=jnp.asarray)
     switching: Switching = eqx.field(default_factory=Switching)
-    sliding: Literal["equivalent", "switched", "pointwise"] = eqx.field(default="equivalent", static=True)
+    sliding: Literal["equivalent", "switched", "pointwise"] = eqx.field(default="switched", static=True)
     relaxation: Float[Array, ""] | None = eqx.field(
         default=None, converter=lambda x: x if x is None else jnp.asarray(x)
     )

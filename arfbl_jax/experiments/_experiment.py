@@ -462,9 +462,9 @@ class SwitchingSettings(Section):
     vdot_scale: float = setting(1.0, "scale of V_dot for its switch's width", **POSITIVE)
     kernel: Literal["sigmoid", "smoothstep"] = setting("sigmoid", "shape of the smoothed indicators")
     sliding: Literal["equivalent", "switched", "pointwise"] = setting(
-        "equivalent",
-        "ARFBL's hard law at a fixed step: rho following its sliding surfaces at every stage "
-        "(`equivalent`), planned over each step with its switching times (`switched`), or the "
+        "switched",
+        "ARFBL's hard law at a fixed step: rho planned over each step with its switching times "
+        "(`switched`), following its sliding surfaces at every stage (`equivalent`), or the "
         "indicators evaluated at every stage (`pointwise`)",
     )
     relaxation: float | None = setting(
