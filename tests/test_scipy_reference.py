@@ -75,8 +75,8 @@ def test_fixed_step_hard_law_matches_scipy(plant, gains, case):
     model, *_, x, rho, segments, _ = case
     assert segments >= 3 and np.all(np.isfinite(x))  # grows, then stops: at least 3 segments
     assert rho[-1] > 0.5  # the adaptation really happened
-    equivalent = _errors(plant, aj.ARFBL(model, gains), case)
-    switched = _errors(plant, aj.ARFBL(model, gains, sliding="switched"), case)
+    equivalent = _errors(plant, aj.ARFBL(model, gains, sliding="equivalent"), case)
+    switched = _errors(plant, aj.ARFBL(model, gains), case)  # the default
     pointwise = _errors(plant, aj.ARFBL(model, gains, sliding="pointwise"), case)
     print("q error, rho(T) relative error: equivalent", equivalent, "switched", switched, "pointwise", pointwise)
     # The sliding treatments at 1 ms: within 2e-4 rad and 1 % of rho(T).
@@ -158,7 +158,7 @@ def test_the_switched_treatment_plans_a_sub_step_excursion(plant, draw_p100):
     gets +0.23 of the excursion's +0.39 in rho."""
     gains, model, ref, x, rho = draw_p100
     switched = _errors_at(plant, aj.ARFBL(model, gains, sliding="switched"), ref, x, rho, 1e-3)
-    equivalent = _errors_at(plant, aj.ARFBL(model, gains), ref, x, rho, 1e-3)
+    equivalent = _errors_at(plant, aj.ARFBL(model, gains, sliding="equivalent"), ref, x, rho, 1e-3)
     print("q error, rho(T) relative error: switched", switched, "equivalent", equivalent)
     assert switched[0] < 2e-4 and switched[1] < 0.01
     assert equivalent[1] > 0.05
