@@ -126,9 +126,22 @@ def new_figure(**kw):
 def save_figure(fig, path: str | Path, dpi: int = 100, pdf: bool = True) -> None:
     """A ``matplotlib.figure.Figure`` as PNG at ``path`` and, with ``pdf``, as PDF
     beside it (for a paper), each written atomically."""
+    import matplotlib
+
     from ._style import style
 
     with style():
-        atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=dpi))
-        if pdf:
-            atomic_write(Path(path).with_suffix(".pdf"), lambda tmp: fig.savefig(tmp, format="pdf"))
+        # Laid out and measured once for both formats: each savefig would otherwise run
+        # the layout engine and measure every text for the tight box again, which
+        # costs more than drawing.
+        engine = fig.get_layout_engine()
+        fig.draw_without_rendering()
+        box = fig.get_tightbbox().padded(matplotlib.rcParams["savefig.pad_inches"])
+        save = lambda path, **kw: atomic_write(path, lambda tmp: fig.savefig(tmp, bbox_inches=box, **kw))
+        fig.set_layout_engine(None)  # laid out: savefig neither lays out nor draws to measure
+        try:
+            save(path, format="png", dpi=dpi)
+            if pdf:
+                save(Path(path).with_suffix(".pdf"), format="pdf")
+        finally:
+            fig.set_layout_engine(engine)
