@@ -123,25 +123,46 @@ def new_figure(**kw):
     return Figure(**kw)
 
 
-def save_figure(fig, path: str | Path, dpi: int = 100, pdf: bool = True) -> None:
-    """A ``matplotlib.figure.Figure`` as PNG at ``path`` and, with ``pdf``, as PDF
-    beside it (for a paper), each written atomically."""
+def render_figure(fig, dpi: int = 100, pdf: bool = True) -> dict[str, bytes]:
+    """A ``matplotlib.figure.Figure`` drawn as PNG and, with ``pdf``, as PDF: the files'
+    contents by suffix."""
+    import io
+
     import matplotlib
 
     from ._style import style
 
+    def draw(**kw):
+        buffer = io.BytesIO()
+        fig.savefig(buffer, bbox_inches=box, **kw)
+        return buffer.getvalue()
+
     with style():
-        # Laid out and measured once for both formats: each savefig would otherwise run
-        # the layout engine and measure every text for the tight box again, which
-        # costs more than drawing.
-        engine = fig.get_layout_engine()
+        # Laid out and measured once, at the PNG's dpi, for both formats: each savefig
+        # would otherwise run the layout engine and measure every text for the tight
+        # box again, which costs more than drawing.
+        engine, screen = fig.get_layout_engine(), fig.dpi
+        fig.set_dpi(dpi)
         fig.draw_without_rendering()
         box = fig.get_tightbbox().padded(matplotlib.rcParams["savefig.pad_inches"])
-        save = lambda path, **kw: atomic_write(path, lambda tmp: fig.savefig(tmp, bbox_inches=box, **kw))
         fig.set_layout_engine(None)  # laid out: savefig neither lays out nor draws to measure
         try:
-            save(path, format="png", dpi=dpi)
+            drawn = {".png": draw(format="png", dpi=dpi)}
             if pdf:
-                save(Path(path).with_suffix(".pdf"), format="pdf")
+                drawn[".pdf"] = draw(format="pdf")
         finally:
             fig.set_layout_engine(engine)
+            fig.set_dpi(screen)
+    return drawn
+
+
+def write_figure(formats: dict[str, bytes], path: str | Path) -> None:
+    """What :func:`render_figure` drew, at ``path`` with each suffix, each written atomically."""
+    for suffix, data in formats.items():
+        atomic_write(Path(path).with_suffix(suffix), lambda tmp: Path(tmp).write_bytes(data))
+
+
+def save_figure(fig, path: str | Path, dpi: int = 100, pdf: bool = True) -> None:
+    """A ``matplotlib.figure.Figure`` as PNG at ``path`` and, with ``pdf``, as PDF
+    beside it (for a paper), each written atomically."""
+    write_figure(render_figure(fig, dpi, pdf), path)
