@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..core._files import check_writable, new_figure, save_figure, write_text
+from ..core._files import check_writable, new_figure, render_figure, write_figure, write_text
 from ..core._process import Background
 from ..core._style import TWO_COLUMNS, look, styled
 from ..plants._gp import fit_diagnostics, model_quality
@@ -455,6 +455,10 @@ def _figure_chattering(exp5, continuous) -> "Figure":
     return fig
 
 
+PAYLOAD_TITLE = "a 2 kg payload held from 2 to 5 s"
+PANDA_PAYLOAD_TITLE = "the Panda, 2 kg held from 1 to 2.5 s"
+
+
 def _panda_experiments() -> tuple[dict, dict]:
     """Experiment 3 and experiment 4 on the Panda (the chain's programs, half of the work)."""
     return experiment3(), experiment4(exp=Experiment.from_dict(PANDA_PAYLOAD), smc=False)
@@ -507,17 +511,8 @@ def _reproduce(out: Path, start: float, panda: Background | None, progress) -> l
         "and friction (ARFBL, RFBL, FBL, ARFBL eq. 18; FBL and ARFBL with the GP)"
     )
     exp5 = experiment5(exp2["model"])
-    progress("experiment 3: the Panda, unknown 0.1 kg payload and inertial errors (ARFBL, RFBL, FBL, ARFBL eq. 18)")
-    progress("experiment 4 on the Panda: 2 kg held from 1 to 2.5 s (ARFBL: the three laws; Slotine-Li)")
-    exp3, exp4_panda = _panda_experiments() if panda is None else panda.result()
-    progress("  RFBL bound estimates: " + _bounds_line(exp3["bounds"]))
-
-    claims = claims_experiment1(exp1) + claims_experiment2(exp2)
-    tables = {
-        "Experiment 1 runs": {k: metrics_dict(s) for k, s in exp1["runs"].items()},
-        "Experiment 2 runs (GP model)": {k: metrics_dict(s) for k, s in exp2["runs"].items()},
-        "Experiment 3 runs (Panda)": {k: metrics_dict(s) for k, s in exp3["runs"].items()},
-    }
+    # The planar arm's figures are drawn while the Panda's process runs: drawing is most
+    # of what is left after it.  Written with the rest, at the end.
     figures = {
         "fig2_arfbl_vs_rfbl.png": _figure_tracking(
             exp1["runs"], ["ARFBL", "RFBL"], "Experiment 1: ARFBL vs RFBL (perturbed model)"
@@ -527,32 +522,44 @@ def _reproduce(out: Path, start: float, panda: Background | None, progress) -> l
             exp2["runs"], ["FBL", "ARFBL"], "Experiment 2: FBL vs ARFBL with the GP model"
         ),
         "fig5_gp_rho.png": _figure_rho(exp2["runs"], ["ARFBL"], "Experiment 2: rho of ARFBL with the GP model"),
+        "fig8_loop_tracking.png": _figure_tracking(
+            exp5["runs"], ["ARFBL", "RFBL", "FBL"], "Experiment 5: the 1 kHz loop with noise, saturation and friction"
+        ),
+        "fig9_loop_chattering.png": _figure_chattering(exp5, exp1["runs"]),
+        "fig10_payload.png": _figure_payload(exp4, PAYLOAD_TITLE),
+    }
+    drawn = {name: render_figure(fig, dpi=110) for name, fig in figures.items()}
+    progress("experiment 3: the Panda, unknown 0.1 kg payload and inertial errors (ARFBL, RFBL, FBL, ARFBL eq. 18)")
+    progress("experiment 4 on the Panda: 2 kg held from 1 to 2.5 s (ARFBL: the three laws; Slotine-Li)")
+    exp3, exp4_panda = _panda_experiments() if panda is None else panda.result()
+    progress("  RFBL bound estimates: " + _bounds_line(exp3["bounds"]))
+    figures = {
         "fig6_panda_arfbl_vs_rfbl.png": _figure_tracking(
             exp3["runs"], ["ARFBL", "RFBL", "FBL"], "Experiment 3: the Panda with an unknown payload"
         ),
         "fig7_panda_rho.png": _figure_rho(exp3["runs"], ["ARFBL", "RFBL"], "Experiment 3: rho on the Panda"),
+        "fig11_panda_payload.png": _figure_payload(exp4_panda, PANDA_PAYLOAD_TITLE),
+    }
+    drawn |= {name: render_figure(fig, dpi=110) for name, fig in figures.items()}
+
+    claims = claims_experiment1(exp1) + claims_experiment2(exp2)
+    tables = {
+        "Experiment 1 runs": {k: metrics_dict(s) for k, s in exp1["runs"].items()},
+        "Experiment 2 runs (GP model)": {k: metrics_dict(s) for k, s in exp2["runs"].items()},
+        "Experiment 3 runs (Panda)": {k: metrics_dict(s) for k, s in exp3["runs"].items()},
     }
     panda_claims = claims_experiment3(exp3)
     payload_claims = []
-
-    def payload(exp4, suffix, figure, title):  # claims, table and figure of one arm's experiment 4
-        payload_claims.extend({**c, "claim": c["claim"] + suffix} for c in claims_experiment4(exp4))
-        tables[f"Experiment 4 runs: {title}"] = {k: metrics_dict(s) for k, s in exp4["runs"].items()}
-        figures[figure] = _figure_payload(exp4, title)
-
-    payload(exp4, "", "fig10_payload.png", "a 2 kg payload held from 2 to 5 s")
-    payload(exp4_panda, "-panda", "fig11_panda_payload.png", "the Panda, 2 kg held from 1 to 2.5 s")
+    for exp, suffix, title in ((exp4, "", PAYLOAD_TITLE), (exp4_panda, "-panda", PANDA_PAYLOAD_TITLE)):
+        payload_claims.extend({**c, "claim": c["claim"] + suffix} for c in claims_experiment4(exp))
+        tables[f"Experiment 4 runs: {title}"] = {k: metrics_dict(s) for k, s in exp["runs"].items()}
     loop_claims = claims_experiment5(exp5)
     tables["Experiment 5 runs (the real-robot loop)"] = {k: metrics_dict(s) for k, s in exp5["runs"].items()}
     tables["Experiment 5: ARFBL over eps (the real-robot loop)"] = {
         f"eps = {e:g}": metrics_dict(s) for e, s in exp5["eps_scan"].items()
     }
-    figures["fig8_loop_tracking.png"] = _figure_tracking(
-        exp5["runs"], ["ARFBL", "RFBL", "FBL"], "Experiment 5: the 1 kHz loop with noise, saturation and friction"
-    )
-    figures["fig9_loop_chattering.png"] = _figure_chattering(exp5, exp1["runs"])
-    for name, fig in figures.items():
-        save_figure(fig, out / name, dpi=110)
+    for name, formats in drawn.items():
+        write_figure(formats, out / name)
     claims = sorted(claims, key=lambda c: c["claim"]) + panda_claims + payload_claims + loop_claims
     exp2["model"].save(out / "gp_model.npz", exp2["data"], fit)
     write_text(out / "claims.json", json.dumps(claims, indent=2) + "\n")
