@@ -142,11 +142,11 @@ def render_figure(fig, dpi: int = 100, pdf: bool = True) -> dict[str, bytes]:
         # would otherwise run the layout engine and measure every text for the tight
         # box again, which costs more than drawing.
         engine, screen = fig.get_layout_engine(), fig.dpi
-        fig.set_dpi(dpi)
-        fig.draw_without_rendering()
-        box = fig.get_tightbbox().padded(matplotlib.rcParams["savefig.pad_inches"])
-        fig.set_layout_engine(None)  # laid out: savefig neither lays out nor draws to measure
         try:
+            fig.set_dpi(dpi)
+            fig.draw_without_rendering()
+            box = fig.get_tightbbox().padded(matplotlib.rcParams["savefig.pad_inches"])
+            fig.set_layout_engine(None)  # laid out: savefig neither lays out nor draws to measure
             drawn = {".png": draw(format="png", dpi=dpi)}
             if pdf:
                 drawn[".pdf"] = draw(format="pdf")
