@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import arfbl_jax as aj
-from arfbl_jax.controllers._bounds import _search, _spectral_norm
+from arfbl_jax.controllers._bounds import _compass, _search, _spectral_norm
 
 pytestmark = pytest.mark.usefixtures("strict_promotion")
 
@@ -36,6 +36,30 @@ def test_robust_bounds_against_brute_force(plant, model, reference):
     errs = jax.vmap(lambda q, v: jnp.linalg.norm(model.n(q, v) - plant.n(q, v)))(qs, vs)
     assert float(errs.max()) <= float(b.Phi) * (1 + 1e-9)
     assert float(errs.max()) >= 0.97 * float(b.Phi)
+
+
+def test_the_compass_search_finds_each_maximum_in_one_loop():
+    """Two searches of different dimension run together (the chain's estimates run
+    three): from poor starts each finds its own concave maximum, one inside its box
+    and one on its boundary, and never reports less than its best start."""
+    peak_a, peak_b = jnp.array([0.3, -0.7, 0.2]), jnp.array([0.4, 0.5])
+    box_a = (-jnp.ones(3), jnp.ones(3))
+    box_b = (jnp.zeros(2), jnp.array([0.25, 1.0]))  # the peak lies beyond the box in x_1
+    f_a = lambda x: -jnp.sum((x - peak_a) ** 2 * jnp.array([1.0, 3.0, 0.5]), -1)
+    f_b = lambda x: 2.0 - jnp.sum((x - peak_b) ** 2, -1)
+    starts = [jnp.array([[-0.9, 0.9, -0.9], [0.9, 0.9, 0.9]]), jnp.array([[0.0, 0.0]])]
+    values = [f_a(starts[0]), f_b(starts[1])]
+    calls = []
+
+    def evaluate(points):
+        calls.append([p.shape for p in points])
+        return [f_a(points[0]), f_b(points[1])]
+
+    best_a, best_b = jax.jit(lambda s, v: _compass(evaluate, s, v, (box_a, box_b), 60))(starts, values)
+    assert calls == [[(12, 3), (4, 2)]]  # traced once: both searches, all starts in each call
+    assert float(best_a) == pytest.approx(0.0, abs=1e-12)
+    assert float(best_b) == pytest.approx(float(f_b(jnp.array([0.25, 0.5]))), abs=1e-12)
+    assert float(best_b) > float(values[1][0])
 
 
 def test_the_2x2_spectral_norm_is_the_svds_without_lapack():

@@ -99,24 +99,35 @@ def _refine(f, x0, lo, hi, steps, lr=1e-2):
     return jnp.maximum(f(x), f(x0))
 
 
-def _compass(f, x0, lo, hi, steps):
-    """``max f`` by compass search from ``x0``: try ``x +- h e_i`` for every coordinate,
-    move to the best if it improves, else halve ``h``.  Derivative-free, so that a
-    7-joint search compiles the forward dynamics alone (reverse mode through them
-    compiles for minutes)."""
-    n = x0.shape[0]
-    directions = jnp.concatenate([jnp.eye(n), -jnp.eye(n)])
+def _compass(evaluate, starts, values, boxes, steps):
+    """The largest value each search finds by compass search: from every start, try
+    ``x +- h e_i`` for every coordinate, move to the best if it improves, else halve
+    ``h``.  Search ``j`` runs from the rows of ``starts[j]`` (their values
+    ``values[j]``) in the box ``boxes[j] = (lo, hi)``; ``evaluate`` takes one array of
+    points per search and returns their values.  One loop, with one call of
+    ``evaluate`` per step, runs them all: each call site is another copy of the
+    dynamics for XLA to compile.  Derivative-free, so that a 7-joint search compiles
+    the forward dynamics alone (reverse mode through them compiles for minutes)."""
+
+    def candidates(x, h, box):
+        directions = jnp.concatenate([jnp.eye(x.shape[1]), -jnp.eye(x.shape[1])])
+        return jnp.clip(x[:, None] + h[:, None] * directions, *box)  # (starts, 2d, d)
 
     def body(_, carry):
-        x, fx, h = carry
-        candidates = jnp.clip(x + h * directions, lo, hi)
-        values = jax.vmap(f)(candidates)
-        k = jnp.argmax(values)
-        better = values[k] > fx
-        return jnp.where(better, candidates[k], x), jnp.maximum(values[k], fx), jnp.where(better, h, h / 2)
+        cands = [candidates(x, h, box) for (x, _, h), box in zip(carry, boxes, strict=True)]
+        found = evaluate([c.reshape(-1, c.shape[-1]) for c in cands])
+        out = []
+        for (x, fx, h), c, v in zip(carry, cands, found, strict=True):
+            v = v.reshape(c.shape[:2])
+            best, at = v.max(1), c[jnp.arange(len(c)), jnp.argmax(v, 1)]
+            better = (best > fx)[:, None]
+            out.append((jnp.where(better, at, x), jnp.maximum(best, fx), jnp.where(better, h, h / 2)))
+        return out
 
-    _, fx, _ = jax.lax.fori_loop(0, steps, body, (x0, f(x0), 0.1 * (hi - lo)))
-    return fx
+    init = [
+        (x, v, jnp.broadcast_to(0.1 * (hi - lo), x.shape)) for x, v, (lo, hi) in zip(starts, values, boxes, strict=True)
+    ]
+    return [fx.max() for _, fx, _ in jax.lax.fori_loop(0, steps, body, init)]
 
 
 def _refine_in_time(f, ts, qdd_des, t1, iterations=8):
@@ -208,15 +219,19 @@ def _estimate(plant, model, v_max, Q_M, grid: BoundsGrid) -> RobustBounds:
     lo_x, hi_x = jnp.concatenate([lo_q, -v_max]), jnp.concatenate([hi_q, v_max])
     u = jax.random.uniform(jax.random.key(0), (grid.samples, 2 * n))
     xs = lo_x + (hi_x - lo_x) * u
+    inv_norms = jax.vmap(lambda q: _inv_norms(plant, model, q))
+    n_err = jax.vmap(lambda x: _n_error(plant, model, x))
 
-    def best(f, lo, hi, points, values):
-        starts = points[jax.lax.top_k(values, grid.starts)[1]]
-        refined = jax.lax.map(lambda x0: _compass(f, x0, lo, hi, grid.refine_steps), starts)
-        return (1 + grid.estimate_margin) * jnp.max(refined)
+    def evaluate(points):  # alpha's, M_max's and Phi's points; M once for the first two
+        q_alpha, q_m, x = points
+        alphas, m_invs = inv_norms(jnp.concatenate([q_alpha, q_m]))
+        return alphas[: len(q_alpha)], m_invs[len(q_alpha) :], n_err(x)
 
-    n_err = lambda x: _n_error(plant, model, x)
-    alphas, m_invs = jax.vmap(lambda q: _inv_norms(plant, model, q))(xs[:, :n])  # one pass for both
-    alpha = best(lambda q: _inv_norms(plant, model, q)[0], lo_q, hi_q, xs[:, :n], alphas)
-    M_max = best(lambda q: _inv_norms(plant, model, q)[1], lo_q, hi_q, xs[:, :n], m_invs)
-    Phi = best(n_err, lo_x, hi_x, xs, jax.vmap(n_err)(xs))
+    alphas, m_invs = inv_norms(xs[:, :n])
+    sampled = ((xs[:, :n], alphas), (xs[:, :n], m_invs), (xs, n_err(xs)))
+    best = [jax.lax.top_k(values, grid.starts) for _, values in sampled]
+    starts = [points[i] for (points, _), (_, i) in zip(sampled, best, strict=True)]
+    boxes = ((lo_q, hi_q), (lo_q, hi_q), (lo_x, hi_x))
+    refined = _compass(evaluate, starts, [v for v, _ in best], boxes, grid.refine_steps)
+    alpha, M_max, Phi = ((1 + grid.estimate_margin) * r for r in refined)
     return RobustBounds(alpha=alpha, M_max=M_max, Phi=Phi, Q_M=Q_M)
