@@ -22,7 +22,9 @@ hits = []
 jax.monitoring.register_event_listener(lambda name, **kw: hits.append(name) if name.endswith("cache_hits") else None)
 print("folder", aj.enable_compilation_cache())
 plant = aj.RRArm()
-ctrl = aj.ARFBL(aj.nominal_model(plant), aj.Gains.default())
+# The pointwise law compiles fastest; the suite's other simulate_batch calls keep the
+# default treatment's programs in the run's cache.
+ctrl = aj.ARFBL(aj.nominal_model(plant), aj.Gains.default(), sliding="pointwise")
 ref = aj.SinusoidReference.random(jax.random.key(0))
 hits.clear()  # the closed loop's program alone
 ss = jax.jit(lambda r: aj.simulate(plant, ctrl, r, t1=0.2).metrics.ss_rms)(ref)
