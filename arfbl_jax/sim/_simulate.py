@@ -771,12 +771,18 @@ def _sampled(y0, args, key, n_samples, per_save, marks, integ):
             tj = t0 + j * integ.dt
             return _erk_step(tableau, field, tj, x, integ.dt, f0=field(tj, x))[0]
 
-        # A loop even for a few steps: unrolled, the RR plant's 4 steps run slower.
-        x = step(0.0, (y[0], y[1]))
-        if substeps > 1:
-            x = jax.lax.fori_loop(1, substeps, lambda j, x: step(j.astype(float), x), x)
+        # A loop even for a few steps: unrolled, the RR plant's 4 steps run slower.  The
+        # first step in it too, so that the program holds one copy of the step.
+        x = (y[0], y[1])
+        if substeps == 1:
+            x = step(0.0, x)
+        else:
+            x = jax.lax.fori_loop(0, substeps, lambda j, x: step(j.astype(float), x), x)
         return (x[0], x[1], state_next), mem, obs
 
+    # The first tick of a sample and the first sample of a block stay outside their
+    # loops: inside, a select at every iteration would keep their observations, and
+    # the loop would run slower for what it saves in compile time.
     def sample(carry):
         i, k, y, mem, acc = carry
         y, mem, obs = advance(k, y, mem)
