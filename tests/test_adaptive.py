@@ -14,8 +14,15 @@ from arfbl_jax.controllers._adaptive import matched_gains
 ARMS = {
     "rr": aj.RRArm(viscous=jnp.array([0.3, 0.2]), coulomb=jnp.array([0.5, 0.1])),
     "rr_urdf": aj.robots.load("rr"),
-    "panda": aj.robots.load("panda", viscous=jnp.linspace(0.1, 0.7, 7), coulomb=jnp.full(7, 0.2)),
-}  # the iiwa14, another seven-joint chain of the same code, is checked against Pinocchio
+    # The Panda's first four joints run the chain's code for any length and compile in
+    # less time (the whole Panda and the iiwa14 are checked against Pinocchio).
+    "panda4": aj.SerialArm.from_urdf(
+        aj.robots.urdf_path("panda"),
+        tip_link="panda_link4",
+        viscous=jnp.linspace(0.1, 0.7, 4),
+        coulomb=jnp.full(4, 0.2),
+    ),
+}
 
 
 def _states(n, count=3, seed=0):

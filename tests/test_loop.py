@@ -255,10 +255,9 @@ def test_bad_loop_settings_are_refused(raw, match):
         aj.Experiment.from_dict(raw)
 
 
-def test_a_sweep_over_noise_level_control_rate_and_friction(tmp_path):
-    """q_noise, control_dt (a static axis) and viscous friction as grid axes: each draw
-    sees its own noise, the same for every level and rate (paired); level 0 is the
-    noise-free loop, and a grid point is the single run with its settings."""
+def _loop_sweep(tmp_path):
+    """A sweep over q_noise, control_dt (a static axis) and viscous friction: its spec
+    and its store."""
     from arfbl_jax._cli import main
 
     spec = tmp_path / "loop.toml"
@@ -268,7 +267,15 @@ def test_a_sweep_over_noise_level_control_rate_and_friction(tmp_path):
         "[base.loop]\ncontrol_dt = 1e-3\nvelocity = 'filtered'\n[base.run]\nt1 = 0.05\n"
     )
     assert main(["sweep", str(spec), "--out", str(tmp_path / "s")]) == 0
-    ds = aj.open_sweep(tmp_path / "s")
+    return spec, tmp_path / "s"
+
+
+def test_a_sweep_over_noise_level_control_rate_and_friction(tmp_path):
+    """q_noise, control_dt (a static axis) and viscous friction as grid axes: each draw
+    sees its own noise, the same for every level and rate (paired); level 0 is the
+    noise-free loop, and a grid point is the single run with its settings."""
+    spec, store = _loop_sweep(tmp_path)
+    ds = aj.open_sweep(store)
     assert sorted(set(ds["control_dt"].values)) == [1e-3, 2e-3]
     quiet, noisy = (ds.where(ds["q_noise"] == v, drop=True) for v in (0.0, 1e-3))
     np.testing.assert_array_equal(quiet["omega"].values, noisy["omega"].values)
@@ -286,8 +293,16 @@ def test_a_sweep_over_noise_level_control_rate_and_friction(tmp_path):
     one = exp.simulate(exp.make_plant(), exp.make_controller(model), ref)
     np.testing.assert_allclose(ds["ss_rms"].values[3], one.metrics.ss_rms, rtol=1e-12)
     assert abs(ds["ss_rms"].values[3] / ds["ss_rms"].values[0] - 1) > 1e-3  # rate and friction act
-    # The report: a heat map over the first two axes per value of the third.
-    assert main(["report", str(tmp_path / "s"), "--out", str(tmp_path / "r")]) == 0
+
+
+@pytest.mark.slow  # its 7 figures take longer to draw than the sweep to run
+def test_the_report_of_a_three_axis_grid(tmp_path):
+    """The report at the command line: a heat map over the first two axes per value of
+    the third, each axis alone, as PNG and PDF, and the static axis in the summary."""
+    from arfbl_jax._cli import main
+
+    _, store = _loop_sweep(tmp_path)
+    assert main(["report", str(store), "--out", str(tmp_path / "r")]) == 0
     maps = sorted(p.name for p in (tmp_path / "r").glob("heatmap_*.png"))
     assert maps == ["heatmap_q_noise_control_dt_viscous=0.png", "heatmap_q_noise_control_dt_viscous=2.png"]
     axes = sorted(p.name for p in (tmp_path / "r").glob("axis_*.png"))

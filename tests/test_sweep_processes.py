@@ -135,12 +135,12 @@ RFBL_SPEC = (
 TWO_DEVICES = [sys.executable, "-m", "arfbl_jax._cli", "sweep", "--devices", "2"]
 
 
-def test_several_cpu_devices_run_a_sweep_and_refuse_lapack(tmp_path, reference_run, capsys):
+@pytest.mark.slow  # the fused loops' test runs two devices in the default run
+def test_several_cpu_devices_run_a_sweep_and_refuse_lapack(tmp_path, reference_run):
     """``--devices 2``: one process with two CPU devices, the batch
     sharded over them; the store agrees with one device's (to rounding: the halves
     compile as programs of their own).  A GP sweep, whose fits call LAPACK, is refused
-    before it runs instead of deadlocking.  A process whose JAX has started cannot
-    change its devices, and says so."""
+    before it runs instead of deadlocking."""
     spec = _spec(tmp_path)
     store = tmp_path / "two-devices"
     proc = subprocess.run([*TWO_DEVICES, str(spec), "--out", str(store)], capture_output=True, timeout=600)
@@ -151,6 +151,15 @@ def test_several_cpu_devices_run_a_sweep_and_refuse_lapack(tmp_path, reference_r
     proc = subprocess.run([*TWO_DEVICES, str(gp), "--out", str(tmp_path / "gp")], capture_output=True, timeout=600)
     assert proc.returncode == 2 and "calls LAPACK (lapack_dpotrf_ffi" in proc.stderr.decode()
     assert not (tmp_path / "gp" / "chunks").exists() or not list((tmp_path / "gp" / "chunks").glob("*.nc"))
+
+
+def test_device_counts_a_process_cannot_have_are_refused(tmp_path, capsys):
+    """A process whose JAX has started cannot change its devices, and says so; so do
+    a count below one and devices beside ``--jobs``."""
+    import jax
+
+    jax.devices()  # this process's JAX has started, whichever tests ran before
+    spec = _spec(tmp_path)
     out = ["--out", str(tmp_path / "not-run")]
     assert main(["sweep", str(spec), *out, "--devices", "2"]) == 2
     assert main(["sweep", str(spec), *out, "--devices", "0"]) == 2
@@ -211,16 +220,15 @@ def test_by_default_a_lapack_program_runs_in_a_process_per_core(tmp_path, capsys
     one whose program calls LAPACK (here a plugin controller's solve) runs as one
     process per core instead, and gives one device's store (to rounding: its loops
     are fused)."""
-    missing = [sys.executable, "-m", "arfbl_jax._cli", "sweep", str(tmp_path / "none.toml"), "--out", "x"]
-    proc = subprocess.run(missing, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 2 and f"sweep: {CORES} CPU devices, one per core, fused loops" in proc.stderr
     (tmp_path / "lapack_plugin.py").write_text(LAPACK_PLUGIN)
     text = '[sweep]\ntrajectories = 6\nbatch = 3\ncontrollers = ["solved_fbl"]\n'
     spec = _spec(tmp_path, text + '[base.run]\nplugins = ["lapack_plugin"]\nt1 = 0.2\n', "lapack.toml")
     cli = [sys.executable, "-m", "arfbl_jax._cli", "sweep", str(spec), "--out", str(tmp_path / "auto")]
     proc = subprocess.run(cli, capture_output=True, timeout=600, cwd=tmp_path.parent)
     assert proc.returncode == 0, proc.stderr.decode()[-2000:]
-    assert f"calls LAPACK; {CORES} processes instead, one per core" in proc.stderr.decode()
+    err = proc.stderr.decode()
+    assert f"sweep: {CORES} CPU devices, one per core, fused loops" in err
+    assert f"calls LAPACK; {CORES} processes instead, one per core" in err
     assert main(["sweep", str(spec), "--out", str(tmp_path / "one"), "--devices", "1"]) == 0
     auto, one = (aj.open_sweep(tmp_path / n) for n in ("auto", "one"))
     assert auto.attrs["complete"] and auto.sizes["trajectory"] == 6
