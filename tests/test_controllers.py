@@ -241,10 +241,11 @@ def test_the_switched_plan_is_set_aside_where_the_layer_is_stiff(plant, model, g
             integrator=aj.Integrator(dt=dt, save_dt=1.0),
         ).metrics.final_rho
     )
-    fine = float(run(2.5e-4))
-    assert fine * float(gains.Q()[2, 2]) / 0.5 * 1e-3 > 4  # the layer's rate, per 1 ms step
-    assert float(run(1e-3, sliding="switched")) == pytest.approx(fine, rel=0.05)
-    assert float(run(1e-3, sliding="switched", stiff_limit=1e9)) > 2 * fine
+    dt, eps = 1e-3, float(aj.ARFBL(model, gains).eps)
+    fine = float(run(dt / 4))
+    assert fine * float(gains.Q()[2, 2]) / eps * dt > 4  # the layer's rate, per step
+    assert float(run(dt, sliding="switched")) == pytest.approx(fine, rel=0.05)
+    assert float(run(dt, sliding="switched", stiff_limit=1e9)) > 2 * fine
 
 
 @pytest.mark.slow

@@ -528,7 +528,8 @@ def _reproduce(out: Path, start: float, panda: Background | None, progress) -> l
         "fig9_loop_chattering.png": _figure_chattering(exp5, exp1["runs"]),
         "fig10_payload.png": _figure_payload(exp4, PAYLOAD_TITLE),
     }
-    drawn = {name: render_figure(fig, dpi=110) for name, fig in figures.items()}
+    draw = lambda figures: {name: render_figure(fig, dpi=110) for name, fig in figures.items()}
+    drawn = draw(figures)
     progress("experiment 3: the Panda, unknown 0.1 kg payload and inertial errors (ARFBL, RFBL, FBL, ARFBL eq. 18)")
     progress("experiment 4 on the Panda: 2 kg held from 1 to 2.5 s (ARFBL: the three laws; Slotine-Li)")
     exp3, exp4_panda = _panda_experiments() if panda is None else panda.result()
@@ -540,7 +541,7 @@ def _reproduce(out: Path, start: float, panda: Background | None, progress) -> l
         "fig7_panda_rho.png": _figure_rho(exp3["runs"], ["ARFBL", "RFBL"], "Experiment 3: rho on the Panda"),
         "fig11_panda_payload.png": _figure_payload(exp4_panda, PANDA_PAYLOAD_TITLE),
     }
-    drawn |= {name: render_figure(fig, dpi=110) for name, fig in figures.items()}
+    drawn |= draw(figures)
 
     claims = claims_experiment1(exp1) + claims_experiment2(exp2)
     tables = {
