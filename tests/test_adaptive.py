@@ -46,13 +46,18 @@ def test_regressor_times_parameters_is_the_inverse_dynamics(name):
 @pytest.mark.parametrize("name", ARMS)
 def test_christoffel_coriolis_matrix_makes_mdot_minus_2c_skew(name):
     arm = ARMS[name]
-    for q, qdot, _, _ in _states(arm.n_joints, seed=1):
+
+    @jax.jit  # eagerly, each operation of the derivatives compiles on its own
+    def parts(q, qdot):
         C = aj.coriolis_matrix(arm, q, qdot)
         Mdot = jax.jvp(arm.M, (q,), (qdot,))[1]
+        # C qdot is the Coriolis and centrifugal part of n (friction and gravity off).
+        return C, Mdot, arm.n(q, qdot) - arm.g(q) - arm.friction_from(arm.parameters(), qdot)
+
+    for q, qdot, _, _ in _states(arm.n_joints, seed=1):
+        C, Mdot, coriolis = parts(q, qdot)
         N = Mdot - 2 * C
         np.testing.assert_allclose(N, -N.T, rtol=0, atol=1e-12 * max(1.0, float(jnp.max(jnp.abs(Mdot)))))
-        # C qdot is the Coriolis and centrifugal part of n (friction and gravity off).
-        coriolis = arm.n(q, qdot) - arm.g(q) - arm.friction_from(arm.parameters(), qdot)
         np.testing.assert_allclose(C @ qdot, coriolis, rtol=0, atol=1e-11)
 
 

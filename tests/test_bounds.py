@@ -72,8 +72,8 @@ def test_the_2x2_spectral_norm_is_the_svds_without_lapack():
     np.testing.assert_allclose(ours, np.linalg.norm(A, 2, axis=(1, 2)), rtol=4e-16 * 4, atol=0)
     assert "lapack" not in jax.jit(_spectral_norm).lower(jnp.asarray(A[3])).as_text()
     svd = lambda a: jnp.linalg.svd(a, compute_uv=False)[0]
-    for a in A[3:50]:
-        np.testing.assert_allclose(jax.grad(_spectral_norm)(a), jax.grad(svd)(a), rtol=1e-10, atol=1e-12)
+    gradients = lambda f: jax.jit(jax.vmap(jax.grad(f)))(jnp.asarray(A[3:50]))
+    np.testing.assert_allclose(gradients(_spectral_norm), gradients(svd), rtol=1e-10, atol=1e-12)
     assert np.all(np.isfinite(jax.grad(_spectral_norm)(jnp.zeros((2, 2)))))
 
 

@@ -19,7 +19,7 @@ def _random_states(key, n=64):
 
 def test_inertia_symmetric_positive_definite(plant):
     q, _, _ = _random_states(jax.random.key(1))
-    M = jax.vmap(plant.M)(q)
+    M = jax.jit(jax.vmap(plant.M))(q)
     np.testing.assert_allclose(M, jnp.swapaxes(M, -1, -2), rtol=0, atol=0)
     assert np.all(np.linalg.eigvalsh(np.asarray(M)) > 0)
 
@@ -31,7 +31,7 @@ def test_Mdot_minus_2C_skew_symmetric(plant):
         Mdot = jax.jacfwd(plant.M)(q) @ qdot  # sum_k dM/dq_k qdot_k
         return Mdot - 2 * plant.C(q, qdot)
 
-    S = jax.vmap(skew_part)(q, qdot)
+    S = jax.jit(jax.vmap(skew_part))(q, qdot)
     assert np.max(np.abs(S + jnp.swapaxes(S, -1, -2))) < 1e-12
     assert np.max(np.abs(S)) > 1e-3  # not trivially zero
 
@@ -62,19 +62,18 @@ def test_equations_of_motion_match_lagrangian(plant):
         return ddt - jax.grad(lagrangian, 0)(q, qdot)
 
     q, qdot, qdd = _random_states(jax.random.key(3))
-    expected = jax.vmap(tau_el)(q, qdot, qdd)
-    np.testing.assert_allclose(jax.vmap(p.inverse_dynamics)(q, qdot, qdd), expected, rtol=1e-11, atol=1e-11)
-    M = jax.vmap(p.M)(q)
-    n = jax.vmap(p.n)(q, qdot)
+    # Jitted: eagerly, each operation of the nested derivatives compiles on its own.
+    batched = lambda f: jax.jit(jax.vmap(f))
+    expected = batched(tau_el)(q, qdot, qdd)
+    np.testing.assert_allclose(batched(p.inverse_dynamics)(q, qdot, qdd), expected, rtol=1e-11, atol=1e-11)
+    M = batched(p.M)(q)
+    n = batched(p.n)(q, qdot)
     np.testing.assert_allclose(np.einsum("bij,bj->bi", M, qdd) + n, expected, rtol=1e-11, atol=1e-11)
     # Derivatives w.r.t. q too: the arm's trigonometry has a hand-written JVP rule.
+    expected_jacobian = batched(jax.jacfwd(tau_el))(q, qdot, qdd)
     for jac in (jax.jacfwd, jax.jacrev):
-        np.testing.assert_allclose(
-            jax.vmap(jac(p.inverse_dynamics))(q, qdot, qdd),
-            jax.vmap(jax.jacfwd(tau_el))(q, qdot, qdd),
-            rtol=1e-10,
-            atol=1e-10,
-        )
+        got = batched(jac(p.inverse_dynamics))(q, qdot, qdd)
+        np.testing.assert_allclose(got, expected_jacobian, rtol=1e-10, atol=1e-10)
 
 
 def test_forward_and_inverse_dynamics_invert_each_other(plant, model):

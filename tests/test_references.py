@@ -13,9 +13,10 @@ def test_derivatives_are_exact():
     ref = aj.SinusoidReference.random(jax.random.key(3))
     ts = jnp.linspace(0.0, 10.0, 57)
     pos = lambda t: ref(t)[0]
-    vel = jax.vmap(jax.jacfwd(pos))(ts)
-    acc = jax.vmap(jax.jacfwd(jax.jacfwd(pos)))(ts)
-    _, v, a = jax.vmap(ref)(ts)
+    # Jitted: eagerly, each operation of the nested derivatives compiles on its own.
+    vel = jax.jit(jax.vmap(jax.jacfwd(pos)))(ts)
+    acc = jax.jit(jax.vmap(jax.jacfwd(jax.jacfwd(pos))))(ts)
+    _, v, a = jax.jit(jax.vmap(ref))(ts)
     np.testing.assert_allclose(v, vel, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(a, acc, rtol=1e-12, atol=1e-12)
 
@@ -44,7 +45,7 @@ def test_per_joint_amplitude_and_home():
     t = jnp.asarray(0.9)
     np.testing.assert_allclose(ref(t)[0], home + amplitude * jnp.sin(omega * t).sum(-1), rtol=1e-14)
     pos = lambda t: ref(t)[0]
-    np.testing.assert_allclose(ref(t)[2], jax.jacfwd(jax.jacfwd(pos))(t), rtol=1e-12)
+    np.testing.assert_allclose(ref(t)[2], jax.jit(jax.jacfwd(jax.jacfwd(pos)))(t), rtol=1e-12)
     with pytest.raises(ValueError, match="home must be a number or one per joint"):
         aj.SinusoidReference(omega, 0.1, jnp.zeros(2))
 
