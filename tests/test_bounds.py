@@ -11,29 +11,30 @@ pytestmark = pytest.mark.usefixtures("strict_promotion")
 
 def test_robust_bounds_against_brute_force(plant, model, reference):
     b = aj.robust_bounds(plant, model, reference)
+    batched = lambda f: jax.jit(jax.vmap(f))  # eagerly, each operation compiles on its own
     # NumPy's inverses and spectral norms on a grid 20x finer than the search's.
     q2 = np.linspace(-np.pi, np.pi, 4001)
     qs = jnp.stack([jnp.zeros(q2.size), jnp.asarray(q2)], -1)
-    M_inv = np.linalg.inv(np.asarray(jax.vmap(plant.M)(qs)))
-    alpha = np.linalg.norm(np.eye(2) - M_inv @ np.asarray(jax.vmap(model.M)(qs)), 2, axis=(1, 2)).max()
+    M_inv = np.linalg.inv(np.asarray(batched(plant.M)(qs)))
+    alpha = np.linalg.norm(np.eye(2) - M_inv @ np.asarray(batched(model.M)(qs)), 2, axis=(1, 2)).max()
     m_inv = np.linalg.norm(M_inv, 2, axis=(1, 2)).max()
     assert float(b.alpha) == pytest.approx(alpha, rel=1e-6)
     assert float(b.M_max) == pytest.approx(m_inv, rel=1e-6)
     # Phi: the bound must dominate every random sample in its box.
     ts = jnp.linspace(0, 10, 10001)
-    _, v, a = jax.vmap(reference)(ts)
+    _, v, a = batched(reference)(ts)
     vmax = 1.5 * np.abs(np.asarray(v)).max(0)
     # Q_M: the maximum of ||qdd^d||, refined beyond the 1 ms grid (its maximum is
     # found again on a 0.1 us grid around the 1 ms grid's best point).
     norms = np.linalg.norm(np.asarray(a), axis=1)
     fine = jnp.linspace(ts[norms.argmax()] - 1e-3, ts[norms.argmax()] + 1e-3, 20001)
-    fine_max = np.linalg.norm(np.asarray(jax.vmap(reference)(fine)[2]), axis=1).max()
+    fine_max = np.linalg.norm(np.asarray(batched(reference)(fine)[2]), axis=1).max()
     assert fine_max > norms.max()
     assert float(b.Q_M) == pytest.approx(fine_max, rel=1e-12)
     key_q, key_v = jax.random.split(jax.random.key(0))
     qs = jax.random.uniform(key_q, (100_000, 2), minval=-np.pi, maxval=np.pi)
     vs = jax.random.uniform(key_v, (100_000, 2), minval=-1, maxval=1) * vmax
-    errs = jax.vmap(lambda q, v: jnp.linalg.norm(model.n(q, v) - plant.n(q, v)))(qs, vs)
+    errs = batched(lambda q, v: jnp.linalg.norm(model.n(q, v) - plant.n(q, v)))(qs, vs)
     assert float(errs.max()) <= float(b.Phi) * (1 + 1e-9)
     assert float(errs.max()) >= 0.97 * float(b.Phi)
 
