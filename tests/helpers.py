@@ -8,6 +8,12 @@ import numpy as np
 ROUNDING = 1e-12
 
 
+def batched(f):
+    """``jax.vmap(f)``, jitted: run eagerly, each of its operations would compile as a
+    program of its own, which costs more than compiling one."""
+    return jax.jit(jax.vmap(f))
+
+
 def assert_tree_allclose(a, b, *, rtol=ROUNDING, atol=ROUNDING):
     """Leafwise ``np.testing.assert_allclose`` over two pytrees of one structure."""
     la, ta = jax.tree.flatten(a)

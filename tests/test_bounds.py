@@ -2,6 +2,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import batched
 
 import arfbl_jax as aj
 from arfbl_jax.controllers._bounds import _compass, _search, _spectral_norm
@@ -11,7 +12,6 @@ pytestmark = pytest.mark.usefixtures("strict_promotion")
 
 def test_robust_bounds_against_brute_force(plant, model, reference):
     b = aj.robust_bounds(plant, model, reference)
-    batched = lambda f: jax.jit(jax.vmap(f))  # eagerly, each operation compiles on its own
     # NumPy's inverses and spectral norms on a grid 20x finer than the search's.
     q2 = np.linspace(-np.pi, np.pi, 4001)
     qs = jnp.stack([jnp.zeros(q2.size), jnp.asarray(q2)], -1)
@@ -73,7 +73,7 @@ def test_the_2x2_spectral_norm_is_the_svds_without_lapack():
     np.testing.assert_allclose(ours, np.linalg.norm(A, 2, axis=(1, 2)), rtol=4e-16 * 4, atol=0)
     assert "lapack" not in jax.jit(_spectral_norm).lower(jnp.asarray(A[3])).as_text()
     svd = lambda a: jnp.linalg.svd(a, compute_uv=False)[0]
-    gradients = lambda f: jax.jit(jax.vmap(jax.grad(f)))(jnp.asarray(A[3:50]))
+    gradients = lambda f: batched(jax.grad(f))(jnp.asarray(A[3:50]))
     np.testing.assert_allclose(gradients(_spectral_norm), gradients(svd), rtol=1e-10, atol=1e-12)
     assert np.all(np.isfinite(jax.grad(_spectral_norm)(jnp.zeros((2, 2)))))
 

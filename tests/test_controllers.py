@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg
+from helpers import batched
 
 import arfbl_jax as aj
 
@@ -192,7 +193,7 @@ def test_time_outside_solves_the_switched_parabola():
     y0 = rng.uniform(-1e-3, 1e-3, n) * rng.choice([1.0, 1e-3], n)
     v0 = rng.uniform(-2.0, 2.0, n) * rng.choice([1.0, 1e-2], n)
     inner, outer = rng.uniform(-3e3, 3e3, n), rng.uniform(-3e3, 3e3, n)
-    exact = np.asarray(jax.jit(jax.vmap(lambda *a: _time_outside(1e-3, *a)))(*map(jnp.asarray, (y0, v0, inner, outer))))
+    exact = np.asarray(batched(lambda *a: _time_outside(1e-3, *a))(*map(jnp.asarray, (y0, v0, inner, outer))))
     stepped, crossings = _time_outside_by_steps(1e-3, y0, v0, inner, outer)
     resolved = crossings <= 2
     # 0.5 % of the span: the steps locate a crossing to O(h)

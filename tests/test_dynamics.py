@@ -3,6 +3,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import batched
 
 import arfbl_jax as aj
 
@@ -19,7 +20,7 @@ def _random_states(key, n=64):
 
 def test_inertia_symmetric_positive_definite(plant):
     q, _, _ = _random_states(jax.random.key(1))
-    M = jax.jit(jax.vmap(plant.M))(q)
+    M = batched(plant.M)(q)
     np.testing.assert_allclose(M, jnp.swapaxes(M, -1, -2), rtol=0, atol=0)
     assert np.all(np.linalg.eigvalsh(np.asarray(M)) > 0)
 
@@ -31,7 +32,7 @@ def test_Mdot_minus_2C_skew_symmetric(plant):
         Mdot = jax.jacfwd(plant.M)(q) @ qdot  # sum_k dM/dq_k qdot_k
         return Mdot - 2 * plant.C(q, qdot)
 
-    S = jax.jit(jax.vmap(skew_part))(q, qdot)
+    S = batched(skew_part)(q, qdot)
     assert np.max(np.abs(S + jnp.swapaxes(S, -1, -2))) < 1e-12
     assert np.max(np.abs(S)) > 1e-3  # not trivially zero
 
@@ -62,8 +63,6 @@ def test_equations_of_motion_match_lagrangian(plant):
         return ddt - jax.grad(lagrangian, 0)(q, qdot)
 
     q, qdot, qdd = _random_states(jax.random.key(3))
-    # Jitted: eagerly, each operation of the nested derivatives compiles on its own.
-    batched = lambda f: jax.jit(jax.vmap(f))
     expected = batched(tau_el)(q, qdot, qdd)
     np.testing.assert_allclose(batched(p.inverse_dynamics)(q, qdot, qdd), expected, rtol=1e-11, atol=1e-11)
     M = batched(p.M)(q)

@@ -2,6 +2,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import batched
 
 import arfbl_jax as aj
 from arfbl_jax.core._misc import sincos
@@ -13,10 +14,9 @@ def test_derivatives_are_exact():
     ref = aj.SinusoidReference.random(jax.random.key(3))
     ts = jnp.linspace(0.0, 10.0, 57)
     pos = lambda t: ref(t)[0]
-    # Jitted: eagerly, each operation of the nested derivatives compiles on its own.
-    vel = jax.jit(jax.vmap(jax.jacfwd(pos)))(ts)
-    acc = jax.jit(jax.vmap(jax.jacfwd(jax.jacfwd(pos))))(ts)
-    _, v, a = jax.jit(jax.vmap(ref))(ts)
+    vel = batched(jax.jacfwd(pos))(ts)
+    acc = batched(jax.jacfwd(jax.jacfwd(pos)))(ts)
+    _, v, a = batched(ref)(ts)
     np.testing.assert_allclose(v, vel, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(a, acc, rtol=1e-12, atol=1e-12)
 
