@@ -343,17 +343,21 @@ def panda_gp():
 def test_chain_gp_components_and_held_out_quality(panda_gp):
     exp, plant, m, data, fit = panda_gp
     assert data.X.shape == (50, 21) and data.y.shape == (50, 7) and fit.lengthscale.shape == (7, 21)
-    assert m.n_joints == 7 and m.M(data.X[0, :7]).shape == (7, 7)
+    assert m.n_joints == 7
     k = jax.random.split(jax.random.key(4), 3)
     q = jnp.asarray(exp.home) + 0.1 * jax.random.normal(k[0], (7,))
     v, u, zero = jax.random.normal(k[1], (7,)), jax.random.normal(k[2], (7,)), jnp.zeros(7)
     tol = dict(rtol=0, atol=1e-14 * float(jnp.abs(m.weights).sum()))
-    g = m.tau_hat(q, zero, zero)
-    np.testing.assert_allclose(m.g(q), g, **tol)
-    np.testing.assert_allclose(m.n(q, v), m.tau_hat(q, v, zero), **tol)
-    for j in range(7):
-        np.testing.assert_allclose(m.M(q)[:, j], m.tau_hat(q, zero, zero.at[j].set(1.0)) - g, **tol)
-    np.testing.assert_allclose(m.inverse_dynamics(q, v, u), m.M(q) @ u + m.n(q, v), **tol)
+
+    @eqx.filter_jit  # one program: eagerly, each of the GP's operations compiles on its own
+    def components(m):
+        g = m.tau_hat(q, zero, zero)
+        columns = jax.vmap(lambda e: m.tau_hat(q, zero, e) - g, out_axes=1)(jnp.eye(7))
+        pairs = [(m.g(q), g), (m.n(q, v), m.tau_hat(q, v, zero)), (m.M(q), columns)]
+        return [*pairs, (m.inverse_dynamics(q, v, u), m.M(q) @ u + m.n(q, v))]
+
+    for got, want in components(m):
+        np.testing.assert_allclose(got, want, **tol)
     quality = aj.model_quality(m, plant, jax.random.key(9), n_refs=2, **exp.reference_distribution)
     ratio = np.array(quality["torque_rmse"]) / np.array(quality["torque_rms"])
     print("held-out torque RMSE / RMS per joint:", ratio.round(3), "M rel error", quality["M_rel_error"])

@@ -92,6 +92,11 @@ def convert(key: str, value, tp):
     if origin is tuple:
         if not isinstance(value, list | tuple):
             raise ConfigError(f"{key}: expected {describe(tp)}, got {_shown(value)}")
+        if args[0] is float and all(isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+            try:  # a grid axis of a million values: one pass, not a call per value
+                return tuple(map(float, value))
+            except OverflowError:
+                pass  # the value's own conversion names it
         return tuple(convert(f"{key}[{i}]", v, args[0]) for i, v in enumerate(value))
     if tp is float and isinstance(value, int | float) and not isinstance(value, bool):
         try:

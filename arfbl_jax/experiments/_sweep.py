@@ -323,7 +323,7 @@ in the order of their names, axis n from `fold_in(key, 1000 + n)` of the draw's 
         return dataclasses.replace(self, sweep=dataclasses.replace(self.sweep, trajectories=1, chunk_size=1))
 
     def hash(self) -> str:
-        definition = dataclasses.asdict(self.definition())
+        definition = _plain(self.definition())
         if self.base.residual.policy is not None:  # the weights define the trajectories, not the file's name
             definition["residual_sha256"] = hashlib.sha256(Path(self.base.residual.policy).read_bytes()).hexdigest()
         text = json.dumps(definition, sort_keys=True)
@@ -334,6 +334,18 @@ in the order of their names, axis n from `fold_in(key, 1000 + n)` of the draw's 
         arm = base.make_arm()
         plant = base.identified_plant()  # the GP's data
         return Sampler(self.definition(), plant, arm, base.make_model(arm), base.make_reference())
+
+
+def _plain(x):
+    """:func:`dataclasses.asdict` without its copy of every value (a grid axis may hold a
+    million), as JSON writes it."""
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return {f.name: _plain(getattr(x, f.name)) for f in dataclasses.fields(x)}
+    if isinstance(x, list | tuple):
+        return x if all(type(v) is float for v in x) else [_plain(v) for v in x]
+    if isinstance(x, dict):
+        return {k: _plain(v) for k, v in x.items()}
+    return x
 
 
 def random_axes(table: dict) -> tuple[RandomAxis, ...]:
@@ -647,7 +659,7 @@ def _read_meta(path: Path) -> dict:
 def _open_store(store: Path, spec: SweepSpec) -> None:
     """Create the store, or check that it is this spec's.  ``spec.json`` is written
     before ``chunks/``: a store killed in between is a store with no chunks."""
-    meta = {"hash": spec.hash(), "spec": dataclasses.asdict(spec), "plugins": _plugin_folders(spec)}
+    meta = {"hash": spec.hash(), "spec": _plain(spec), "plugins": _plugin_folders(spec)}
     path = store / "spec.json"
     if jax.process_index() > 0:  # process 0 creates the store
         deadline = time.time() + 600
