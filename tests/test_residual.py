@@ -181,10 +181,10 @@ def test_a_gradient_window_cuts_derivatives_not_values(plant, reference, gains, 
     a, b = final(e0, plain)[1], final(e0, windowed)[1]
     for x, y in zip(jax.tree.leaves(a.obs), jax.tree.leaves(b.obs)):
         np.testing.assert_array_equal(x, y)
-    d_plain = jax.jacfwd(lambda e: final(e, plain)[0])(e0)
-    d_cut = jax.jacrev(lambda e: final(e, windowed)[0])(e0)
+    d_plain = jax.jit(jax.jacfwd(lambda e: final(e, plain)[0]))(e0)  # jitted: eagerly, op by op
+    d_cut = jax.jit(jax.jacrev(lambda e: final(e, windowed)[0]))(e0)
     assert np.abs(d_plain).max() > 1e-3 and np.all(d_cut == 0)
-    d_kp = jax.grad(lambda k: final(e0, windowed, k)[0][0])(1.0)
+    d_kp = jax.jit(jax.grad(lambda k: final(e0, windowed, k)[0][0]))(1.0)
     assert np.isfinite(d_kp) and d_kp != 0
     with pytest.raises(ValueError, match="gradient_window = 0.015 must be a whole multiple of save_dt"):
         aj.Integrator(gradient_window=0.015)

@@ -371,7 +371,9 @@ def simulate(
 
     Pure and jittable; ``jax.vmap`` over plants, controllers, references or ``e0``
     batches it.  ``t1``, ``integrator`` and ``loop``'s periods fix array shapes and
-    are static.
+    are static.  Called outside ``jax.jit``, ``vmap`` or ``grad``, it runs as one
+    compiled program, compiled once per structure: a second call with new values
+    (gains, a reference, ``e0`` as an array) does not compile again.
 
     **Returns** a :class:`Solution` whose ``status`` is a :class:`Status`: non-finite
     state, solver failure, ``max ||e|| > divergence_threshold`` (diverged; traced, so
@@ -387,7 +389,15 @@ def simulate(
     loop = Loop() if loop is None else loop
     controller = controller.for_step(integrator.dt)
     args = (plant, controller, reference, e0, state0, divergence_threshold, loop)
-    run = lambda *a: _simulate(*a, key, t1, integrator, throw)
+    # Called outside a trace, one compiled program: run eagerly, every operation around
+    # the loops compiles on its own and the loops' bodies are traced again at each call.
+    # Inside a trace (jit, vmap, grad) the caller's program holds the loop as it is.
+    if not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, key))):
+        # Numbers as (weakly typed) arrays: a new e0 or threshold runs the same program.
+        args = (*args[:3], jnp.asarray(e0), state0, jnp.asarray(divergence_threshold), loop)
+        run = lambda *a: _jitted_simulate(*a, key, t1, integrator, throw)
+    else:
+        run = lambda *a: _simulate(*a, key, t1, integrator, throw)
     if integrator.precision == "float64":
         return run(*args)
     models = jax.tree.leaves(args, is_leaf=lambda x: isinstance(x, AbstractModel))
@@ -487,6 +497,9 @@ def _simulate(plant, controller, reference, e0, state0, divergence_threshold, lo
         messages = [Status(k).message for k in range(len(Status))]
         status = eqx.branched_error_if(status, status != Status.SUCCESS, status, messages)
     return Solution(ts, obs, metrics, status)
+
+
+_jitted_simulate = eqx.filter_jit(_simulate)
 
 
 def _materialised_tree(tree):
