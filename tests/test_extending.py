@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import xarray as xr
+from helpers import batched
 
 import arfbl_jax as aj
 from arfbl_jax._cli import main
@@ -153,8 +154,8 @@ def test_user_controller_runs_and_is_what_it_says(plant, model, gains, reference
     assert int(sol.status) == 0 and float(sol.metrics.ss_rms) < 0.2
     # The recorded torque is the law's at the recorded state (the reference's qdot^d
     # minus edot is the state's velocity).
-    qdot = jax.vmap(reference)(sol.ts)[1] - sol.obs.edot
-    want = jax.vmap(lambda q, e, ed: model.g(q) + gains.kp * e + gains.kd * ed)(sol.obs.q, sol.obs.e, sol.obs.edot)
+    qdot = batched(reference)(sol.ts)[1] - sol.obs.edot
+    want = batched(lambda q, e, ed: model.g(q) + gains.kp * e + gains.kd * ed)(sol.obs.q, sol.obs.e, sol.obs.edot)
     np.testing.assert_allclose(sol.obs.tau, want, rtol=1e-12, atol=1e-12)
     assert np.all(np.isfinite(qdot))
     # No rho, no ||z||: the metrics that read them are NaN, the others are not.

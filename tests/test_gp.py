@@ -370,7 +370,7 @@ def test_chain_gp_files_round_trip(tmp_path, panda_gp):
     model.save(tmp_path / "gp.npz", data, fit)
     loaded = aj.GPModel.load(tmp_path / "gp.npz")
     x = data.X[:5] + 0.01
-    tau = lambda m: jax.vmap(lambda x: m.tau_hat(x[:7], x[7:14], x[14:]))(x)
+    tau = eqx.filter_jit(lambda m: jax.vmap(lambda x: m.tau_hat(x[:7], x[7:14], x[14:]))(x))
     np.testing.assert_array_equal(tau(loaded), tau(model))
     table = np.concatenate([data.X, data.y], 1)
     np.savetxt(tmp_path / "d.csv", table, delimiter=",", header="28 columns")
