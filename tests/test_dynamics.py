@@ -78,10 +78,10 @@ def test_equations_of_motion_match_lagrangian(plant):
 def test_forward_and_inverse_dynamics_invert_each_other(plant, model):
     q, qdot, qdd = _random_states(jax.random.key(4))
     for arm in (plant, model):
-        tau = jax.vmap(arm.inverse_dynamics)(q, qdot, qdd)
-        np.testing.assert_allclose(jax.vmap(arm.forward_dynamics)(q, qdot, tau), qdd, rtol=1e-10, atol=1e-10)
+        tau = batched(arm.inverse_dynamics)(q, qdot, qdd)
+        np.testing.assert_allclose(batched(arm.forward_dynamics)(q, qdot, tau), qdd, rtol=1e-10, atol=1e-10)
         # The closed forms agree with a matrix solve of M qdd = tau - n.
-        M, n = jax.vmap(arm.M)(q), jax.vmap(arm.n)(q, qdot)
+        M, n = batched(arm.M)(q), batched(arm.n)(q, qdot)
         np.testing.assert_allclose(np.linalg.solve(M, (tau - n)[..., None])[..., 0], qdd, rtol=1e-10, atol=1e-10)
 
 
@@ -104,10 +104,10 @@ def test_energy_conserved_without_torque(plant):
         max_steps=200_000,
     )
     q, qdot = sol.ys
-    E = jax.vmap(lambda q, v: plant.kinetic_energy(q, v) + plant.potential_energy(q))(q, qdot)
+    E = batched(lambda q, v: plant.kinetic_energy(q, v) + plant.potential_energy(q))(q, qdot)
     drift = np.max(np.abs(E - E[0])) / abs(E[0])
     assert drift < 1e-8
-    assert np.ptp(np.asarray(jax.vmap(plant.potential_energy)(q))) > 1.0  # it moved
+    assert np.ptp(np.asarray(batched(plant.potential_energy)(q))) > 1.0  # it moved
 
 
 def test_nominal_model_and_perturbations(plant):

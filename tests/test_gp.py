@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import batched
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
@@ -37,7 +38,7 @@ def test_posterior_mean_matches_scikit_learn(gp):
     data, fit, model = gp
     X, y = np.asarray(data.X), np.asarray(data.y)
     tests = X[:10] + 0.05 * np.random.default_rng(0).standard_normal((10, 6))
-    ours = np.asarray(jax.vmap(lambda x: model.tau_hat(x[:2], x[2:4], x[4:]))(jnp.asarray(tests)))
+    ours = np.asarray(batched(lambda x: model.tau_hat(x[:2], x[2:4], x[4:]))(jnp.asarray(tests)))
     for j in range(2):
         kernel = ConstantKernel(float(fit.variance[j]), "fixed") * RBF(
             np.asarray(fit.lengthscale[j]), "fixed"
@@ -94,7 +95,7 @@ def test_fit_is_good_and_restarts_matter(gp, plant):
 
 def test_fit_maps_over_data_sets(plant):
     keys = jax.random.split(jax.random.key(5), 3)
-    datas = jax.vmap(lambda k: aj.identification_data(k, plant, n_samples=20))(keys)
+    datas = batched(lambda k: aj.identification_data(k, plant, n_samples=20))(keys)
     fits = eqx.filter_jit(lambda ds, ks: jax.lax.map(lambda dk: aj.fit_gp(dk[0], key=dk[1], n_restarts=2), (ds, ks)))(
         datas, keys
     )
@@ -123,7 +124,7 @@ def test_fit_reaches_scikit_learns_optimum_on_20_data_sets(plant):
     L-BFGS fit converges and its NMLL is at most scikit-learn's L-BFGS-B optimum
     (9 starts, wide bounds) plus 1e-3 per sample."""
     keys = jax.random.split(jax.random.key(11), 20)
-    datas = jax.vmap(lambda k: aj.identification_data(k, plant))(keys)
+    datas = batched(lambda k: aj.identification_data(k, plant))(keys)
     fits = jax.jit(lambda ds, ks: jax.lax.map(lambda dk: aj.fit_gp(dk[0], key=dk[1]), (ds, ks)))(datas, keys)
     assert np.all(np.asarray(fits.grad_norm) < 1e-5)  # every best restart converged (gtol)
     gaps = []
@@ -166,7 +167,7 @@ def test_posterior_std_is_gpjax_latent_std(gp, tmp_path):
 
     data, fit, model = gp
     x = jnp.concatenate([data.X[:5] + 0.05, data.X[5:8]])
-    got = jax.vmap(lambda x: model.posterior_std(x[:2], x[2:4], x[4:]))(x)
+    got = batched(lambda x: model.posterior_std(x[:2], x[2:4], x[4:]))(x)
     for j in range(2):
         post = _gp_model(fit.lengthscale[j], fit.variance[j], fit.noise_std[j])
         var = post.predict(x, train_data=gpx.Dataset(X=data.X, y=data.y[:, j : j + 1])).variance - JITTER
@@ -257,7 +258,7 @@ def test_model_file_round_trip_and_weights_used_as_given(tmp_path, gp):
     model.save(tmp_path / "gp.npz", data, fit)
     loaded = aj.GPModel.load(tmp_path / "gp.npz")
     x = jnp.asarray(np.asarray(data.X[:8]) + 0.03)
-    tau = lambda m: jax.vmap(lambda x: m.tau_hat(x[:2], x[2:4], x[4:]))(x)
+    tau = eqx.filter_jit(lambda m: jax.vmap(lambda x: m.tau_hat(x[:2], x[2:4], x[4:]))(x))
     np.testing.assert_array_equal(tau(loaded), tau(model))
     # Weights from elsewhere (scikit-learn's alpha_, solved without jitter) are used
     # exactly: the loaded model predicts what scikit-learn predicts.

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import ROUNDING
+from helpers import ROUNDING, batched
 
 import arfbl_jax as aj
 from arfbl_jax import robots
@@ -160,14 +160,14 @@ def test_friction_dissipates():
 def test_perturbations_stay_physical_and_vmap():
     arm = PANDA4
     keys = jax.random.split(jax.random.key(5), 64)
-    arms = jax.vmap(lambda k: arm.random_perturbation(k, delta=0.3))(keys)
+    arms = batched(lambda k: arm.random_perturbation(k, delta=0.3))(keys)
     for b in range(len(keys)):
         for i in range(arm.n_joints):
             aj.plants._inertia.check_inertial("perturbed", float(arms.mass[b, i]), np.asarray(arms.inertia[b, i]))
     q, qd, _, tau = (jnp.asarray(x) for x in random_states(arm, 64, seed=6))
-    batched = jax.jit(jax.vmap(lambda a, q, qd, tau: a.forward_dynamics(q, qd, tau)))(arms, q, qd, tau)
+    together = batched(lambda a, q, qd, tau: a.forward_dynamics(q, qd, tau))(arms, q, qd, tau)
     one = jax.tree.map(lambda x: x[7], arms)
-    np.testing.assert_allclose(batched[7], one.forward_dynamics(q[7], qd[7], tau[7]), rtol=1e-12)
+    np.testing.assert_allclose(together[7], one.forward_dynamics(q[7], qd[7], tau[7]), rtol=1e-12)
 
 
 def test_gradient_wrt_inertials_matches_finite_differences():

@@ -3,7 +3,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import assert_tree_allclose
+from helpers import assert_tree_allclose, batched
 
 import arfbl_jax as aj
 
@@ -93,9 +93,9 @@ def test_metrics_match_definitions(plant, model, reference, gains):
     assert float(m.max_z_q4) == pytest.approx(np.max(np.asarray(sol.obs.z_norm)[q4]), rel=1e-12)
     # The streamed (e, tau) come from the solver's first stage: check them against a
     # direct evaluation of the closed loop on the saved states.
-    qdot = jax.vmap(reference)(sol.ts)[1] - sol.obs.edot
+    qdot = batched(reference)(sol.ts)[1] - sol.obs.edot
     stepped = ctrl.for_step(integ.dt)
-    direct = jax.vmap(lambda t, q, v, r: aj.closed_loop(t, (q, v, r), plant, stepped, reference)[1])(
+    direct = batched(lambda t, q, v, r: aj.closed_loop(t, (q, v, r), plant, stepped, reference)[1])(
         sol.ts, sol.obs.q, qdot, sol.obs.rho
     )
     np.testing.assert_allclose(direct.tau, sol.obs.tau, rtol=1e-9, atol=1e-9)
@@ -110,11 +110,11 @@ def test_vmap_equals_loop(plant, model, gains, sliding):
     refs = jax.vmap(aj.SinusoidReference.random)(jax.random.split(jax.random.key(7), 3))
     k_rho = jnp.array([500.0, 1000.0, 2000.0])
     run = lambda r, k: aj.simulate(plant, aj.ARFBL(model, gains, k_rho=k, sliding=sliding), r, t1=1.0)
-    batched = jax.jit(jax.vmap(run))(refs, k_rho)
+    together = jax.jit(jax.vmap(run))(refs, k_rho)
     single = jax.jit(run)
     for i in range(3):
         one = single(jax.tree.map(lambda x: x[i], refs), k_rho[i])
-        assert_tree_allclose(jax.tree.map(lambda x: x[i], batched), one, rtol=1e-12, atol=1e-12)
+        assert_tree_allclose(jax.tree.map(lambda x: x[i], together), one, rtol=1e-12, atol=1e-12)
 
 
 def test_no_recompilation_when_values_change(plant, model, reference, gains):
