@@ -32,13 +32,20 @@ def test_identification_data_follows_the_reference_and_the_plant(plant):
     assert 0.05 < float(jnp.std(noisy.y - data.y)) < 0.2
 
 
+@eqx.filter_jit  # one program: eagerly, each of the GP's operations compiles on its own
+def _tau_hat_at(model, X):
+    """The GP's torque at the rows ``(q, qdot, qdd)`` of ``X``."""
+    n = model.n_joints
+    return jax.vmap(lambda x: model.tau_hat(x[:n], x[n : 2 * n], x[2 * n :]))(X)
+
+
 def test_posterior_mean_matches_scikit_learn(gp):
     """Same maths, independent code: with the fitted hyperparameters fixed, the
     posterior means of GPJax (through GPModel) and scikit-learn agree."""
     data, fit, model = gp
     X, y = np.asarray(data.X), np.asarray(data.y)
     tests = X[:10] + 0.05 * np.random.default_rng(0).standard_normal((10, 6))
-    ours = np.asarray(batched(lambda x: model.tau_hat(x[:2], x[2:4], x[4:]))(jnp.asarray(tests)))
+    ours = np.asarray(_tau_hat_at(model, jnp.asarray(tests)))
     for j in range(2):
         kernel = ConstantKernel(float(fit.variance[j]), "fixed") * RBF(
             np.asarray(fit.lengthscale[j]), "fixed"
@@ -258,8 +265,7 @@ def test_model_file_round_trip_and_weights_used_as_given(tmp_path, gp):
     model.save(tmp_path / "gp.npz", data, fit)
     loaded = aj.GPModel.load(tmp_path / "gp.npz")
     x = jnp.asarray(np.asarray(data.X[:8]) + 0.03)
-    tau = eqx.filter_jit(lambda m: jax.vmap(lambda x: m.tau_hat(x[:2], x[2:4], x[4:]))(x))
-    np.testing.assert_array_equal(tau(loaded), tau(model))
+    np.testing.assert_array_equal(_tau_hat_at(loaded, x), _tau_hat_at(model, x))
     # Weights from elsewhere (scikit-learn's alpha_, solved without jitter) are used
     # exactly: the loaded model predicts what scikit-learn predicts.
     X, y = np.asarray(data.X), np.asarray(data.y)
@@ -275,7 +281,7 @@ def test_model_file_round_trip_and_weights_used_as_given(tmp_path, gp):
     np.testing.assert_array_equal(given.alpha, np.stack(alpha))
     # Rounding of the sums is relative to sum |weights| (as above), here about 1e5.
     atol = 1e-14 * float(jnp.abs(given.weights).sum())
-    np.testing.assert_allclose(tau(given), np.stack(sk, 1), rtol=0, atol=atol)
+    np.testing.assert_allclose(_tau_hat_at(given, x), np.stack(sk, 1), rtol=0, atol=atol)
 
 
 @pytest.mark.parametrize(
@@ -371,8 +377,7 @@ def test_chain_gp_files_round_trip(tmp_path, panda_gp):
     model.save(tmp_path / "gp.npz", data, fit)
     loaded = aj.GPModel.load(tmp_path / "gp.npz")
     x = data.X[:5] + 0.01
-    tau = eqx.filter_jit(lambda m: jax.vmap(lambda x: m.tau_hat(x[:7], x[7:14], x[14:]))(x))
-    np.testing.assert_array_equal(tau(loaded), tau(model))
+    np.testing.assert_array_equal(_tau_hat_at(loaded, x), _tau_hat_at(model, x))
     table = np.concatenate([data.X, data.y], 1)
     np.savetxt(tmp_path / "d.csv", table, delimiter=",", header="28 columns")
     assert aj.GPData.load(tmp_path / "d.csv").y.shape == (50, 7)

@@ -388,16 +388,15 @@ def simulate(
     integrator = Integrator() if integrator is None else integrator
     loop = Loop() if loop is None else loop
     controller = controller.for_step(integrator.dt)
-    args = (plant, controller, reference, e0, state0, divergence_threshold, loop)
-    # Called outside a trace, one compiled program: run eagerly, every operation around
-    # the loops compiles on its own and the loops' bodies are traced again at each call.
+    # Outside a trace, one compiled program: run eagerly, every operation around the
+    # loops would compile on its own and the loops' bodies be traced again at each call.
     # Inside a trace (jit, vmap, grad) the caller's program holds the loop as it is.
-    if not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, key))):
-        # Numbers as (weakly typed) arrays: a new e0 or threshold runs the same program.
-        args = (*args[:3], jnp.asarray(e0), state0, jnp.asarray(divergence_threshold), loop)
-        run = lambda *a: _jitted_simulate(*a, key, t1, integrator, throw)
-    else:
-        run = lambda *a: _simulate(*a, key, t1, integrator, throw)
+    traced = (plant, controller, reference, e0, state0, divergence_threshold, loop, key)
+    eager = not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(traced))
+    if eager:  # numbers as (weakly typed) arrays: a new e0 or threshold runs the same program
+        e0, divergence_threshold = jnp.asarray(e0), jnp.asarray(divergence_threshold)
+    args = (plant, controller, reference, e0, state0, divergence_threshold, loop)
+    run = lambda *a: (_jitted_simulate if eager else _simulate)(*a, key, t1, integrator, throw)
     if integrator.precision == "float64":
         return run(*args)
     models = jax.tree.leaves(args, is_leaf=lambda x: isinstance(x, AbstractModel))
