@@ -396,7 +396,15 @@ def simulate(
     if eager:  # numbers as (weakly typed) arrays: a new e0 or threshold runs the same program
         e0, divergence_threshold = jnp.asarray(e0), jnp.asarray(divergence_threshold)
     args = (plant, controller, reference, e0, state0, divergence_threshold, loop)
-    run = lambda *a: (_jitted_simulate if eager else _simulate)(*a, key, t1, integrator, throw)
+
+    def run(*a):
+        # JAX keys its batchings of a traced function on the abstract mesh in effect, which
+        # it records in every equation as the empty mesh where none was set: set
+        # explicitly, the closed loop's evaluation is batched once under vmap, not once for
+        # the loops' bodies and again for the last sample.
+        with jax.sharding.use_abstract_mesh(jax.sharding.get_abstract_mesh()):
+            return (_jitted_simulate if eager else _simulate)(*a, key, t1, integrator, throw)
+
     if integrator.precision == "float64":
         return run(*args)
     models = jax.tree.leaves(args, is_leaf=lambda x: isinstance(x, AbstractModel))
