@@ -398,10 +398,10 @@ def simulate(
     args = (plant, controller, reference, e0, state0, divergence_threshold, loop)
 
     def run(*a):
-        # JAX keys its batchings of a traced function on the abstract mesh in effect, which
-        # it records in every equation as the empty mesh where none was set: set
-        # explicitly, the closed loop's evaluation is batched once under vmap, not once for
-        # the loops' bodies and again for the last sample.
+        # JAX keys its batchings of a jitted function on the abstract mesh in effect: the
+        # empty mesh inside the loops (recorded in their equations), none outside.  Entered
+        # explicitly, vmap batches the closed loop's evaluation once, not again for the
+        # last sample.
         with jax.sharding.use_abstract_mesh(jax.sharding.get_abstract_mesh()):
             return (_jitted_simulate if eager else _simulate)(*a, key, t1, integrator, throw)
 
