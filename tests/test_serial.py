@@ -203,7 +203,7 @@ def test_forward_dynamics_derivatives_are_those_of_the_solve():
         lambda t: t[0].rotational_inertia, t, t[0].rotational_inertia + t[0].rotational_inertia.mT
     )
     tangents = sym(tangents)
-    jvps = lambda f: jax.jit(jax.vmap(lambda t: jax.jvp(f, primals, t)))(tangents)
+    jvps = lambda f: batched(lambda t: jax.jvp(f, primals, t))(tangents)
     (y, dy), (y_ref, dy_ref) = jvps(rule), jvps(plain)
     np.testing.assert_allclose(y, y_ref, rtol=1e-12)
     np.testing.assert_allclose(dy, dy_ref, rtol=1e-9, atol=1e-12 * float(jnp.abs(dy_ref).max()))

@@ -110,7 +110,7 @@ def test_vmap_equals_loop(plant, model, gains, sliding):
     refs = jax.vmap(aj.SinusoidReference.random)(jax.random.split(jax.random.key(7), 3))
     k_rho = jnp.array([500.0, 1000.0, 2000.0])
     run = lambda r, k: aj.simulate(plant, aj.ARFBL(model, gains, k_rho=k, sliding=sliding), r, t1=1.0)
-    together = jax.jit(jax.vmap(run))(refs, k_rho)
+    together = batched(run)(refs, k_rho)
     single = jax.jit(run)
     for i in range(3):
         one = single(jax.tree.map(lambda x: x[i], refs), k_rho[i])
