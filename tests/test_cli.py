@@ -33,6 +33,10 @@ eps = 0.4
 
 [integrator]
 save_dt = 0.01
+
+# These tests check the command line, not the law: the pointwise hard law compiles faster.
+[switching]
+sliding = "pointwise"
 """
 
 
@@ -54,7 +58,7 @@ def test_simulate_writes_netcdf(tmp_path, plant, gains):
     assert "metric_ss_rms" in ds.attrs and ds.attrs["metric_status"] == 0
     # The same run through the Python API gives the same numbers.
     ref = aj.SinusoidReference(np.array([[3.5, 5.0, 7.0], [4.0, 6.0, 8.5]]), 0.25)
-    ctrl = aj.ARFBL(aj.nominal_model(plant), gains, k_rho=800.0, eps=0.4)
+    ctrl = aj.ARFBL(aj.nominal_model(plant), gains, k_rho=800.0, eps=0.4, sliding="pointwise")
     sol = aj.simulate(plant, ctrl, ref, e0=np.array([0.01, -0.02]), t1=0.5)
     np.testing.assert_allclose(ds["q"].values, sol.obs.q, rtol=1e-12)
     assert ds.attrs["metric_ss_rms"] == pytest.approx(float(sol.metrics.ss_rms), rel=1e-12)
@@ -203,7 +207,7 @@ def test_gp_model_from_config(tmp_path, capsys, plant):
     data = aj.identification_data(jax.random.key(4), plant, n_samples=30)
     np.savez(tmp_path / "data.npz", X=np.asarray(data.X), y=np.asarray(data.y))
     text = (
-        "[run]\nt1 = 0.2\n[model]\nkind = 'gp'\n"
+        "[run]\nt1 = 0.2\n[switching]\nsliding = 'pointwise'\n[model]\nkind = 'gp'\n"
         f"[gp]\ndata_file = '{tmp_path / 'data.npz'}'\nn_restarts = 2\nmax_iters = 50\n"
     )
     out = tmp_path / "run.nc"

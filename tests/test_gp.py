@@ -118,10 +118,16 @@ def test_nmll_is_gpjax_conjugate_mll(plant):
     from arfbl_jax.plants._gp import _gp_model, _nmll
 
     data = aj.identification_data(jax.random.key(2), plant, n_samples=30)
-    for log_h in jax.random.normal(jax.random.key(3), (4, 8)):
+
+    @jax.jit  # one program: eagerly, each of GPJax's operations compiles on its own
+    def both(log_h):
         h = jnp.exp(log_h)
         ref = -gpx.objectives.conjugate_mll(_gp_model(h[:6], h[6], h[7]), gpx.Dataset(X=data.X, y=data.y[:, :1]))
-        assert float(_nmll(log_h, data.X, data.y[:, 0])) == pytest.approx(float(ref), rel=1e-9, abs=1e-9)
+        return _nmll(log_h, data.X, data.y[:, 0]), ref
+
+    for log_h in jax.random.normal(jax.random.key(3), (4, 8)):
+        ours, ref = both(log_h)
+        assert float(ours) == pytest.approx(float(ref), rel=1e-9, abs=1e-9)
 
 
 @pytest.mark.slow
@@ -175,9 +181,15 @@ def test_posterior_std_is_gpjax_latent_std(gp, tmp_path):
     data, fit, model = gp
     x = jnp.concatenate([data.X[:5] + 0.05, data.X[5:8]])
     got = batched(lambda x: model.posterior_std(x[:2], x[2:4], x[4:]))(x)
-    for j in range(2):
+
+    @jax.jit  # one program: eagerly, each of GPJax's operations compiles on its own
+    def latent_variance(j):
         post = _gp_model(fit.lengthscale[j], fit.variance[j], fit.noise_std[j])
-        var = post.predict(x, train_data=gpx.Dataset(X=data.X, y=data.y[:, j : j + 1])).variance - JITTER
+        y = jax.lax.dynamic_slice_in_dim(data.y, j, 1, axis=1)
+        return post.predict(x, train_data=gpx.Dataset(X=data.X, y=y)).variance - JITTER
+
+    for j in range(2):
+        var = latent_variance(j)
         np.testing.assert_allclose(got[:, j] ** 2, var, rtol=1e-6, atol=1e-9 * float(fit.variance[j]))
     far = data.X[0] + 1e3  # beyond every lengthscale: the prior's standard deviation
     np.testing.assert_allclose(model.posterior_std(far[:2], far[2:4], far[4:]), np.sqrt(fit.variance), rtol=1e-12)

@@ -390,6 +390,8 @@ def test_random_axes_and_ood_scenarios_are_a_sweeps_draws(tmp_path):
     text = (
         "[tune]\ntest_trajectories = 3\n[random]\npayload_mass = {uniform = [0.5, 1.5]}\n[ood.heavy]\npayload_mass = 3.0\n"
         "[base.plant]\npayload_mass = 1.0\npayload_t_on = 0.1\npayload_t_off = 0.25\n[base.run]\nt1 = 0.3\n"
+        # The draws, not the law, are checked: the pointwise hard law compiles faster.
+        '[base.switching]\nsliding = "pointwise"\n'
     )
     spec = aj.TuneSpec.from_dict(tomllib.loads(text))
     values = {k: jnp.asarray(v) for k, v in spec.defaults().items()}
