@@ -5,11 +5,18 @@ import tempfile
 from pathlib import Path
 
 # This suite compiles thousands of programs that run for milliseconds: XLA's elemental
-# emitters and LLVM without its optimisation passes compile them faster.  The tests
-# compare results made under the same flags bit for bit, and others to tolerances far
-# above rounding.  Set before JAX starts its backend, so the xdist workers, notebook
-# kernels and command-line subprocesses inherit them.
-for _flag in ("--xla_cpu_use_fusion_emitters=false", "--xla_backend_optimization_level=0"):
+# emitters, LLVM without its optimisation passes, and each program as one LLVM module
+# (with both cores busy, splitting a module to compile its parts in parallel costs
+# more than it saves) compile them faster.  The tests compare results made under the
+# same flags bit for bit, and others to tolerances far above rounding.  Set before JAX
+# starts its backend, so the xdist workers, notebook kernels and command-line
+# subprocesses inherit them.
+_FLAGS = (
+    "--xla_cpu_use_fusion_emitters=false",
+    "--xla_backend_optimization_level=0",
+    "--xla_cpu_parallel_codegen_split_count=1",
+)
+for _flag in _FLAGS:
     if _flag not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_flag}".strip()
 
